@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test fmt-check clippy unit python-env bench bench-python bench-service bench-store bench-accuracy bench-eval serve
+.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-accuracy bench-eval serve
 
 all: build
 
@@ -10,7 +10,7 @@ build:
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
 # reference parity against the Python references).
-test: fmt-check clippy python-env unit
+test: fmt-check clippy python-env ort-runtime unit
 
 fmt-check:
 	$(CARGO) fmt --all -- --check
@@ -24,6 +24,11 @@ clippy:
 python-env:
 	bash tools/setup_venv.sh
 	bash tools/setup_eval_venv.sh
+
+# The ONNX Runtime library the detector loads (ort load-dynamic), from the
+# onnxruntime wheel on PyPI, under .ort/cpu/ (idempotent).
+ort-runtime:
+	bash tools/setup_ort.sh
 
 unit:
 	$(CARGO) test --all-targets
@@ -56,6 +61,6 @@ bench-accuracy: build
 bench-eval: build python-env
 	.venv-eval/bin/python tools/eval_benchmark.py
 
-# Run the service on loopback with defaults.
-serve:
+# Run the service on loopback with defaults (and the reference detector).
+serve: ort-runtime
 	$(CARGO) run --release -- serve

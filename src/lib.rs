@@ -6,6 +6,7 @@
 //! library, and a benchmark can call [`tracker::Tracker::step`] directly.
 
 pub mod commands;
+pub mod detector;
 pub mod error;
 pub mod eval;
 pub mod geometry;

@@ -68,8 +68,12 @@ enum Command {
     Stream {
         #[arg(long, default_value = "127.0.0.1:50051")]
         target: String,
+        /// A MOTChallenge detection file to send.
+        #[arg(long, required_unless_present = "images", conflicts_with = "images")]
+        detections: Option<PathBuf>,
+        /// Or a folder of frames (NNNNNN.jpg/.png, as `simulate --render` writes) for the service's detector.
         #[arg(long)]
-        detections: PathBuf,
+        images: Option<PathBuf>,
         #[arg(long)]
         width: u32,
         #[arg(long)]
@@ -213,6 +217,31 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The detector: ort directly vs the batched pool per batch size, latency, and a 480x2048 JPEG stream.
+    Detector {
+        #[arg(long, default_value = "models/reference/detector.onnx")]
+        model: PathBuf,
+        #[arg(long, default_value = "1,2,4,8,16")]
+        batches: String,
+        /// Rendered frames per measurement.
+        #[arg(long, default_value_t = 128)]
+        frames: usize,
+        /// ONNX Runtime intra-op threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// cpu, cuda or tensorrt.
+        #[arg(long, default_value = "cpu")]
+        provider: cylindtrack::detector::Provider,
+        #[arg(long, default_value_t = 0)]
+        device_id: i32,
+        #[arg(long, default_value_t = 2000)]
+        max_queue_delay_us: u64,
+        /// Frames of the gRPC stream measurement (0 skips it).
+        #[arg(long, default_value_t = 200)]
+        stream_frames: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Resident memory per idle session with live tracks.
     Memory {
         #[arg(long, default_value_t = 10_000)]
@@ -281,10 +310,17 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
         }
-        Command::Stream { target, detections, width, height, fps, preset, session, out } => {
+        Command::Stream { target, detections, images, width, height, fps, preset, session, out } => {
+            let source = match (&detections, &images) {
+                (Some(d), _) => service::client::StreamSource::Detections(d),
+                (None, Some(i)) => service::client::StreamSource::Images(i),
+                (None, None) => {
+                    return Err(cylindtrack::Error::invalid("--detections", "give a detection file or --images"));
+                }
+            };
             let options = service::client::StreamOptions {
                 target: &target,
-                detections: &detections,
+                source,
                 width,
                 height,
                 fps,
@@ -323,6 +359,38 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
             } else {
                 print!("{}", bench::service_table(&report));
+            }
+        }
+        Command::Bench {
+            command:
+                BenchCommand::Detector {
+                    model,
+                    batches,
+                    frames,
+                    threads,
+                    provider,
+                    device_id,
+                    max_queue_delay_us,
+                    stream_frames,
+                    json,
+                },
+        } => {
+            let options =
+                cylindtrack::detector::EngineOptions { provider, device_id, allow_cpu_fallback: false, threads };
+            let batches = bench::parse_list(&batches)?;
+            let args = cylindtrack::commands::bench_detector::DetectorBenchArgs {
+                model,
+                batches,
+                frames,
+                options,
+                max_queue_delay_us,
+                stream_frames,
+            };
+            let report = runtime()?.block_on(cylindtrack::commands::bench_detector::run(&args))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
+            } else {
+                print!("{}", cylindtrack::commands::bench_detector::table(&report));
             }
         }
         Command::Bench { command: BenchCommand::Memory { sessions, tracks } } => {

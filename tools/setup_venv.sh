@@ -36,7 +36,7 @@ export PIP_NO_CACHE_DIR="${PIP_NO_CACHE_DIR:-0}"
 # The installed set must be consistent (bytetracker's pins are expected to be unmet).
 "$venv/bin/python" - <<'PY'
 import importlib, importlib.util
-for m in ("numpy", "scipy", "lap", "supervision", "trackforge"):
+for m in ("numpy", "scipy", "lap", "supervision", "trackforge", "onnx", "onnxruntime", "PIL"):
     importlib.import_module(m)
 # bytetracker imports torch at module level; tools/bytetrack_parity.py stubs it,
 # so only check that it is installed here.

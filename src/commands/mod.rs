@@ -3,6 +3,7 @@
 
 pub mod accuracy;
 pub mod bench;
+pub mod bench_detector;
 pub mod eval;
 pub mod render;
 pub mod simulate;

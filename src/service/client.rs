@@ -1,6 +1,7 @@
-//! `cylindtrack stream`: a client that streams a MOTChallenge detection file
-//! through a running service and prints the tracks it gets back, in the same
-//! format as the offline `track` command.
+//! `cylindtrack stream`: a client that streams a MOTChallenge detection file,
+//! or a folder of frames for the service's detector, through a running
+//! service and prints the tracks it gets back, in the same format as the
+//! offline `track` command.
 
 use super::proto::tracking_service_client::TrackingServiceClient;
 use super::proto::{self as pb, track_request};
@@ -10,9 +11,19 @@ use std::path::Path;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
+/// What the client sends.
+#[derive(Debug, Clone, Copy)]
+pub enum StreamSource<'a> {
+    /// A MOTChallenge detection file (depth as the 11th column).
+    Detections(&'a Path),
+    /// A folder of frames named by index (`000001.jpg`, `.png`), as
+    /// `simulate --render` writes them; the service detects.
+    Images(&'a Path),
+}
+
 pub struct StreamOptions<'a> {
     pub target: &'a str,
-    pub detections: &'a Path,
+    pub source: StreamSource<'a>,
     pub width: u32,
     pub height: u32,
     pub fps: f64,
@@ -23,9 +34,10 @@ pub struct StreamOptions<'a> {
 /// Streams every frame from 1 to the last (empty ones included, as the
 /// offline command steps them) and returns the MOTChallenge text.
 pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
-    let frame = ErpFrame::new(o.width as f64, o.height as f64)?;
-    let detections = crate::io::read_detections(o.detections, &frame)?;
-    let last = detections.keys().next_back().copied().unwrap_or(0);
+    let frames = match o.source {
+        StreamSource::Detections(path) => detection_frames(path, o)?,
+        StreamSource::Images(dir) => image_frames(dir)?,
+    };
     let uri = if o.target.contains("://") { o.target.to_string() } else { format!("http://{}", o.target) };
     let mut client = TrackingServiceClient::connect(uri.clone())
         .await
@@ -41,33 +53,11 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
         ..Default::default()
     };
     tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.ok();
-    let frames: Vec<pb::Frame> = (1..=last)
-        .map(|f| {
-            let items = detections
-                .get(&f)
-                .map(|dets| {
-                    dets.iter()
-                        .map(|d| pb::Detection {
-                            r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
-                            score: d.score,
-                            depth: d.depth,
-                            class_id: d.class,
-                            embedding: Vec::new(),
-                        })
-                        .collect()
-                })
-                .unwrap_or_default();
-            pb::Frame {
-                frame_index: f,
-                input: Some(pb::frame::Input::Detections(pb::Detections { items })),
-                ..Default::default()
-            }
-        })
-        .collect();
     // Send from a task so that a slow reader never blocks the writer's
     // bounded channel forever.
     let sender = tokio::spawn(async move {
         for f in frames {
+            let Ok(f) = f() else { break };
             if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(f)) }).await.is_err() {
                 break;
             }
@@ -96,4 +86,74 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
     }
     let _ = sender.await;
     Ok(out)
+}
+
+/// A frame built when the sender gets to it (images are read lazily).
+type LazyFrame = Box<dyn FnOnce() -> Result<pb::Frame> + Send>;
+
+/// Every frame from 1 to the last, empty ones included, as the offline
+/// command steps them.
+fn detection_frames(path: &Path, o: &StreamOptions<'_>) -> Result<Vec<LazyFrame>> {
+    let frame = ErpFrame::new(o.width as f64, o.height as f64)?;
+    let detections = crate::io::read_detections(path, &frame)?;
+    let last = detections.keys().next_back().copied().unwrap_or(0);
+    Ok((1..=last)
+        .map(|f| {
+            let items = detections
+                .get(&f)
+                .map(|dets| {
+                    dets.iter()
+                        .map(|d| pb::Detection {
+                            r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
+                            score: d.score,
+                            depth: d.depth,
+                            class_id: d.class,
+                            embedding: Vec::new(),
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            let frame = pb::Frame {
+                frame_index: f,
+                input: Some(pb::frame::Input::Detections(pb::Detections { items })),
+                ..Default::default()
+            };
+            Box::new(move || Ok(frame)) as LazyFrame
+        })
+        .collect())
+}
+
+/// `NNNNNN.jpg` / `.png` files in frame order.
+fn image_frames(dir: &Path) -> Result<Vec<LazyFrame>> {
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+    let mut frames: Vec<(u64, std::path::PathBuf, i32)> = Vec::new();
+    for entry in entries {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        let format = match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
+            Some("jpg" | "jpeg") => pb::ImageFormat::Jpeg,
+            Some("png") => pb::ImageFormat::Png,
+            _ => continue,
+        };
+        let Some(index) = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<u64>().ok()) else {
+            continue;
+        };
+        frames.push((index, path, format as i32));
+    }
+    if frames.is_empty() {
+        return Err(Error::invalid("--images", format!("{} holds no frames named NNNNNN.jpg or .png", dir.display())));
+    }
+    frames.sort();
+    Ok(frames
+        .into_iter()
+        .map(|(index, path, format)| {
+            Box::new(move || {
+                let data = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+                Ok(pb::Frame {
+                    frame_index: index,
+                    input: Some(pb::frame::Input::Image(pb::Image { format, data, width: 0, height: 0 })),
+                    ..Default::default()
+                })
+            }) as LazyFrame
+        })
+        .collect())
 }

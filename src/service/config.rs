@@ -1,12 +1,16 @@
 //! Service configuration: defaults, then a TOML file, then environment
 //! variables `CYLINDTRACK__SECTION__KEY`, then command-line flags.
 
+use crate::detector::DetectorSettings;
 use crate::store::StoreSettings;
 use crate::{Error, Result};
 use figment::Figment;
 use figment::providers::{Env, Format, Serialized, Toml};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// The project's own detector, relative to the project root.
+pub const REFERENCE_MODEL: &str = "models/reference/detector.onnx";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -25,6 +29,8 @@ pub struct ServiceConfig {
     /// `cylindtrack serve` starts from [`ServiceConfig::serve_defaults`],
     /// the SQLite file under `./data`.
     pub store: StoreSettings,
+    /// The ONNX detector for image frames (off without `detector.model`).
+    pub detector: DetectorSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,6 +78,7 @@ impl Default for ServiceConfig {
             drain_timeout_secs: 10.0,
             log: LogSettings::default(),
             store: StoreSettings::default(),
+            detector: DetectorSettings::default(),
         }
     }
 }
@@ -106,10 +113,17 @@ impl ServiceConfig {
     pub fn serve_defaults() -> Self {
         let mut c = Self::default();
         c.store.url = "sqlite".into();
+        // Frames work out of the box from the project folder: the committed
+        // reference detector (`detector.model = ""` turns it off).
+        if Path::new(REFERENCE_MODEL).is_file() {
+            c.detector.model = Some(REFERENCE_MODEL.into());
+        }
         c
     }
 
-    /// Serve defaults, the TOML file (if given), then `CYLINDTRACK__*` variables.
+    /// Serve defaults (the embedded store, the reference detector when the
+    /// working directory is the project), the TOML file (if given), then
+    /// `CYLINDTRACK__*` variables.
     pub fn load(file: Option<&Path>) -> Result<Self> {
         let mut figment = Figment::from(Serialized::defaults(ServiceConfig::serve_defaults()));
         if let Some(path) = file {
@@ -148,7 +162,8 @@ impl ServiceConfig {
                 return Err(Error::Config(format!("{name} must be a positive number of seconds, got {v}")));
             }
         }
-        self.store.validate()
+        self.store.validate()?;
+        self.detector.validate()
     }
 }
 

@@ -3,6 +3,7 @@
 
 use super::proto as pb;
 use super::sessions::{FrameInput, FramePayload, FrameResult, InputKind, SessionInfo, SessionSpec};
+use crate::detector::{ImageFormat, ImageInput};
 use crate::geometry::BBox;
 use crate::tracker::{Detection, TrackOutput, TrackState};
 use crate::{Error, Result};
@@ -24,13 +25,29 @@ pub fn spec_from_open(open: &pb::SessionOpen) -> SessionSpec {
 
 pub fn frame_from_proto(frame: pb::Frame) -> Result<FrameInput> {
     let payload = match frame.input {
-        Some(pb::frame::Input::Image(_)) => FramePayload::Image,
+        Some(pb::frame::Input::Image(image)) => FramePayload::Image(image_from_proto(image)?),
         Some(pb::frame::Input::Detections(d)) => FramePayload::Detections(
             d.items.into_iter().enumerate().map(|(i, d)| detection_from_proto(i, d)).collect::<Result<_>>()?,
         ),
         None => FramePayload::Detections(Vec::new()),
     };
     Ok(FrameInput { frame_index: frame.frame_index, ego_yaw: frame.ego_yaw, payload })
+}
+
+fn image_from_proto(image: pb::Image) -> Result<ImageInput> {
+    let format = match pb::ImageFormat::try_from(image.format) {
+        Ok(pb::ImageFormat::Jpeg) => ImageFormat::Jpeg,
+        Ok(pb::ImageFormat::Png) => ImageFormat::Png,
+        Ok(pb::ImageFormat::Rgb8) => ImageFormat::Rgb8,
+        _ => {
+            return Err(Error::invalid(
+                "frame.image.format",
+                format!("must be IMAGE_FORMAT_JPEG, IMAGE_FORMAT_PNG or IMAGE_FORMAT_RGB8, got {}", image.format),
+            ));
+        }
+    };
+    let size = |v: u32| (v != 0).then_some(v);
+    Ok(ImageInput { format, data: image.data, width: size(image.width), height: size(image.height) })
 }
 
 fn detection_from_proto(index: usize, d: pb::Detection) -> Result<Detection> {
@@ -79,7 +96,15 @@ pub fn response_from_result(session_id: &str, r: &FrameResult, server_us: u64) -
         frame_index: r.step.frame,
         tracks: r.step.tracks.iter().map(track_to_proto).collect(),
         removed: r.step.removed.clone(),
-        timings: Some(pb::Timings { tracker_us: r.tracker_us, server_us }),
+        timings: Some(pb::Timings {
+            tracker_us: r.tracker_us,
+            server_us,
+            preprocess_us: r.detector.as_ref().map_or(0, |d| d.preprocess_us),
+            detector_queue_us: r.detector.as_ref().map_or(0, |d| d.queue_us),
+            detector_us: r.detector.as_ref().map_or(0, |d| d.inference_us),
+            detector_batch: r.detector.as_ref().map_or(0, |d| d.batch_size as u32),
+            detections: r.detector.as_ref().map_or(0, |d| d.detections as u32),
+        }),
         error: None,
         replayed: r.replayed,
         session_id: session_id.to_string(),

@@ -35,7 +35,14 @@ impl GrpcService {
     async fn frame_response(manager: &SessionManager, session: &Session, frame: pb::Frame) -> pb::TrackResponse {
         let start = Instant::now();
         let frame_index = frame.frame_index;
-        let result = convert::frame_from_proto(frame).and_then(|f| manager.track(session, f));
+        let result = match convert::frame_from_proto(frame) {
+            Ok(f) => manager.track_frame(session, f).await,
+            Err(e) => {
+                // the manager counts what it rejects; this never reached it
+                manager.metrics().count_error(e.code_name());
+                Err(e)
+            }
+        };
         let result = match result {
             Ok(r) => manager.wait_durable(&r).await.map(|()| r),
             Err(e) => Err(e),
@@ -46,13 +53,7 @@ impl GrpcService {
                 manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
                 convert::response_from_result(&session.key.id, &r, server_us)
             }
-            Err(e) => {
-                if matches!(e, Error::InvalidInput { .. }) {
-                    // frame_from_proto failures are not counted by track()
-                    manager.metrics().count_error(e.code_name());
-                }
-                convert::response_from_error(&session.key.id, frame_index, &e)
-            }
+            Err(e) => convert::response_from_error(&session.key.id, frame_index, &e),
         }
     }
 }

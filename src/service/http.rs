@@ -2,7 +2,9 @@
 //! JSON frame endpoint with the same semantics as gRPC. Session ids that
 //! contain `/` are percent-encoded in paths (`robot-17%2Fcam-0`).
 
-use super::sessions::{FrameInput, FramePayload, InputKind, SessionInfo, SessionKey, SessionManager, SessionSpec};
+use super::sessions::{
+    DetectorState, FrameInput, FramePayload, InputKind, SessionInfo, SessionKey, SessionManager, SessionSpec,
+};
 use crate::Error;
 use crate::geometry::BBox;
 use crate::tracker::{Detection, TrackOutput};
@@ -244,7 +246,21 @@ async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>)
     let mut components = BTreeMap::new();
     components.insert("grpc".into(), if ready { "serving" } else { "starting" }.into());
     components.insert("sessions".into(), format!("{} held", state.manager.len()));
-    components.insert("detector".into(), "not configured (detections only)".into());
+    let detector = match state.manager.detector() {
+        DetectorState::Off => "not configured (detections only)".to_string(),
+        DetectorState::Running(pool) => {
+            let p = pool.settings();
+            format!(
+                "ready: provider {}, max_batch {}, max_queue_delay_us {}, workers {}",
+                pool.provider().name(),
+                p.max_batch,
+                p.max_queue_delay_us,
+                p.workers
+            )
+        }
+        DetectorState::Failed(reason) => format!("failed: {reason}"),
+    };
+    components.insert("detector".into(), detector);
     components.insert("drain".into(), if draining { "draining" } else { "no" }.into());
     let mut degraded = false;
     match state.manager.store() {

@@ -1,7 +1,10 @@
 //! Prometheus metrics, all named `cylindtrack_*`, in a registry of the
 //! service's own (so that tests with several servers do not share counters).
 
-use prometheus::{Encoder, Histogram, HistogramOpts, IntCounter, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
+};
 
 pub struct Metrics {
     registry: Registry,
@@ -24,6 +27,12 @@ pub struct Metrics {
     pub store_write_errors: IntCounter,
     pub store_degraded: IntGauge,
     pub store_batch_seconds: Histogram,
+    pub detector_batch_size: HistogramVec,
+    pub detector_queue_seconds: HistogramVec,
+    pub detector_inference_seconds: HistogramVec,
+    pub detector_queue_depth: IntGauge,
+    /// 1 for the provider and model that run.
+    pub detector_info: IntGaugeVec,
 }
 
 /// Microseconds to seconds: the tracker step sits at 10 us - 2 ms.
@@ -54,7 +63,39 @@ impl Metrics {
         )
         .expect("valid metric");
         registry.register(Box::new(frame_errors.clone())).expect("unique metric");
+        let per_provider = |name: &str, help: &str, buckets: Vec<f64>| {
+            let h = HistogramVec::new(HistogramOpts::new(name, help).buckets(buckets), &["provider"])
+                .expect("valid metric");
+            registry.register(Box::new(h.clone())).expect("unique metric");
+            h
+        };
+        let detector_info = IntGaugeVec::new(
+            Opts::new("cylindtrack_detector_info", "The detector that runs: provider and model"),
+            &["provider", "model"],
+        )
+        .expect("valid metric");
+        registry.register(Box::new(detector_info.clone())).expect("unique metric");
         Self {
+            detector_batch_size: per_provider(
+                "cylindtrack_detector_batch_size",
+                "Frames per detector inference call",
+                vec![1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0],
+            ),
+            detector_queue_seconds: per_provider(
+                "cylindtrack_detector_queue_seconds",
+                "Time a frame waited in the detector queue for its batch",
+                LATENCY_BUCKETS.to_vec(),
+            ),
+            detector_inference_seconds: per_provider(
+                "cylindtrack_detector_inference_seconds",
+                "One batch's inference and decoding",
+                LATENCY_BUCKETS.to_vec(),
+            ),
+            detector_queue_depth: gauge(
+                "cylindtrack_detector_queue_depth",
+                "Image frames admitted to the detector and not yet taken by a worker",
+            ),
+            detector_info,
             frames: counter("cylindtrack_frames_total", "Frames tracked"),
             frame_errors,
             active_sessions: gauge("cylindtrack_active_sessions", "Sessions held in memory"),
@@ -109,6 +150,17 @@ impl Metrics {
                 LATENCY_BUCKETS.to_vec(),
             ),
             registry,
+        }
+    }
+
+    /// The pool's handles, labelled with the provider that runs.
+    pub fn detector(&self, provider: crate::detector::Provider) -> crate::detector::PoolMetrics {
+        let label = [provider.name()];
+        crate::detector::PoolMetrics {
+            batch_size: self.detector_batch_size.with_label_values(&label),
+            queue_seconds: self.detector_queue_seconds.with_label_values(&label),
+            inference_seconds: self.detector_inference_seconds.with_label_values(&label),
+            queue_depth: self.detector_queue_depth.clone(),
         }
     }
 

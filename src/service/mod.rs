@@ -13,11 +13,12 @@ pub mod metrics;
 pub mod proto;
 pub mod sessions;
 
+use crate::detector::DetectorSettings;
 use crate::{Error, Result};
 use config::ServiceConfig;
 use metrics::Metrics;
 use proto::tracking_service_server::TrackingServiceServer;
-use sessions::SessionManager;
+use sessions::{DetectorState, SessionManager};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -55,9 +56,10 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
     let http_addr = http_listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
 
     let metrics = Arc::new(Metrics::new());
+    let detector = start_detector(&config.detector, &metrics).await?;
     let store = crate::store::Store::open(&config.store, metrics.clone()).await?;
     let store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
-    let manager = Arc::new(SessionManager::with_store(config.clone(), metrics, store));
+    let manager = Arc::new(SessionManager::with_store(config.clone(), metrics, store).with_detector(detector));
     let (drain_expired, drain_expired_rx) = watch::channel(false);
     let (stop_listeners, stop_rx) = watch::channel(false);
 
@@ -127,6 +129,32 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         sweeper,
         store_tasks,
     })
+}
+
+/// Loads the detector off the async threads (a model takes a while). With
+/// `detector.required` a failure stops the start; without, the service runs
+/// and answers image frames with the reason.
+async fn start_detector(settings: &DetectorSettings, metrics: &Arc<Metrics>) -> Result<DetectorState> {
+    let Some(model) = settings.model_path().map(std::path::Path::to_path_buf) else { return Ok(DetectorState::Off) };
+    let required = settings.required;
+    let (settings, m) = (settings.clone(), metrics.clone());
+    let loaded = tokio::task::spawn_blocking(move || settings.start(|provider| m.detector(provider)))
+        .await
+        .map_err(|e| Error::Internal(format!("detector start: {e}")))?;
+    match loaded {
+        Ok(Some(pool)) => {
+            let provider = pool.provider().name();
+            metrics.detector_info.with_label_values(&[provider, &model.display().to_string()]).set(1);
+            info!(provider, model = %model.display(), max_batch = pool.settings().max_batch, workers = pool.settings().workers, "detector ready");
+            Ok(DetectorState::Running(Arc::new(pool)))
+        }
+        Ok(None) => Ok(DetectorState::Off),
+        Err(e) if required => Err(e),
+        Err(e) => {
+            tracing::warn!(error = %e, "detector unavailable (detector.required = false): image frames will be refused");
+            Ok(DetectorState::Failed(e.to_string()))
+        }
+    }
 }
 
 impl Server {

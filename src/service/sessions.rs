@@ -3,6 +3,7 @@
 
 use super::config::ServiceConfig;
 use super::metrics::Metrics;
+use crate::detector::{DetectorPool, ImageInput};
 use crate::geometry::ErpFrame;
 use crate::store::{Checkpoint, Durability, Lease, Release, Store};
 use crate::tracker::{Detection, StepOutput, Tracker, TrackerConfig};
@@ -87,8 +88,18 @@ pub struct FrameInput {
 #[derive(Debug, Clone)]
 pub enum FramePayload {
     Detections(Vec<Detection>),
-    /// An encoded or raw image; served once a detector model is configured.
-    Image,
+    /// An encoded or raw image, for the detector pool.
+    Image(ImageInput),
+}
+
+/// Where an image frame's time went in the detector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorTiming {
+    pub preprocess_us: u64,
+    pub queue_us: u64,
+    pub inference_us: u64,
+    pub batch_size: usize,
+    pub detections: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -100,6 +111,8 @@ pub struct FrameResult {
     /// The store's sequence number of this frame's history row, when
     /// `durability = "sync"` asks the response to wait for it.
     pub sync_seq: Option<u64>,
+    /// Image frames: the detector's part.
+    pub detector: Option<DetectorTiming>,
 }
 
 /// Counters a restored session carries on with.
@@ -133,6 +146,10 @@ pub struct Session {
     lease: Option<Arc<Lease>>,
     /// The checkpoint frame this session was restored from.
     pub resumed_from: Option<u64>,
+    /// Held by an image frame from its order check through detection to
+    /// its tracker step, so that a session's frames reach the tracker in
+    /// order while other sessions' frames share the detector.
+    frame_gate: tokio::sync::Mutex<()>,
 }
 
 /// A snapshot of a session for listings.
@@ -193,6 +210,16 @@ pub struct SessionManager {
     /// Held from the memory check to the insert of a claimed session: a
     /// second claim of the same session would make the first one's epoch stale.
     attach_lock: tokio::sync::Mutex<()>,
+    detector: DetectorState,
+}
+
+/// The detector as the sessions see it.
+pub enum DetectorState {
+    /// No model configured.
+    Off,
+    Running(Arc<DetectorPool>),
+    /// Configured but could not be loaded (`detector.required = false`).
+    Failed(String),
 }
 
 /// Holds one slot of the in-flight frame limit.
@@ -215,7 +242,17 @@ impl SessionManager {
             inflight: AtomicUsize::new(0),
             store: None,
             attach_lock: tokio::sync::Mutex::new(()),
+            detector: DetectorState::Off,
         }
+    }
+
+    /// The same manager with image frames served by `detector`.
+    pub fn with_detector(self, detector: DetectorState) -> Self {
+        Self { detector, ..self }
+    }
+
+    pub fn detector(&self) -> &DetectorState {
+        &self.detector
     }
 
     /// A manager whose sessions are persisted in `store`.
@@ -348,6 +385,7 @@ impl SessionManager {
             streams: AtomicUsize::new(0),
             lease,
             resumed_from,
+            frame_gate: tokio::sync::Mutex::new(()),
         });
         sessions.insert(key, session.clone());
         self.metrics.active_sessions.set(sessions.len() as i64);
@@ -513,10 +551,8 @@ impl SessionManager {
         let _slot = self.acquire_inflight()?;
         let detections = match frame.payload {
             FramePayload::Detections(d) => d,
-            FramePayload::Image => {
-                return Err(Error::FailedPrecondition(
-                    "this frame carries an image, but no detector model is configured; send detections".into(),
-                ));
+            FramePayload::Image(_) => {
+                return Err(Error::Internal("image frames go through track_frame, which detects first".into()));
             }
         };
         let limit = self.config.limits.max_detections_per_frame;
@@ -528,29 +564,10 @@ impl SessionManager {
             )));
         }
         let mut state = session.state.lock().expect("session lock");
-        if state.closed {
-            return Err(Error::NotFound(format!("session {:?} was closed", session.key.id)));
-        }
-        if let Some(lease) = &session.lease
-            && lease.is_lost()
-        {
-            return Err(Error::LeaseLost(format!(
-                "session {:?} was taken over by another replica (epoch {} here is stale); reattach",
-                session.key.id, lease.epoch
-            )));
-        }
+        Self::check_live(session, &state)?;
         state.last_active = Instant::now();
-        if state.tracker.last_frame() == Some(frame.frame_index) {
-            let step = Arc::new(state.tracker.last_output().expect("a last frame has an output"));
-            return Ok(FrameResult { step, tracker_us: state.last_tracker_us, replayed: true, sync_seq: None });
-        }
-        if let Some(last) = state.tracker.last_frame()
-            && frame.frame_index < last
-        {
-            return Err(Error::FailedPrecondition(format!(
-                "frame_index {} is below the session's last frame {last}; frame indices must increase",
-                frame.frame_index
-            )));
+        if let Some(replay) = Self::replay_or_reject(&state, frame.frame_index)? {
+            return Ok(replay);
         }
         self.metrics.detections.observe(detections.len() as f64);
         let start = Instant::now();
@@ -575,7 +592,104 @@ impl SessionManager {
                 }
             }
         }
-        Ok(FrameResult { step, tracker_us, replayed: false, sync_seq })
+        Ok(FrameResult { step, tracker_us, replayed: false, sync_seq, detector: None })
+    }
+
+    fn check_live(session: &Session, state: &SessionState) -> Result<()> {
+        if state.closed {
+            return Err(Error::NotFound(format!("session {:?} was closed", session.key.id)));
+        }
+        if let Some(lease) = &session.lease
+            && lease.is_lost()
+        {
+            return Err(Error::LeaseLost(format!(
+                "session {:?} was taken over by another replica (epoch {} here is stale); reattach",
+                session.key.id, lease.epoch
+            )));
+        }
+        Ok(())
+    }
+
+    /// The frame-index rules: the last frame again is answered from the
+    /// tracker (`Some`), a lower one is refused.
+    fn replay_or_reject(state: &SessionState, frame_index: u64) -> Result<Option<FrameResult>> {
+        let Some(last) = state.tracker.last_frame() else { return Ok(None) };
+        if frame_index == last {
+            let step = Arc::new(state.tracker.last_output().expect("a last frame has an output"));
+            return Ok(Some(FrameResult {
+                step,
+                tracker_us: state.last_tracker_us,
+                replayed: true,
+                sync_seq: None,
+                detector: None,
+            }));
+        }
+        if frame_index < last {
+            return Err(Error::FailedPrecondition(format!(
+                "frame_index {frame_index} is below the session's last frame {last}; frame indices must increase"
+            )));
+        }
+        Ok(None)
+    }
+
+    /// Any frame: an image goes through the detector pool first, under the
+    /// session's gate; detections go straight to [`Self::track`].
+    pub async fn track_frame(&self, session: &Session, frame: FrameInput) -> Result<FrameResult> {
+        let FramePayload::Image(image) = frame.payload else {
+            return self.track(session, frame);
+        };
+        let _in_order = session.frame_gate.lock().await;
+        let detected = match self.detect(session, frame.frame_index, image).await {
+            Ok(Ok(detected)) => detected,
+            Ok(Err(replay)) => return Ok(*replay),
+            Err(e) => {
+                self.metrics.count_error(e.code_name());
+                return Err(e);
+            }
+        };
+        let timing = DetectorTiming {
+            preprocess_us: detected.preprocess_us,
+            queue_us: detected.queue_us,
+            inference_us: detected.inference_us,
+            batch_size: detected.batch_size,
+            detections: detected.detections.len(),
+        };
+        let input = FrameInput { payload: FramePayload::Detections(detected.detections), ..frame };
+        let mut result = self.track(session, input)?;
+        result.detector = Some(timing);
+        Ok(result)
+    }
+
+    /// The detector's part of an image frame; `Ok(Err(_))` is the cached
+    /// answer to a retried last frame, which does not run the detector again.
+    async fn detect(
+        &self,
+        session: &Session,
+        frame_index: u64,
+        image: ImageInput,
+    ) -> Result<std::result::Result<crate::detector::Detected, Box<FrameResult>>> {
+        let pool = match &self.detector {
+            DetectorState::Running(pool) => pool,
+            DetectorState::Off => {
+                return Err(Error::FailedPrecondition(
+                    "this frame carries an image, but no detector model is configured (detector.model); send detections".into(),
+                ));
+            }
+            DetectorState::Failed(reason) => {
+                return Err(Error::FailedPrecondition(format!(
+                    "this frame carries an image, but the detector could not be loaded: {reason}"
+                )));
+            }
+        };
+        {
+            let state = session.state.lock().expect("session lock");
+            Self::check_live(session, &state)?;
+            if let Some(replay) = Self::replay_or_reject(&state, frame_index)? {
+                return Ok(Err(Box::new(replay)));
+            }
+        }
+        let _slot = self.acquire_inflight()?;
+        pool.detect(image, (session.spec.width, session.spec.height)).await.map(Ok)
     }
 
     fn acquire_inflight(&self) -> Result<InflightSlot<'_>> {

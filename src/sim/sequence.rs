@@ -245,6 +245,18 @@ impl SimSequence {
         out
     }
 
+    /// `frame,id,range_metres` for every GT row: the true depth, which the
+    /// MOT format has no column for (the reference detector learns it).
+    pub fn gt_range_text(&self) -> String {
+        let mut out = String::new();
+        for f in &self.frames {
+            for g in &f.gt {
+                let _ = writeln!(out, "{},{},{:.3}", f.index, g.id, g.range);
+            }
+        }
+        out
+    }
+
     /// `frame,yaw_change_radians` for every frame.
     pub fn ego_text(&self) -> String {
         let mut out = String::new();
@@ -254,12 +266,13 @@ impl SimSequence {
         out
     }
 
-    /// Writes `<root>/<name>/{seqinfo.ini, gt/gt.txt, det/det.txt, ego.txt}`
+    /// Writes `<root>/<name>/{seqinfo.ini, gt/gt.txt, gt/range.txt, det/det.txt, ego.txt}`
     /// and returns the sequence directory.
     pub fn write_tree(&self, root: &Path) -> Result<PathBuf> {
         let dir = root.join(&self.name);
         crate::io::write_atomically(&dir.join("seqinfo.ini"), &self.seqinfo())?;
         crate::io::write_atomically(&dir.join("gt").join("gt.txt"), &self.gt_text())?;
+        crate::io::write_atomically(&dir.join("gt").join("range.txt"), &self.gt_range_text())?;
         crate::io::write_atomically(&dir.join("det").join("det.txt"), &self.det_text())?;
         crate::io::write_atomically(&dir.join("ego.txt"), &self.ego_text())?;
         Ok(dir)

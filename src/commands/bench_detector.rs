@@ -1,0 +1,322 @@
+//! `cylindtrack bench detector`: the detector on rendered panoramas, in one
+//! run so that every figure is a ratio against a baseline measured beside it.
+//!
+//! - direct: `Engine::run` + decode on ready batches, per batch size (the
+//!   baseline: ort called directly with the same batches);
+//! - pool: the same frames through `DetectorPool` with `max_batch = b`, all
+//!   offered at once (throughput), as a ratio of direct at the same `b`;
+//! - latency: frames arriving one at a time at half the pool's throughput,
+//!   p50/p99 against `max_queue_delay_us` plus one full batch's compute;
+//! - stream: one session streaming 480x2048 JPEG frames through the gRPC
+//!   service (decode, preprocess, detect, track), frames per second.
+
+use crate::detector::{self, DetectorPool, Engine, EngineOptions, InputGeometry, ModelSpec, PoolMetrics, PoolSettings};
+use crate::service::config::ServiceConfig;
+use crate::service::proto::tracking_service_client::TrackingServiceClient;
+use crate::service::proto::{self as pb, track_request};
+use crate::{Error, Result};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone)]
+pub struct DetectorBenchArgs {
+    pub model: PathBuf,
+    pub batches: Vec<usize>,
+    pub frames: usize,
+    pub options: EngineOptions,
+    pub max_queue_delay_us: u64,
+    pub stream_frames: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchRow {
+    pub batch: usize,
+    /// Frames per second, ort called directly on ready batches.
+    pub direct_fps: f64,
+    /// Frames per second through the pool, everything offered at once.
+    pub pool_fps: f64,
+    pub pool_over_direct: f64,
+    /// One batch of this size, direct, milliseconds (median).
+    pub batch_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LatencyRow {
+    pub max_batch: usize,
+    pub max_queue_delay_us: u64,
+    pub offered_fps: f64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    /// `max_queue_delay_us` plus one full batch's compute, milliseconds.
+    pub bound_ms: f64,
+    pub mean_batch: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StreamRow {
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    pub mean_detections: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DetectorBenchReport {
+    pub model: String,
+    pub provider: String,
+    pub threads: usize,
+    pub input: String,
+    pub batches: Vec<BatchRow>,
+    pub latency: Vec<LatencyRow>,
+    pub stream: Option<StreamRow>,
+}
+
+/// Rendered 2048x480 frames of a simulated scene.
+fn rendered(frames: usize) -> Result<Vec<image::RgbImage>> {
+    let mut args = crate::commands::simulate::SimulateArgs::new("crowd", 7);
+    args.frames = Some(frames as u64);
+    let seq = args.sequence()?;
+    Ok(seq.frames.iter().map(|f| crate::sim::raster::render_frame(&seq.frame, f)).collect())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() as f64 * q).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
+pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
+    if args.frames == 0 || args.batches.is_empty() || args.batches.contains(&0) {
+        return Err(Error::invalid("--batches", "batch sizes and --frames must be at least 1"));
+    }
+    let spec = Arc::new(ModelSpec::load(&args.model, None)?);
+    let runtime = detector::runtime::load(None, args.options.provider)?;
+    let mut engine = Engine::load(&runtime, &args.model, spec.clone(), &args.options)?;
+    let pictures = rendered(args.frames)?;
+    let prepared: Vec<(Vec<f32>, InputGeometry)> = pictures
+        .iter()
+        .map(|p| {
+            let frame = detector::RgbFrame::new(p.width() as usize, p.height() as usize, p.as_raw().clone())?;
+            Ok(detector::pool::preprocess(&spec, &frame))
+        })
+        .collect::<Result<_>>()?;
+    let per_image = spec.input_len();
+    let batches: Vec<usize> = match engine.fixed_batch() {
+        Some(1) => vec![1],
+        _ => args.batches.clone(),
+    };
+
+    let mut rows = Vec::new();
+    for &b in &batches {
+        // direct: stacked once, outside the timing, as a caller with ready batches would
+        let stacked: Vec<(Vec<f32>, usize)> = prepared
+            .chunks(b)
+            .map(|chunk| (chunk.iter().flat_map(|(input, _)| input.iter().copied()).collect(), chunk.len()))
+            .collect();
+        engine.run(&stacked[0].0, stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
+        let mut batch_times = Vec::new();
+        let start = Instant::now();
+        for (k, (input, n)) in stacked.iter().enumerate() {
+            let t = Instant::now();
+            let outputs = engine.run(input, *n)?;
+            for j in 0..*n {
+                detector::decode::decode(&spec, &outputs, j, &prepared[k * b + j].1)?;
+            }
+            if *n == b {
+                batch_times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        let direct_fps = args.frames as f64 / start.elapsed().as_secs_f64();
+
+        let settings = PoolSettings {
+            workers: 1,
+            max_batch: b,
+            max_queue_delay_us: args.max_queue_delay_us,
+            queue_capacity: args.frames,
+        };
+        let pool = DetectorPool::start(&runtime, &args.model, spec.clone(), &args.options, &settings, |_| {
+            PoolMetrics::default()
+        })?;
+        pool.submit(prepared[0].0.clone(), prepared[0].1)?
+            .await
+            .map_err(|_| Error::Internal("worker gone".into()))??;
+        let inputs: Vec<(Vec<f32>, InputGeometry)> = prepared.clone();
+        let start = Instant::now();
+        let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g)).collect::<Result<_>>()?;
+        for r in receivers {
+            r.await.map_err(|_| Error::Internal("worker gone".into()))??;
+        }
+        let pool_fps = args.frames as f64 / start.elapsed().as_secs_f64();
+        rows.push(BatchRow {
+            batch: b,
+            direct_fps,
+            pool_fps,
+            pool_over_direct: pool_fps / direct_fps,
+            batch_ms: if batch_times.is_empty() { f64::NAN } else { 1e3 * median(batch_times) },
+        });
+        drop(pool);
+    }
+    debug_assert!(per_image > 0);
+
+    let mut latency = Vec::new();
+    for row in rows.iter().filter(|r| r.batch == *batches.last().unwrap_or(&1) || r.batch == 1) {
+        let settings = PoolSettings {
+            workers: 1,
+            max_batch: row.batch,
+            max_queue_delay_us: args.max_queue_delay_us,
+            queue_capacity: args.frames,
+        };
+        let pool =
+            Arc::new(DetectorPool::start(&runtime, &args.model, spec.clone(), &args.options, &settings, |_| {
+                PoolMetrics::default()
+            })?);
+        let offered_fps = 0.5 * row.pool_fps;
+        let gap = Duration::from_secs_f64(1.0 / offered_fps);
+        let mut waiting = Vec::new();
+        let first = Instant::now();
+        for (k, (input, geometry)) in prepared.iter().enumerate() {
+            let due = first + gap * k as u32;
+            tokio::time::sleep_until(due.into()).await;
+            let sent = Instant::now();
+            let rx = pool.submit(input.clone(), *geometry)?;
+            waiting.push(tokio::spawn(async move {
+                let got = rx.await.map_err(|_| Error::Internal("worker gone".into()))??;
+                Ok::<_, Error>((sent.elapsed().as_secs_f64() * 1e3, got.batch_size))
+            }));
+        }
+        let mut ms = Vec::new();
+        let mut batch_sum = 0usize;
+        for w in waiting {
+            let (t, b) = w.await.map_err(|e| Error::Internal(e.to_string()))??;
+            ms.push(t);
+            batch_sum += b;
+        }
+        ms.sort_by(f64::total_cmp);
+        latency.push(LatencyRow {
+            max_batch: row.batch,
+            max_queue_delay_us: args.max_queue_delay_us,
+            offered_fps,
+            p50_ms: percentile(&ms, 0.5),
+            p99_ms: percentile(&ms, 0.99),
+            max_ms: *ms.last().unwrap_or(&0.0),
+            bound_ms: args.max_queue_delay_us as f64 / 1e3 + row.batch_ms,
+            mean_batch: batch_sum as f64 / ms.len() as f64,
+        });
+    }
+
+    let stream = if args.stream_frames > 0 { Some(stream(args, &pictures).await?) } else { None };
+    Ok(DetectorBenchReport {
+        model: args.model.display().to_string(),
+        provider: engine.provider().name().into(),
+        threads: args.options.threads,
+        input: format!("{}x{} from 2048x480 renders", spec.width, spec.height),
+        batches: rows,
+        latency,
+        stream,
+    })
+}
+
+/// One session streaming JPEG frames through the service, as a robot would.
+async fn stream(args: &DetectorBenchArgs, pictures: &[image::RgbImage]) -> Result<StreamRow> {
+    let mut config =
+        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    config.detector.model = Some(args.model.clone());
+    config.detector.provider = args.options.provider;
+    config.detector.device_id = args.options.device_id;
+    config.detector.threads = args.options.threads;
+    config.detector.max_queue_delay_us = 0;
+    let server = crate::service::start(config).await?;
+    let jpegs: Vec<Vec<u8>> = pictures
+        .iter()
+        .map(|p| {
+            let mut data = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut std::io::Cursor::new(&mut data), 88)
+                .encode_image(p)
+                .map(|()| data)
+                .map_err(|e| Error::Internal(format!("jpeg: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .map_err(|e| Error::Unavailable(e.to_string()))?
+        .max_encoding_message_size(64 << 20);
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let open =
+        pb::SessionOpen { session_id: "bench/cam-0".into(), width: 2048, height: 480, fps: 30.0, ..Default::default() };
+    tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.ok();
+    let frames = args.stream_frames;
+    let sender = tokio::spawn(async move {
+        for k in 0..frames {
+            let data = jpegs[k % jpegs.len()].clone();
+            let frame = pb::Frame {
+                frame_index: k as u64 + 1,
+                input: Some(pb::frame::Input::Image(pb::Image {
+                    format: pb::ImageFormat::Jpeg as i32,
+                    data,
+                    width: 0,
+                    height: 0,
+                })),
+                ..Default::default()
+            };
+            if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) }).await.is_err() {
+                break;
+            }
+        }
+    });
+    let start = Instant::now();
+    let mut responses = client
+        .track(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .map_err(|s| Error::Unavailable(s.to_string()))?
+        .into_inner();
+    let (mut n, mut detections) = (0usize, 0usize);
+    while let Some(r) = responses.message().await.map_err(|s| Error::Unavailable(s.to_string()))? {
+        if let Some(e) = r.error {
+            return Err(Error::Internal(format!("frame {}: {}", r.frame_index, e.message)));
+        }
+        detections += r.timings.map_or(0, |t| t.detections as usize);
+        n += 1;
+    }
+    let fps = n as f64 / start.elapsed().as_secs_f64();
+    let _ = sender.await;
+    server.shutdown().await?;
+    Ok(StreamRow { frames: n, width: 2048, height: 480, fps, mean_detections: detections as f64 / n.max(1) as f64 })
+}
+
+pub fn table(r: &DetectorBenchReport) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(out, "detector {} on {} ({} threads), input {}", r.model, r.provider, r.threads, r.input);
+    let _ =
+        writeln!(out, "{:>5} {:>12} {:>12} {:>10} {:>10}", "batch", "direct fps", "pool fps", "pool/dir", "batch ms");
+    for b in &r.batches {
+        let _ = writeln!(
+            out,
+            "{:>5} {:>12.1} {:>12.1} {:>10.3} {:>10.2}",
+            b.batch, b.direct_fps, b.pool_fps, b.pool_over_direct, b.batch_ms
+        );
+    }
+    let _ = writeln!(out, "latency at half the pool's throughput:");
+    for l in &r.latency {
+        let _ = writeln!(
+            out,
+            "  max_batch {:>3}, delay {} us, {:.1} fps offered: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (bound {:.2} ms), mean batch {:.2}",
+            l.max_batch, l.max_queue_delay_us, l.offered_fps, l.p50_ms, l.p99_ms, l.max_ms, l.bound_ms, l.mean_batch
+        );
+    }
+    if let Some(s) = &r.stream {
+        let _ = writeln!(
+            out,
+            "stream: {} frames {}x{} JPEG through gRPC (decode, detect, track): {:.1} fps, {:.1} detections/frame",
+            s.frames, s.height, s.width, s.fps, s.mean_detections
+        );
+    }
+    out
+}

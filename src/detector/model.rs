@@ -1,0 +1,277 @@
+//! The model contract: the TOML file beside an `.onnx` (docs/detector.md).
+
+use crate::{Error, Result};
+use figment::Figment;
+use figment::providers::{Format, Toml};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Layout {
+    Nchw,
+    Nhwc,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ColourOrder {
+    Rgb,
+    Bgr,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ResizePolicy {
+    Stretch,
+    Letterbox,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DecoderKind {
+    Yolo,
+    Detr,
+    Boxes,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Sigmoid,
+    Softmax,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecoderSpec {
+    pub kind: DecoderKind,
+    #[serde(default = "default_output")]
+    pub output: String,
+    #[serde(default = "default_boxes")]
+    pub boxes: String,
+    #[serde(default = "default_logits")]
+    pub logits: String,
+    #[serde(default)]
+    pub depth: Option<String>,
+    #[serde(default = "default_activation")]
+    pub activation: Activation,
+    #[serde(default)]
+    pub transposed: bool,
+    #[serde(default = "default_score_threshold")]
+    pub score_threshold: f64,
+    /// `None` in the file means the kind's default: 0.7 for `yolo`, no NMS
+    /// for the end-to-end kinds.
+    #[serde(default)]
+    pub nms_iou: Option<f64>,
+    #[serde(default = "default_max_detections")]
+    pub max_detections: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct SeamSpec {
+    /// Fraction of the width wrap-padded on each side; 0 turns it off.
+    #[serde(default)]
+    pub pad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    pub input: String,
+    #[serde(default = "default_layout")]
+    pub layout: Layout,
+    pub width: usize,
+    pub height: usize,
+    #[serde(default = "default_colour")]
+    pub colour: ColourOrder,
+    #[serde(default = "default_scale")]
+    pub scale: f64,
+    #[serde(default = "default_mean")]
+    pub mean: [f64; 3],
+    #[serde(default = "default_std")]
+    pub std: [f64; 3],
+    #[serde(default = "default_resize")]
+    pub resize: ResizePolicy,
+    #[serde(default = "default_fill")]
+    pub letterbox_fill: u8,
+    /// Class indices kept; empty keeps every class.
+    #[serde(default)]
+    pub classes: Vec<i64>,
+    pub decoder: DecoderSpec,
+    #[serde(default)]
+    pub seam: SeamSpec,
+}
+
+fn default_output() -> String {
+    "output0".into()
+}
+fn default_boxes() -> String {
+    "boxes".into()
+}
+fn default_logits() -> String {
+    "logits".into()
+}
+fn default_activation() -> Activation {
+    Activation::Sigmoid
+}
+fn default_score_threshold() -> f64 {
+    0.1
+}
+fn default_max_detections() -> usize {
+    300
+}
+fn default_layout() -> Layout {
+    Layout::Nchw
+}
+fn default_colour() -> ColourOrder {
+    ColourOrder::Rgb
+}
+fn default_scale() -> f64 {
+    1.0 / 255.0
+}
+fn default_mean() -> [f64; 3] {
+    [0.0; 3]
+}
+fn default_std() -> [f64; 3] {
+    [1.0; 3]
+}
+fn default_resize() -> ResizePolicy {
+    ResizePolicy::Stretch
+}
+fn default_fill() -> u8 {
+    114
+}
+
+impl ModelSpec {
+    /// Reads and checks the TOML beside `model` (`x.onnx` -> `x.toml`), or
+    /// the file given.
+    pub fn load(model: &Path, spec: Option<&Path>) -> Result<Self> {
+        let path: PathBuf = spec.map(Path::to_path_buf).unwrap_or_else(|| model.with_extension("toml"));
+        if !path.is_file() {
+            return Err(Error::Config(format!(
+                "the model contract {} does not exist (every .onnx needs its .toml beside it: docs/detector.md)",
+                path.display()
+            )));
+        }
+        let spec: ModelSpec = Figment::from(Toml::file(&path))
+            .extract()
+            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        spec.validate().map_err(|e| match e {
+            Error::Config(m) => Error::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })?;
+        Ok(spec)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.width == 0 || self.height == 0 {
+            return bad(format!("width and height must be at least 1, got {}x{}", self.width, self.height));
+        }
+        if !(self.scale.is_finite() && self.scale > 0.0) {
+            return bad(format!("scale must be a positive number, got {}", self.scale));
+        }
+        if self.std.iter().any(|s| !(s.is_finite() && *s != 0.0)) || self.mean.iter().any(|m| !m.is_finite()) {
+            return bad("mean must be finite and std finite and non-zero".into());
+        }
+        let d = &self.decoder;
+        if !(0.0..=1.0).contains(&d.score_threshold) {
+            return bad(format!("decoder.score_threshold must lie in [0, 1], got {}", d.score_threshold));
+        }
+        if let Some(iou) = d.nms_iou
+            && !(0.0..=1.0).contains(&iou)
+        {
+            return bad(format!("decoder.nms_iou must lie in [0, 1], got {iou}"));
+        }
+        if d.max_detections == 0 {
+            return bad("decoder.max_detections must be at least 1".into());
+        }
+        if !(0.0..0.5).contains(&self.seam.pad) {
+            return bad(format!("seam.pad must lie in [0, 0.5), got {}", self.seam.pad));
+        }
+        if d.kind != DecoderKind::Detr && d.depth.is_some() {
+            return bad("decoder.depth names an output, which only the detr decoder reads (boxes carries depth as its 7th column)".into());
+        }
+        Ok(())
+    }
+
+    /// The NMS threshold in effect (the kind's default when unset).
+    pub fn nms_iou(&self) -> Option<f64> {
+        match (self.decoder.nms_iou, self.decoder.kind) {
+            (Some(iou), _) => Some(iou),
+            (None, DecoderKind::Yolo) => Some(0.7),
+            (None, _) => None,
+        }
+    }
+
+    pub fn keeps_class(&self, class: i64) -> bool {
+        self.classes.is_empty() || self.classes.contains(&class)
+    }
+
+    /// Output tensors the decoder reads, in the order it reads them.
+    pub fn output_names(&self) -> Vec<&str> {
+        let d = &self.decoder;
+        match d.kind {
+            DecoderKind::Yolo | DecoderKind::Boxes => vec![d.output.as_str()],
+            DecoderKind::Detr => {
+                let mut names = vec![d.boxes.as_str(), d.logits.as_str()];
+                names.extend(d.depth.as_deref());
+                names
+            }
+        }
+    }
+
+    /// Values in one image's input tensor.
+    pub fn input_len(&self) -> usize {
+        3 * self.width * self.height
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, body: &str) -> PathBuf {
+        let model = dir.join("m.onnx");
+        std::fs::write(dir.join("m.toml"), body).unwrap();
+        model
+    }
+
+    #[test]
+    fn defaults_fill_what_the_file_leaves_out() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = write(dir.path(), "input = \"x\"\nwidth = 64\nheight = 32\n[decoder]\nkind = \"yolo\"\n");
+        let spec = ModelSpec::load(&model, None).unwrap();
+        assert_eq!(spec.layout, Layout::Nchw);
+        assert_eq!(spec.decoder.output, "output0");
+        assert_eq!(spec.nms_iou(), Some(0.7));
+        assert_eq!(spec.decoder.score_threshold, 0.1);
+        assert!(spec.keeps_class(5));
+        assert_eq!(spec.seam.pad, 0.0);
+    }
+
+    #[test]
+    fn end_to_end_kinds_have_no_nms_by_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = write(dir.path(), "input = \"x\"\nwidth = 64\nheight = 32\n[decoder]\nkind = \"boxes\"\n");
+        assert_eq!(ModelSpec::load(&model, None).unwrap().nms_iou(), None);
+    }
+
+    #[test]
+    fn bad_contracts_name_the_file_and_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = write(dir.path(), "input = \"x\"\nwidth = 64\nheight = 32\n[decoder]\nkind = \"ssd\"\n");
+        let e = ModelSpec::load(&model, None).unwrap_err().to_string();
+        assert!(e.contains("m.toml") && e.contains("ssd"), "{e}");
+        let model = write(
+            dir.path(),
+            "input = \"x\"\nwidth = 64\nheight = 32\n[seam]\npad = 0.7\n[decoder]\nkind = \"detr\"\n",
+        );
+        let e = ModelSpec::load(&model, None).unwrap_err().to_string();
+        assert!(e.contains("seam.pad"), "{e}");
+        let e = ModelSpec::load(&dir.path().join("absent.onnx"), None).unwrap_err().to_string();
+        assert!(e.contains("absent.toml") && e.contains("does not exist"), "{e}");
+    }
+}

@@ -1,0 +1,305 @@
+//! Frames in, tracks out, through the real service: image frames streamed
+//! over gRPC are detected by the reference model and tracked; bad images are
+//! answered in-band and the stream goes on; health, readiness and metrics
+//! say which provider runs; a detector that cannot load either stops the
+//! start or, when not required, is reported per frame. And, as processes:
+//! tracking from rendered frames against tracking from the simulator's own
+//! detections, both scored by `cylindtrack eval`.
+
+mod detector_common;
+
+use cylindtrack::commands::simulate::SimulateArgs;
+use cylindtrack::service::config::ServiceConfig;
+use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
+use cylindtrack::service::proto::{self as pb, track_request};
+use cylindtrack::service::{self, Server};
+use detector_common::{root, setup};
+use std::io::{BufRead, BufReader, Cursor};
+use std::process::{Child, Command, Stdio};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+const W: u32 = 2048;
+const H: u32 = 480;
+
+fn reference_model() -> std::path::PathBuf {
+    root().join("models/reference/detector.onnx")
+}
+
+fn config_with_detector() -> ServiceConfig {
+    setup("setup_ort.sh");
+    let mut c =
+        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    c.detector.model = Some(reference_model());
+    c.detector.threads = 1;
+    c.detector.max_batch = 4;
+    c.detector.max_queue_delay_us = 1000;
+    c
+}
+
+fn jpeg(img: &image::RgbImage) -> Vec<u8> {
+    let mut data = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut Cursor::new(&mut data), 88).encode_image(img).unwrap();
+    data
+}
+
+/// Rendered frames of a simulated seam scene, as JPEG.
+fn rendered(frames: u64) -> Vec<Vec<u8>> {
+    let mut args = SimulateArgs::new("seam", 3);
+    args.frames = Some(frames);
+    let seq = args.sequence().unwrap();
+    seq.frames.iter().map(|f| jpeg(&cylindtrack::sim::raster::render_frame(&seq.frame, f))).collect()
+}
+
+fn open(id: &str) -> pb::TrackRequest {
+    pb::TrackRequest {
+        kind: Some(track_request::Kind::Open(pb::SessionOpen {
+            session_id: id.into(),
+            width: W,
+            height: H,
+            fps: 30.0,
+            input: pb::InputKind::Images as i32,
+            ..Default::default()
+        })),
+    }
+}
+
+fn image_frame(index: u64, format: pb::ImageFormat, data: Vec<u8>) -> pb::TrackRequest {
+    pb::TrackRequest {
+        kind: Some(track_request::Kind::Frame(pb::Frame {
+            frame_index: index,
+            input: Some(pb::frame::Input::Image(pb::Image { format: format as i32, data, width: 0, height: 0 })),
+            ..Default::default()
+        })),
+    }
+}
+
+async fn stream(server: &Server, requests: Vec<pb::TrackRequest>) -> Vec<pb::TrackResponse> {
+    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20);
+    let (tx, rx) = mpsc::channel(8);
+    let sender = tokio::spawn(async move {
+        for r in requests {
+            tx.send(r).await.unwrap();
+        }
+    });
+    let mut responses = client.track(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let mut out = Vec::new();
+    while let Some(r) = responses.message().await.unwrap() {
+        out.push(r);
+    }
+    sender.await.unwrap();
+    out
+}
+
+async fn http_get(server: &Server, path: &str) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").as_bytes()).await.unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).await.unwrap();
+    let status = text.split_whitespace().nth(1).unwrap().parse().unwrap();
+    (status, text.split("\r\n\r\n").nth(1).unwrap_or_default().to_string())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() {
+    let server = service::start(config_with_detector()).await.unwrap();
+    let frames = rendered(40);
+    let mut requests = vec![open("robot-1/cam-0")];
+    for (k, data) in frames.iter().enumerate() {
+        let index = k as u64 + 1;
+        let request = match index {
+            // a corrupt JPEG and a PNG of the wrong size in the middle of the stream
+            15 => image_frame(index, pb::ImageFormat::Jpeg, data[..data.len() / 50].to_vec()),
+            16 => {
+                let mut png = Vec::new();
+                image::RgbImage::new(640, 160).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+                image_frame(index, pb::ImageFormat::Png, png)
+            }
+            _ => image_frame(index, pb::ImageFormat::Jpeg, data.clone()),
+        };
+        requests.push(request);
+    }
+    let responses = stream(&server, requests).await;
+    assert_eq!(responses.len(), frames.len(), "one response per frame");
+    for (k, r) in responses.iter().enumerate() {
+        assert_eq!(r.frame_index, k as u64 + 1, "responses in order");
+    }
+    let corrupt = responses[14].error.as_ref().expect("frame 15 is refused");
+    assert_eq!(corrupt.code, "INVALID_ARGUMENT");
+    assert!(corrupt.message.contains("frame.image.data"), "{}", corrupt.message);
+    let small = responses[15].error.as_ref().expect("frame 16 is refused");
+    assert!(small.message.contains("640x160") && small.message.contains("2048x480"), "{}", small.message);
+
+    let good: Vec<&pb::TrackResponse> = responses.iter().filter(|r| r.error.is_none()).collect();
+    assert_eq!(good.len(), frames.len() - 2, "the stream goes on after a bad frame");
+    let last = good.last().unwrap();
+    assert!(!last.tracks.is_empty(), "people in the scene become tracks");
+    assert!(last.tracks.iter().all(|t| t.depth.is_some_and(|d| d > 0.0)), "the detector's depth reaches the tracks");
+    let timings = last.timings.as_ref().unwrap();
+    assert!(timings.detector_us > 0 && timings.detector_batch >= 1 && timings.detections > 0, "{timings:?}");
+    assert!(timings.server_us >= timings.detector_us);
+
+    let (status, ready) = http_get(&server, "/readyz").await;
+    assert_eq!(status, 200);
+    assert!(ready.contains("ready: provider cpu"), "{ready}");
+    let (_, metrics) = http_get(&server, "/metrics").await;
+    let batches = metrics
+        .lines()
+        .find(|l| l.starts_with("cylindtrack_detector_batch_size_count{provider=\"cpu\"}"))
+        .expect("batch size histogram");
+    let count: f64 = batches.split_whitespace().last().unwrap().parse().unwrap();
+    assert!(count >= 1.0 && count <= (frames.len() - 2) as f64, "{batches}");
+    assert!(metrics.contains("cylindtrack_detector_info{model="), "detector info gauge");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn retrying_the_last_image_frame_replays_without_detecting_again() {
+    let server = service::start(config_with_detector()).await.unwrap();
+    let frames = rendered(3);
+    let requests = vec![
+        open("robot-2/cam-0"),
+        image_frame(1, pb::ImageFormat::Jpeg, frames[0].clone()),
+        image_frame(2, pb::ImageFormat::Jpeg, frames[1].clone()),
+        image_frame(2, pb::ImageFormat::Jpeg, frames[1].clone()),
+        image_frame(1, pb::ImageFormat::Jpeg, frames[0].clone()),
+    ];
+    let r = stream(&server, requests).await;
+    assert!(r[2].replayed && r[2].tracks == r[1].tracks);
+    assert_eq!(r[2].timings.as_ref().unwrap().detector_us, 0, "a replay does not run the detector");
+    let late = r[3].error.as_ref().unwrap();
+    assert_eq!(late.code, "FAILED_PRECONDITION");
+    assert!(late.message.contains("frame_index 1") && late.message.contains("last frame 2"), "{}", late.message);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_detector_that_cannot_load_stops_the_start_or_is_reported_per_frame() {
+    let mut config = config_with_detector();
+    config.detector.model = Some("/nonexistent/detector.onnx".into());
+    let e = service::start(config.clone()).await.err().expect("a required detector that cannot load stops the start");
+    assert!(e.to_string().contains("/nonexistent/detector.onnx"), "{e}");
+
+    config.detector.required = false;
+    let server = service::start(config).await.unwrap();
+    let (status, ready) = http_get(&server, "/readyz").await;
+    assert_eq!(status, 200, "detections are still served");
+    assert!(ready.contains("failed:") && ready.contains("/nonexistent/detector.onnx"), "{ready}");
+    let detections = pb::TrackRequest {
+        kind: Some(track_request::Kind::Frame(pb::Frame {
+            frame_index: 2,
+            input: Some(pb::frame::Input::Detections(pb::Detections {
+                items: vec![pb::Detection {
+                    r#box: Some(pb::Box { x: 10.0, y: 10.0, w: 20.0, h: 50.0 }),
+                    score: 0.9,
+                    ..Default::default()
+                }],
+            })),
+            ..Default::default()
+        })),
+    };
+    let r =
+        stream(&server, vec![open("robot-3/cam-0"), image_frame(1, pb::ImageFormat::Png, vec![1, 2, 3]), detections])
+            .await;
+    let refused = r[0].error.as_ref().unwrap();
+    assert_eq!(refused.code, "FAILED_PRECONDITION");
+    assert!(refused.message.contains("could not be loaded"), "{}", refused.message);
+    assert!(r[1].error.is_none() && r[1].tracks.len() == 1);
+    server.shutdown().await.unwrap();
+}
+
+fn cylindtrack() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
+}
+
+struct ServerProcess(Child);
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = Command::new("kill").arg("-TERM").arg(self.0.id().to_string()).status();
+        let _ = self.0.wait();
+    }
+}
+
+fn idf1(gt: &std::path::Path, tracks: &std::path::Path) -> f64 {
+    let out = cylindtrack()
+        .args(["eval", "--width", "2048", "--height", "480", "--json", "--gt"])
+        .arg(gt)
+        .arg("--tracks")
+        .arg(tracks)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // file mode: the sequence's row and the combined row are the same numbers
+    let row = json.as_object().and_then(|o| o.values().next()).expect("a row in the eval JSON");
+    row["IDF1"].as_f64().expect("IDF1 in the eval JSON")
+}
+
+/// The README's demo, end to end: simulate with frames, serve with the
+/// reference detector, stream the frames, score; and the same scene tracked
+/// from the simulator's own detections, for comparison.
+#[test]
+fn tracking_from_rendered_frames_comes_within_reach_of_tracking_from_simulated_detections() {
+    setup("setup_ort.sh");
+    let dir = tempfile::tempdir().unwrap();
+    let status = cylindtrack()
+        .args(["simulate", "--scenario", "seam", "--seed", "11", "--frames", "150", "--render", "--out"])
+        .arg(dir.path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let seq = dir.path().join("seam-11");
+    let config = dir.path().join("serve.toml");
+    std::fs::write(
+        &config,
+        format!("[detector]\nmodel = {:?}\nthreads = 1\nmax_batch = 4\n", reference_model().display().to_string()),
+    )
+    .unwrap();
+    let mut child = cylindtrack()
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--config"])
+        .arg(&config)
+        .arg("--data-dir")
+        .arg(dir.path().join("data"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let _server = ServerProcess(child);
+    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+
+    let from_frames = dir.path().join("from_frames.txt");
+    let out = cylindtrack()
+        .args(["stream", "--target", &grpc, "--width", "2048", "--height", "480", "--images"])
+        .arg(seq.join("img1"))
+        .arg("--out")
+        .arg(&from_frames)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let from_detections = dir.path().join("from_detections.txt");
+    let status = cylindtrack()
+        .args(["track", "--width", "2048", "--height", "480", "--detections"])
+        .arg(seq.join("det/det.txt"))
+        .arg("--out")
+        .arg(&from_detections)
+        .status()
+        .unwrap();
+    assert!(status.success());
+
+    let gt = seq.join("gt/gt.txt");
+    let (frames_idf1, detections_idf1) = (idf1(&gt, &from_frames), idf1(&gt, &from_detections));
+    eprintln!("IDF1 from rendered frames {frames_idf1:.1}, from simulated detections {detections_idf1:.1}");
+    assert!(detections_idf1 > 50.0, "the simulated detections track well ({detections_idf1})");
+    assert!(
+        frames_idf1 > detections_idf1 - 20.0,
+        "tracking from frames ({frames_idf1:.1}) must come within 20 IDF1 of tracking from detections ({detections_idf1:.1})"
+    );
+}
