@@ -51,17 +51,19 @@ fn rendered(frames: u64) -> Vec<Vec<u8>> {
     seq.frames.iter().map(|f| jpeg(&cylindtrack::sim::raster::render_frame(&seq.frame, f))).collect()
 }
 
-fn open(id: &str) -> pb::TrackRequest {
-    pb::TrackRequest {
-        kind: Some(track_request::Kind::Open(pb::SessionOpen {
-            session_id: id.into(),
-            width: W,
-            height: H,
-            fps: 30.0,
-            input: pb::InputKind::Images as i32,
-            ..Default::default()
-        })),
+fn session_open(id: &str) -> pb::SessionOpen {
+    pb::SessionOpen {
+        session_id: id.into(),
+        width: W,
+        height: H,
+        fps: 30.0,
+        input: pb::InputKind::Images as i32,
+        ..Default::default()
     }
+}
+
+fn open(id: &str) -> pb::TrackRequest {
+    pb::TrackRequest { kind: Some(track_request::Kind::Open(session_open(id))) }
 }
 
 fn image_frame(index: u64, format: pb::ImageFormat, data: Vec<u8>) -> pb::TrackRequest {
@@ -155,6 +157,47 @@ async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() 
     let count: f64 = batches.split_whitespace().last().unwrap().parse().unwrap();
     assert!(count >= 1.0 && count <= (frames.len() - 2) as f64, "{batches}");
     assert!(metrics.contains("cylindtrack_detector_info{model="), "detector info gauge");
+    server.shutdown().await.unwrap();
+}
+
+async fn http_post(server: &Server, path: &str, content_type: &str, body: &[u8]) -> (u16, serde_json::Value) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
+    let head = format!(
+        "POST {path} HTTP/1.1\r\nhost: x\r\ncontent-type: {content_type}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        body.len()
+    );
+    s.write_all(head.as_bytes()).await.unwrap();
+    s.write_all(body).await.unwrap();
+    let mut text = Vec::new();
+    s.read_to_end(&mut text).await.unwrap();
+    let text = String::from_utf8_lossy(&text);
+    let status = text.split_whitespace().nth(1).unwrap().parse().unwrap();
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or_default();
+    (status, serde_json::from_str(body).unwrap_or(serde_json::Value::Null))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_clients_post_images_and_get_tracks() {
+    let server = service::start(config_with_detector()).await.unwrap();
+    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    client.create_session(pb::CreateSessionRequest { open: Some(session_open("robot-4/cam-0")) }).await.unwrap();
+    let frames = rendered(5);
+    let mut last = serde_json::Value::Null;
+    for (k, data) in frames.iter().enumerate() {
+        let path = format!("/v1/sessions/robot-4%2Fcam-0/images?frame_index={}", k + 1);
+        let (status, body) = http_post(&server, &path, "image/jpeg", data).await;
+        assert_eq!(status, 200, "{body}");
+        last = body;
+    }
+    assert!(!last["tracks"].as_array().unwrap().is_empty(), "{last}");
+    let (status, body) =
+        http_post(&server, "/v1/sessions/robot-4%2Fcam-0/images?frame_index=9", "text/plain", b"x").await;
+    assert_eq!(status, 400);
+    assert!(body["message"].as_str().unwrap().contains("content-type"), "{body}");
+    let (status, body) =
+        http_post(&server, "/v1/sessions/robot-4%2Fcam-0/images?frame_index=9", "image/png", b"xyz").await;
+    assert_eq!((status, body["code"].as_str()), (400, Some("INVALID_ARGUMENT")), "{body}");
     server.shutdown().await.unwrap();
 }
 

@@ -160,7 +160,7 @@ pub fn preprocess_into(spec: &ModelSpec, frame: &RgbFrame, out: &mut [f32]) -> I
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::detector::model::{DecoderKind, DecoderSpec, SeamSpec};
 
@@ -226,9 +226,9 @@ mod tests {
         let mut out = vec![0.0; s.input_len()];
         let g = preprocess_into(&s, &frame, &mut out);
         assert_eq!(g.pad, 2);
-        for j in 0..12 {
+        for (j, &value) in out.iter().take(12).enumerate() {
             let source = (j + 8 - 2) % 8;
-            assert_eq!(out[j], frame.pixels[source * 3] as f32, "column {j}");
+            assert_eq!(value, frame.pixels[source * 3] as f32, "column {j}");
         }
     }
 
@@ -239,10 +239,10 @@ mod tests {
         let s = spec(4, 1, ResizePolicy::Stretch, 0.0);
         let mut out = vec![0.0; s.input_len()];
         preprocess_into(&s, &frame, &mut out);
-        for t in 0..4 {
-            let p = |x: usize, y: usize| frame.pixels[(y * 8 + x) * 3] as f64;
+        let p = |x: usize, y: usize| frame.pixels[(y * 8 + x) * 3] as f64;
+        for (t, &value) in out.iter().take(4).enumerate() {
             let expected = 0.25 * (p(2 * t, 0) + p(2 * t + 1, 0) + p(2 * t, 1) + p(2 * t + 1, 1));
-            assert!((out[t] as f64 - expected).abs() < 1e-4, "{t}: {} vs {expected}", out[t]);
+            assert!((value as f64 - expected).abs() < 1e-4, "{t}: {value} vs {expected}");
         }
     }
 

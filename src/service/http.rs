@@ -6,6 +6,7 @@ use super::sessions::{
     DetectorState, FrameInput, FramePayload, InputKind, SessionInfo, SessionKey, SessionManager, SessionSpec,
 };
 use crate::Error;
+use crate::detector::{ImageFormat, ImageInput};
 use crate::geometry::BBox;
 use crate::tracker::{Detection, TrackOutput};
 use axum::Json;
@@ -211,6 +212,8 @@ pub struct ReadyJson {
 struct ApiDoc;
 
 pub fn router(state: HttpState) -> axum::Router {
+    // axum's 2 MB default would refuse raw RGB8 panoramas
+    let body_limit = axum::extract::DefaultBodyLimit::max(state.manager.config().limits.max_message_bytes);
     let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(healthz))
         .routes(routes!(readyz))
@@ -218,14 +221,17 @@ pub fn router(state: HttpState) -> axum::Router {
         .routes(routes!(list_sessions, create_session))
         .routes(routes!(get_session, delete_session))
         .routes(routes!(post_frame))
+        .routes(routes!(post_image))
         .routes(routes!(get_tracks))
         .with_state(state)
         .split_for_parts();
     let spec = api.to_pretty_json().expect("openapi serializes");
-    router.route(
-        "/openapi.json",
-        axum::routing::get(move || async move { ([("content-type", "application/json")], spec) }),
-    )
+    router
+        .route(
+            "/openapi.json",
+            axum::routing::get(move || async move { ([("content-type", "application/json")], spec) }),
+        )
+        .layer(body_limit)
 }
 
 fn key(state: &HttpState, id: &str) -> Result<SessionKey, ApiError> {
@@ -361,6 +367,65 @@ async fn post_frame(
         payload: FramePayload::Detections(detections),
     };
     let r = state.manager.track(&session, frame)?;
+    state.manager.wait_durable(&r).await?;
+    state.manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
+    Ok(Json(TrackResponseJson {
+        session_id: id,
+        frame_index: r.step.frame,
+        tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
+        removed: r.step.removed.clone(),
+        tracker_us: r.tracker_us,
+        server_us: start.elapsed().as_micros() as u64,
+        replayed: r.replayed,
+    }))
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+pub struct ImageQuery {
+    pub frame_index: u64,
+    /// Camera yaw change since the last frame, radians.
+    pub ego_yaw: Option<f64>,
+    /// Raw RGB8 (`content-type: application/octet-stream`) only.
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+}
+
+/// One image frame in (the body is the JPEG, PNG or raw RGB8 bytes, by
+/// `content-type`), detected by the service's detector, the tracks out.
+#[utoipa::path(post, path = "/v1/sessions/{id}/images",
+    params(("id" = String, Path, description = "session id, percent-encoded"), ImageQuery),
+    request_body(content = Vec<u8>, content_type = "image/jpeg"),
+    responses((status = 200, body = TrackResponseJson), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, body = ErrorBody), (status = 429, body = ErrorBody)))]
+async fn post_image(
+    State(state): State<HttpState>,
+    Path(id): Path<String>,
+    axum::extract::Query(query): axum::extract::Query<ImageQuery>,
+    headers: axum::http::HeaderMap,
+    body: axum::body::Bytes,
+) -> Result<Json<TrackResponseJson>, ApiError> {
+    let start = Instant::now();
+    let content_type = headers.get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("");
+    let format = match content_type.split(';').next().unwrap_or("").trim() {
+        "image/jpeg" => ImageFormat::Jpeg,
+        "image/png" => ImageFormat::Png,
+        "application/octet-stream" => ImageFormat::Rgb8,
+        other => {
+            return Err(Error::invalid(
+                "content-type",
+                format!(
+                    "{other:?}: send image/jpeg, image/png or application/octet-stream (raw RGB8 with width and height)"
+                ),
+            )
+            .into());
+        }
+    };
+    let session =
+        state.manager.get(&key(&state, &id)?).inspect_err(|e| state.manager.metrics().count_error(e.code_name()))?;
+    let image = ImageInput { format, data: body.to_vec(), width: query.width, height: query.height };
+    let frame =
+        FrameInput { frame_index: query.frame_index, ego_yaw: query.ego_yaw, payload: FramePayload::Image(image) };
+    let r = state.manager.track_frame(&session, frame).await?;
     state.manager.wait_durable(&r).await?;
     state.manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
     Ok(Json(TrackResponseJson {
