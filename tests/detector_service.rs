@@ -7,6 +7,7 @@
 //! detections, both scored by `cylindtrack eval`.
 
 mod detector_common;
+mod store_common;
 
 use cylindtrack::commands::simulate::SimulateArgs;
 use cylindtrack::service::config::ServiceConfig;
@@ -14,8 +15,8 @@ use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb, track_request};
 use cylindtrack::service::{self, Server};
 use detector_common::{root, setup};
-use std::io::{BufRead, BufReader, Cursor};
-use std::process::{Child, Command, Stdio};
+use std::io::Cursor;
+use std::process::Command;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -260,15 +261,6 @@ fn cylindtrack() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
 }
 
-struct ServerProcess(Child);
-
-impl Drop for ServerProcess {
-    fn drop(&mut self) {
-        let _ = Command::new("kill").arg("-TERM").arg(self.0.id().to_string()).status();
-        let _ = self.0.wait();
-    }
-}
-
 fn idf1(gt: &std::path::Path, tracks: &std::path::Path) -> f64 {
     let out = cylindtrack()
         .args(["eval", "--width", "2048", "--height", "480", "--json", "--gt"])
@@ -298,25 +290,14 @@ fn tracking_from_rendered_frames_comes_within_reach_of_tracking_from_simulated_d
         .unwrap();
     assert!(status.success());
     let seq = dir.path().join("seam-11");
-    let config = dir.path().join("serve.toml");
-    std::fs::write(
-        &config,
-        format!("[detector]\nmodel = {:?}\nthreads = 1\nmax_batch = 4\n", reference_model().display().to_string()),
-    )
-    .unwrap();
-    let mut child = cylindtrack()
-        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--config"])
-        .arg(&config)
-        .arg("--data-dir")
-        .arg(dir.path().join("data"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let _server = ServerProcess(child);
-    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    let env = [
+        ("CYLINDTRACK__DETECTOR__MODEL", reference_model().display().to_string()),
+        ("CYLINDTRACK__DETECTOR__THREADS", "1".to_string()),
+        ("CYLINDTRACK__DETECTOR__MAX_BATCH", "4".to_string()),
+        ("CYLINDTRACK__STORE__URL", "none".to_string()),
+    ];
+    let server = store_common::ServerProcess::start(&env, &dir.path().join("serve.log"));
+    let grpc = server.grpc.clone();
 
     let from_frames = dir.path().join("from_frames.txt");
     let out = cylindtrack()

@@ -3,7 +3,8 @@
 //! contain `/` are percent-encoded in paths (`robot-17%2Fcam-0`).
 
 use super::sessions::{
-    DetectorState, FrameInput, FramePayload, InputKind, SessionInfo, SessionKey, SessionManager, SessionSpec,
+    DetectorState, FrameInput, FramePayload, FrameResult, InputKind, SessionInfo, SessionKey, SessionManager,
+    SessionSpec,
 };
 use crate::Error;
 use crate::detector::{ImageFormat, ImageInput};
@@ -337,6 +338,26 @@ async fn delete_session(State(state): State<HttpState>, Path(id): Path<String>) 
     Ok(StatusCode::NO_CONTENT)
 }
 
+/// Waits for durability where asked, then the JSON answer to a tracked frame.
+async fn respond(
+    state: &HttpState,
+    session_id: String,
+    r: &FrameResult,
+    start: Instant,
+) -> Result<Json<TrackResponseJson>, ApiError> {
+    state.manager.wait_durable(r).await?;
+    state.manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
+    Ok(Json(TrackResponseJson {
+        session_id,
+        frame_index: r.step.frame,
+        tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
+        removed: r.step.removed.clone(),
+        tracker_us: r.tracker_us,
+        server_us: start.elapsed().as_micros() as u64,
+        replayed: r.replayed,
+    }))
+}
+
 /// One frame of detections in, the tracks out (the gRPC `TrackFrame`).
 #[utoipa::path(post, path = "/v1/sessions/{id}/frames", request_body = FrameJson,
     params(("id" = String, Path, description = "session id, percent-encoded")),
@@ -367,17 +388,7 @@ async fn post_frame(
         payload: FramePayload::Detections(detections),
     };
     let r = state.manager.track(&session, frame)?;
-    state.manager.wait_durable(&r).await?;
-    state.manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
-    Ok(Json(TrackResponseJson {
-        session_id: id,
-        frame_index: r.step.frame,
-        tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
-        removed: r.step.removed.clone(),
-        tracker_us: r.tracker_us,
-        server_us: start.elapsed().as_micros() as u64,
-        replayed: r.replayed,
-    }))
+    respond(&state, id, &r, start).await
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -426,17 +437,7 @@ async fn post_image(
     let frame =
         FrameInput { frame_index: query.frame_index, ego_yaw: query.ego_yaw, payload: FramePayload::Image(image) };
     let r = state.manager.track_frame(&session, frame).await?;
-    state.manager.wait_durable(&r).await?;
-    state.manager.metrics().frame_seconds.observe(start.elapsed().as_secs_f64());
-    Ok(Json(TrackResponseJson {
-        session_id: id,
-        frame_index: r.step.frame,
-        tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
-        removed: r.step.removed.clone(),
-        tracker_us: r.tracker_us,
-        server_us: start.elapsed().as_micros() as u64,
-        replayed: r.replayed,
-    }))
+    respond(&state, id, &r, start).await
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]

@@ -1,4 +1,4 @@
-//! Helpers shared by the store tests: server processes, clients, a scene.
+//! Helpers shared by the process tests (store, detector): server processes, clients, a scene.
 #![allow(dead_code)]
 
 use cylindtrack::geometry::{BBox, ErpFrame};
