@@ -43,6 +43,12 @@ fn size_mismatch(what: &str, got: (u32, u32), expected: (u32, u32)) -> Error {
     )
 }
 
+/// JPEG's end-of-image marker, allowing the zero padding some encoders add.
+fn ends_with_eoi(data: &[u8]) -> bool {
+    let end = data.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    end >= 2 && data[end - 2..end] == [0xFF, 0xD9]
+}
+
 /// Decodes `input`, which must be `expected = (W, H)` pixels.
 pub fn decode_image(input: &ImageInput, expected: (u32, u32)) -> Result<RgbFrame> {
     if input.data.is_empty() {
@@ -65,6 +71,14 @@ pub fn decode_image(input: &ImageInput, expected: (u32, u32)) -> Result<RgbFrame
                 _ => image::ImageFormat::Png,
             };
             let name = input.format.name();
+            // The decoder fills a truncated JPEG with grey and reports
+            // success; a frame cut off in transit must be refused instead.
+            if input.format == ImageFormat::Jpeg && !ends_with_eoi(&input.data) {
+                return Err(Error::invalid(
+                    "frame.image.data",
+                    "cannot decode JPEG: the data is truncated (no end-of-image marker)",
+                ));
+            }
             let undecodable =
                 |e: image::ImageError| Error::invalid("frame.image.data", format!("cannot decode {name}: {e}"));
             let reader = || image::ImageReader::with_format(Cursor::new(&input.data[..]), format);
@@ -120,6 +134,17 @@ mod tests {
         let e = decode_image(&input(ImageFormat::Jpeg, data), (8, 8)).unwrap_err();
         assert!(matches!(e, Error::InvalidInput { .. }));
         assert!(e.to_string().contains("cannot decode JPEG"), "{e}");
+    }
+
+    #[test]
+    fn truncated_jpeg_is_refused() {
+        let img = image::RgbImage::from_pixel(16, 16, image::Rgb([200, 10, 10]));
+        let mut data = Vec::new();
+        img.write_to(&mut Cursor::new(&mut data), image::ImageFormat::Jpeg).unwrap();
+        assert!(decode_image(&input(ImageFormat::Jpeg, data.clone()), (16, 16)).is_ok());
+        data.truncate(data.len() - 10);
+        let e = decode_image(&input(ImageFormat::Jpeg, data), (16, 16)).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
     }
 
     #[test]
