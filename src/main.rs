@@ -239,6 +239,9 @@ enum BenchCommand {
         /// Frames of the gRPC stream measurement (0 skips it).
         #[arg(long, default_value_t = 200)]
         stream_frames: usize,
+        /// Alternating direct/pool passes per batch size (best of each).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
         #[arg(long)]
         json: bool,
     },
@@ -372,6 +375,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                     device_id,
                     max_queue_delay_us,
                     stream_frames,
+                    repeats,
                     json,
                 },
         } => {
@@ -385,6 +389,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 options,
                 max_queue_delay_us,
                 stream_frames,
+                repeats,
             };
             let report = runtime()?.block_on(cylindtrack::commands::bench_detector::run(&args))?;
             if json {

@@ -28,6 +28,8 @@ pub struct DetectorBenchArgs {
     pub options: EngineOptions,
     pub max_queue_delay_us: u64,
     pub stream_frames: usize,
+    /// Alternating direct/pool passes per batch size; the best of each counts.
+    pub repeats: usize,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -47,10 +49,15 @@ pub struct LatencyRow {
     pub max_batch: usize,
     pub max_queue_delay_us: u64,
     pub offered_fps: f64,
+    /// Submit to answer.
     pub p50_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
-    /// `max_queue_delay_us` plus one full batch's compute, milliseconds.
+    /// Of that, waiting in the queue (p99) and the batch's own inference
+    /// and decoding inside the pool (p99).
+    pub queue_p99_ms: f64,
+    pub compute_p99_ms: f64,
+    /// `max_queue_delay_us` plus one batch's compute (`compute_p99_ms`).
     pub bound_ms: f64,
     pub mean_batch: f64,
 }
@@ -121,20 +128,6 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             .map(|chunk| (chunk.iter().flat_map(|(input, _)| input.iter().copied()).collect(), chunk.len()))
             .collect();
         engine.run(&stacked[0].0, stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
-        let mut batch_times = Vec::new();
-        let start = Instant::now();
-        for (k, (input, n)) in stacked.iter().enumerate() {
-            let t = Instant::now();
-            let outputs = engine.run(input, *n)?;
-            for j in 0..*n {
-                detector::decode::decode(&spec, &outputs, j, &prepared[k * b + j].1)?;
-            }
-            if *n == b {
-                batch_times.push(t.elapsed().as_secs_f64());
-            }
-        }
-        let direct_fps = args.frames as f64 / start.elapsed().as_secs_f64();
-
         let settings = PoolSettings {
             workers: 1,
             max_batch: b,
@@ -147,13 +140,32 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
         pool.submit(prepared[0].0.clone(), prepared[0].1)?
             .await
             .map_err(|_| Error::Internal("worker gone".into()))??;
-        let inputs: Vec<(Vec<f32>, InputGeometry)> = prepared.clone();
-        let start = Instant::now();
-        let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g)).collect::<Result<_>>()?;
-        for r in receivers {
-            r.await.map_err(|_| Error::Internal("worker gone".into()))??;
+        // Alternating passes, best of each: a shared 2-core machine disturbs
+        // single passes by more than the difference being measured.
+        let (mut direct_fps, mut pool_fps) = (0.0f64, 0.0f64);
+        let mut batch_times = Vec::new();
+        for _ in 0..args.repeats.max(1) {
+            let start = Instant::now();
+            for (k, (input, n)) in stacked.iter().enumerate() {
+                let t = Instant::now();
+                let outputs = engine.run(input, *n)?;
+                for j in 0..*n {
+                    detector::decode::decode(&spec, &outputs, j, &prepared[k * b + j].1)?;
+                }
+                if *n == b {
+                    batch_times.push(t.elapsed().as_secs_f64());
+                }
+            }
+            direct_fps = direct_fps.max(args.frames as f64 / start.elapsed().as_secs_f64());
+
+            let inputs: Vec<(Vec<f32>, InputGeometry)> = prepared.clone();
+            let start = Instant::now();
+            let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g)).collect::<Result<_>>()?;
+            for r in receivers {
+                r.await.map_err(|_| Error::Internal("worker gone".into()))??;
+            }
+            pool_fps = pool_fps.max(args.frames as f64 / start.elapsed().as_secs_f64());
         }
-        let pool_fps = args.frames as f64 / start.elapsed().as_secs_f64();
         rows.push(BatchRow {
             batch: b,
             direct_fps,
@@ -188,17 +200,23 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             let rx = pool.submit(input.clone(), *geometry)?;
             waiting.push(tokio::spawn(async move {
                 let got = rx.await.map_err(|_| Error::Internal("worker gone".into()))??;
-                Ok::<_, Error>((sent.elapsed().as_secs_f64() * 1e3, got.batch_size))
+                let total = sent.elapsed().as_secs_f64() * 1e3;
+                Ok::<_, Error>((total, got.queue_us as f64 / 1e3, got.inference_us as f64 / 1e3, got.batch_size))
             }));
         }
-        let mut ms = Vec::new();
+        let (mut ms, mut queue, mut compute) = (Vec::new(), Vec::new(), Vec::new());
         let mut batch_sum = 0usize;
         for w in waiting {
-            let (t, b) = w.await.map_err(|e| Error::Internal(e.to_string()))??;
+            let (t, q, c, b) = w.await.map_err(|e| Error::Internal(e.to_string()))??;
             ms.push(t);
+            queue.push(q);
+            compute.push(c);
             batch_sum += b;
         }
-        ms.sort_by(f64::total_cmp);
+        for v in [&mut ms, &mut queue, &mut compute] {
+            v.sort_by(f64::total_cmp);
+        }
+        let compute_p99_ms = percentile(&compute, 0.99);
         latency.push(LatencyRow {
             max_batch: row.batch,
             max_queue_delay_us: args.max_queue_delay_us,
@@ -206,7 +224,9 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             p50_ms: percentile(&ms, 0.5),
             p99_ms: percentile(&ms, 0.99),
             max_ms: *ms.last().unwrap_or(&0.0),
-            bound_ms: args.max_queue_delay_us as f64 / 1e3 + row.batch_ms,
+            queue_p99_ms: percentile(&queue, 0.99),
+            compute_p99_ms,
+            bound_ms: args.max_queue_delay_us as f64 / 1e3 + compute_p99_ms,
             mean_batch: batch_sum as f64 / ms.len() as f64,
         });
     }
@@ -307,8 +327,17 @@ pub fn table(r: &DetectorBenchReport) -> String {
     for l in &r.latency {
         let _ = writeln!(
             out,
-            "  max_batch {:>3}, delay {} us, {:.1} fps offered: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (bound {:.2} ms), mean batch {:.2}",
-            l.max_batch, l.max_queue_delay_us, l.offered_fps, l.p50_ms, l.p99_ms, l.max_ms, l.bound_ms, l.mean_batch
+            "  max_batch {:>3}, delay {} us, {:.1} fps offered: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms; queue p99 {:.2} ms, compute p99 {:.2} ms; bound (delay + compute) {:.2} ms; mean batch {:.2}",
+            l.max_batch,
+            l.max_queue_delay_us,
+            l.offered_fps,
+            l.p50_ms,
+            l.p99_ms,
+            l.max_ms,
+            l.queue_p99_ms,
+            l.compute_p99_ms,
+            l.bound_ms,
+            l.mean_batch
         );
     }
     if let Some(s) = &r.stream {
