@@ -280,6 +280,28 @@ async fn limits_answer_resource_exhausted_naming_the_limit() {
 }
 
 #[tokio::test]
+async fn an_oversized_stream_message_is_resource_exhausted_naming_the_limit() {
+    let mut config = test_config();
+    config.limits.max_message_bytes = 4096;
+    let server = service::start(config).await.unwrap();
+    let mut c = client(&server).await;
+    let mut s = Stream::open(&mut c, open("big")).await.unwrap();
+    assert!(s.call(frame_req(1)).await.unwrap().error.is_none(), "a small frame passes");
+    let image = pb::Image { format: pb::ImageFormat::Png as i32, data: vec![7; 64 * 1024], width: 0, height: 0 };
+    let big = pb::TrackRequest {
+        kind: Some(track_request::Kind::Frame(pb::Frame {
+            frame_index: 2,
+            input: Some(pb::frame::Input::Image(image)),
+            ..Default::default()
+        })),
+    };
+    let err = s.call(big).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("limits.max_message_bytes (4096 bytes)"), "{}", err.message());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn health_and_reflection_answer_the_standard_way() {
     use tonic_health::pb::health_client::HealthClient;
     use tonic_health::pb::{HealthCheckRequest, health_check_response::ServingStatus};

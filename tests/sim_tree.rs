@@ -53,6 +53,7 @@ fn same_seed_same_bytes_frames_included_and_another_seed_differs() {
             "mixed-4/det/det.txt",
             "mixed-4/ego.txt",
             "mixed-4/gt/gt.txt",
+            "mixed-4/gt/range.txt",
             "mixed-4/img1/000001.jpg",
             "mixed-4/img1/000002.jpg",
             "mixed-4/img1/000003.jpg",
@@ -98,6 +99,17 @@ fn the_tree_reads_back_with_the_projects_readers_as_it_was_simulated() {
         assert!(r.visibility.is_some_and(|v| (0.0..=1.0).contains(&v)));
     }
     assert!(gt.iter().any(|r| r.bbox.x < 0.0 || r.bbox.x + r.bbox.w > 2048.0), "someone on the seam");
+
+    // the true depth of every GT row, in the same order, to 1 mm
+    let ranges = std::fs::read_to_string(seq_dir.join("gt").join("range.txt")).unwrap();
+    let simulated: Vec<(u64, u64, f64)> =
+        sequence.frames.iter().flat_map(|f| f.gt.iter().map(move |g| (f.index, g.id, g.range))).collect();
+    assert_eq!(ranges.lines().count(), simulated.len());
+    for (line, (frame, id, range)) in ranges.lines().zip(simulated) {
+        let v: Vec<&str> = line.split(',').collect();
+        assert_eq!((v[0].parse::<u64>().unwrap(), v[1].parse::<u64>().unwrap()), (frame, id), "{line}");
+        assert!((v[2].parse::<f64>().unwrap() - range).abs() <= 5e-4, "{line} vs {range}");
+    }
 
     let ego = cylindtrack::io::read_ego(&seq_dir.join("ego.txt")).unwrap();
     assert_eq!(ego.len(), 60);

@@ -122,6 +122,16 @@ impl TrackingService for GrpcService {
                         }
                         // Half-close: every frame already has its response queued.
                         Ok(None) => break,
+                        // tonic's own answer to an oversized message is
+                        // OUT_OF_RANGE; the service's contract is
+                        // RESOURCE_EXHAUSTED naming the limit.
+                        Err(status) if status.code() == tonic::Code::OutOfRange => {
+                            Err(Status::resource_exhausted(format!(
+                                "a request is larger than limits.max_message_bytes ({} bytes): {}",
+                                manager.config().limits.max_message_bytes,
+                                status.message()
+                            )))
+                        }
                         Err(status) => {
                             debug!(%status, "client stream error");
                             break;
