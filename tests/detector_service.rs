@@ -77,8 +77,8 @@ fn image_frame(index: u64, format: pb::ImageFormat, data: Vec<u8>) -> pb::TrackR
     }
 }
 
-async fn stream(server: &Server, requests: Vec<pb::TrackRequest>) -> Vec<pb::TrackResponse> {
-    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr))
+async fn stream(grpc: std::net::SocketAddr, requests: Vec<pb::TrackRequest>) -> Vec<pb::TrackResponse> {
+    let mut client = TrackingServiceClient::connect(format!("http://{grpc}"))
         .await
         .unwrap()
         .max_decoding_message_size(64 << 20)
@@ -127,7 +127,7 @@ async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() 
         };
         requests.push(request);
     }
-    let responses = stream(&server, requests).await;
+    let responses = stream(server.grpc_addr, requests).await;
     assert_eq!(responses.len(), frames.len(), "one response per frame");
     for (k, r) in responses.iter().enumerate() {
         assert_eq!(r.frame_index, k as u64 + 1, "responses in order");
@@ -159,6 +159,54 @@ async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() 
     assert!(count >= 1.0 && count <= (frames.len() - 2) as f64, "{batches}");
     assert!(metrics.contains("cylindtrack_detector_info{model="), "detector info gauge");
     server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_share_batches_and_each_keeps_its_frame_order() {
+    let mut config = config_with_detector();
+    // long enough for the four streams' frames to meet in the queue
+    config.detector.max_queue_delay_us = 100_000;
+    let server = service::start(config).await.unwrap();
+    let frames = rendered(6);
+    let streams: Vec<_> = (0..4)
+        .map(|k| {
+            let mut requests = vec![open(&format!("robot-{k}/cam-0"))];
+            requests.extend(
+                frames.iter().enumerate().map(|(i, d)| image_frame(i as u64 + 1, pb::ImageFormat::Jpeg, d.clone())),
+            );
+            stream(server.grpc_addr, requests)
+        })
+        .collect();
+    let results = futures_join_all(streams).await;
+    let mut largest = 0;
+    for responses in &results {
+        let indices: Vec<u64> = responses.iter().map(|r| r.frame_index).collect();
+        assert_eq!(indices, (1..=frames.len() as u64).collect::<Vec<_>>(), "each session in its own order");
+        assert!(responses.iter().all(|r| r.error.is_none()));
+        largest = largest.max(responses.iter().map(|r| r.timings.as_ref().unwrap().detector_batch).max().unwrap());
+    }
+    assert!(largest > 1, "frames of different sessions must share a batch (largest {largest})");
+    // the same frames give the same tracks in every session, batched or not
+    for responses in &results[1..] {
+        for (a, b) in responses.iter().zip(&results[0]) {
+            let ids = |r: &pb::TrackResponse| r.tracks.iter().map(|t| t.id).collect::<Vec<_>>();
+            assert_eq!(ids(a), ids(b), "frame {}", a.frame_index);
+        }
+    }
+    server.shutdown().await.unwrap();
+}
+
+async fn futures_join_all<F: std::future::Future>(futures: Vec<F>) -> Vec<F::Output>
+where
+    F: Send + 'static,
+    F::Output: Send + 'static,
+{
+    let handles: Vec<_> = futures.into_iter().map(tokio::spawn).collect();
+    let mut out = Vec::new();
+    for h in handles {
+        out.push(h.await.unwrap());
+    }
+    out
 }
 
 async fn http_post(server: &Server, path: &str, content_type: &str, body: &[u8]) -> (u16, serde_json::Value) {
@@ -213,7 +261,7 @@ async fn retrying_the_last_image_frame_replays_without_detecting_again() {
         image_frame(2, pb::ImageFormat::Jpeg, frames[1].clone()),
         image_frame(1, pb::ImageFormat::Jpeg, frames[0].clone()),
     ];
-    let r = stream(&server, requests).await;
+    let r = stream(server.grpc_addr, requests).await;
     assert!(r[2].replayed && r[2].tracks == r[1].tracks);
     assert_eq!(r[2].timings.as_ref().unwrap().detector_us, 0, "a replay does not run the detector");
     let late = r[3].error.as_ref().unwrap();
@@ -247,9 +295,11 @@ async fn a_detector_that_cannot_load_stops_the_start_or_is_reported_per_frame() 
             ..Default::default()
         })),
     };
-    let r =
-        stream(&server, vec![open("robot-3/cam-0"), image_frame(1, pb::ImageFormat::Png, vec![1, 2, 3]), detections])
-            .await;
+    let r = stream(
+        server.grpc_addr,
+        vec![open("robot-3/cam-0"), image_frame(1, pb::ImageFormat::Png, vec![1, 2, 3]), detections],
+    )
+    .await;
     let refused = r[0].error.as_ref().unwrap();
     assert_eq!(refused.code, "FAILED_PRECONDITION");
     assert!(refused.message.contains("could not be loaded"), "{}", refused.message);
