@@ -103,6 +103,14 @@ enum Command {
         rate: f64,
         #[arg(long, default_value = "cylindtrack")]
         preset: String,
+        /// Send the frames in this folder (NNNNNN.jpg/.png, cycled) for the server's detector instead of detections.
+        #[arg(long)]
+        images: Option<PathBuf>,
+        /// Frame geometry of the sessions (the images' size with --images).
+        #[arg(long, default_value_t = 2048)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -336,17 +344,19 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 None => print!("{text}"),
             }
         }
-        Command::Loadgen { target, sessions, frames, detections, rate, preset, json } => {
+        Command::Loadgen { target, sessions, frames, detections, rate, preset, images, width, height, json } => {
+            let images = images.as_deref().map(service::loadgen::load_images).transpose()?.map(std::sync::Arc::new);
             let options = service::loadgen::LoadOptions {
                 target,
                 sessions,
                 frames,
                 detections,
                 rate,
-                width: 2048,
-                height: 480,
+                width,
+                height,
                 preset,
                 prefix: format!("loadgen-{}", std::process::id()),
+                images,
             };
             let report = runtime()?.block_on(service::loadgen::run(options))?;
             if json {

@@ -86,6 +86,7 @@ pub async fn service(sessions: &[usize], frames: u64, detections: usize) -> Resu
             height: 480,
             preset: "cylindtrack".into(),
             prefix: format!("bench-{round}"),
+            images: None,
         };
         let echo = crate::service::loadgen::run(options(echo_addr.to_string())).await?;
         let service = crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?;

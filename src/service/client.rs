@@ -123,10 +123,10 @@ fn detection_frames(path: &Path, o: &StreamOptions<'_>) -> Result<Vec<LazyFrame>
         .collect())
 }
 
-/// `NNNNNN.jpg` / `.png` files in frame order.
-fn image_frames(dir: &Path) -> Result<Vec<LazyFrame>> {
+/// `NNNNNN.jpg` / `.png` files in frame order: (index, path, format).
+pub fn image_files(dir: &Path) -> Result<Vec<(u64, std::path::PathBuf, pb::ImageFormat)>> {
     let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-    let mut frames: Vec<(u64, std::path::PathBuf, i32)> = Vec::new();
+    let mut frames = Vec::new();
     for entry in entries {
         let path = entry.map_err(|e| Error::io(dir, e))?.path();
         let format = match path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref() {
@@ -137,20 +137,29 @@ fn image_frames(dir: &Path) -> Result<Vec<LazyFrame>> {
         let Some(index) = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<u64>().ok()) else {
             continue;
         };
-        frames.push((index, path, format as i32));
+        frames.push((index, path, format));
     }
     if frames.is_empty() {
         return Err(Error::invalid("--images", format!("{} holds no frames named NNNNNN.jpg or .png", dir.display())));
     }
     frames.sort();
-    Ok(frames
+    Ok(frames)
+}
+
+fn image_frames(dir: &Path) -> Result<Vec<LazyFrame>> {
+    Ok(image_files(dir)?
         .into_iter()
         .map(|(index, path, format)| {
             Box::new(move || {
                 let data = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
                 Ok(pb::Frame {
                     frame_index: index,
-                    input: Some(pb::frame::Input::Image(pb::Image { format, data, width: 0, height: 0 })),
+                    input: Some(pb::frame::Input::Image(pb::Image {
+                        format: format as i32,
+                        data,
+                        width: 0,
+                        height: 0,
+                    })),
                     ..Default::default()
                 })
             }) as LazyFrame

@@ -29,6 +29,9 @@ pub struct LoadOptions {
     pub preset: String,
     /// Session ids are `<prefix>-<i>`.
     pub prefix: String,
+    /// Send these images (cycled) instead of synthetic detections, so the
+    /// server's detector pool is under load.
+    pub images: Option<std::sync::Arc<Vec<pb::Image>>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -152,7 +155,14 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
             let due = start + p * (f - 1) as u32;
             tokio::time::sleep_until(due.into()).await;
         }
-        let frame = synthetic_frame(f, options.detections, options.width, options.height);
+        let frame = match &options.images {
+            Some(images) => pb::Frame {
+                frame_index: f,
+                input: Some(pb::frame::Input::Image(images[(f - 1) as usize % images.len()].clone())),
+                ..Default::default()
+            },
+            None => synthetic_frame(f, options.detections, options.width, options.height),
+        };
         let sent_at = Instant::now();
         if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) }).await.is_err() {
             break;
@@ -176,6 +186,17 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
     // Drain to the end of the stream so the server sees a clean half-close.
     while let Ok(Some(_)) = responses.message().await {}
     outcome
+}
+
+/// Reads a folder of frames (as `simulate --render` writes them) for `images`.
+pub fn load_images(dir: &std::path::Path) -> Result<Vec<pb::Image>> {
+    super::client::image_files(dir)?
+        .into_iter()
+        .map(|(_, path, format)| {
+            let data = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+            Ok(pb::Image { format: format as i32, data, width: 0, height: 0 })
+        })
+        .collect()
 }
 
 /// Runs the load and returns the report.
