@@ -470,3 +470,10 @@ fn main() -> ExitCode {
         }
     }
 }
+
+// The tracker and the gRPC stack allocate many small, short-lived buffers per
+// frame; glibc's allocator took 14 % of the service's CPU in a profile, and
+// with mimalloc the service answers 1.6x the frames (README, bench service).
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
