@@ -125,17 +125,24 @@ impl ServiceConfig {
     /// working directory is the project), the TOML file (if given), then
     /// `CYLINDTRACK__*` variables.
     pub fn load(file: Option<&Path>) -> Result<Self> {
-        let mut figment = Figment::from(Serialized::defaults(ServiceConfig::serve_defaults()));
+        let mut user = Figment::new();
         if let Some(path) = file {
             if !path.is_file() {
                 return Err(Error::Config(format!("config file {} does not exist", path.display())));
             }
-            figment = figment.merge(Toml::file(path));
+            user = user.merge(Toml::file(path));
         }
-        let config: ServiceConfig = figment
-            .merge(Env::prefixed("CYLINDTRACK__").split("__").lowercase(true))
+        let user = user.merge(Env::prefixed("CYLINDTRACK__").split("__").lowercase(true));
+        let mut config: ServiceConfig = Figment::from(Serialized::defaults(ServiceConfig::serve_defaults()))
+            .merge(user.clone())
             .extract()
             .map_err(|e| Error::Config(e.to_string()))?;
+        // The reference detector loaded by default is a convenience: on a
+        // machine without the runtime it must not stop a start nobody asked
+        // it for. A model the user names is required unless they say not.
+        if user.find_value("detector.model").is_err() && user.find_value("detector.required").is_err() {
+            config.detector.required = false;
+        }
         config.validate()?;
         Ok(config)
     }
@@ -184,6 +191,20 @@ mod tests {
             assert_eq!(c.limits.max_sessions, 5);
             assert_eq!(c.limits.max_detections_per_frame, 77);
             assert_eq!(c.http_addr, ServiceConfig::default().http_addr);
+            Ok(())
+        });
+    }
+
+    #[test]
+    #[expect(clippy::result_large_err, reason = "figment's Jail API fixes the closure's error type")]
+    fn only_a_detector_the_user_names_is_required() {
+        figment::Jail::expect_with(|jail| {
+            // the implicit default, whether or not the reference model is there
+            assert!(!ServiceConfig::load(None).unwrap().detector.required);
+            jail.set_env("CYLINDTRACK__DETECTOR__MODEL", "m.onnx");
+            assert!(ServiceConfig::load(None).unwrap().detector.required);
+            jail.set_env("CYLINDTRACK__DETECTOR__REQUIRED", "false");
+            assert!(!ServiceConfig::load(None).unwrap().detector.required);
             Ok(())
         });
     }
