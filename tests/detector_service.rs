@@ -99,13 +99,7 @@ async fn stream(grpc: std::net::SocketAddr, requests: Vec<pb::TrackRequest>) -> 
 }
 
 async fn http_get(server: &Server, path: &str) -> (u16, String) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
-    s.write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").as_bytes()).await.unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).await.unwrap();
-    let status = text.split_whitespace().nth(1).unwrap().parse().unwrap();
-    (status, text.split("\r\n\r\n").nth(1).unwrap_or_default().to_string())
+    store_common::http(&server.http_addr.to_string(), "GET", path).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

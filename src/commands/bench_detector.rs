@@ -114,7 +114,6 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             Ok(detector::pool::preprocess(&spec, &frame))
         })
         .collect::<Result<_>>()?;
-    let per_image = spec.input_len();
     let batches: Vec<usize> = match engine.fixed_batch() {
         Some(1) => vec![1],
         _ => args.batches.clone(),
@@ -175,7 +174,6 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
         });
         drop(pool);
     }
-    debug_assert!(per_image > 0);
 
     let mut latency = Vec::new();
     for row in rows.iter().filter(|r| r.batch == *batches.last().unwrap_or(&1) || r.batch == 1) {

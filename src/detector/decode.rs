@@ -178,11 +178,12 @@ fn decode_boxes(spec: &ModelSpec, outputs: &[OutputTensor], b: usize) -> Result<
     Ok(out)
 }
 
-/// Greedy suppression in the given order (already by score), per class.
-fn suppress(candidates: Vec<Candidate>, threshold: f64, iou: impl Fn(&Candidate, &Candidate) -> f64) -> Vec<Candidate> {
-    let mut kept: Vec<Candidate> = Vec::with_capacity(candidates.len());
-    for c in candidates {
-        if !kept.iter().any(|k| k.class == c.class && iou(k, &c) > threshold) {
+/// Greedy suppression in the given order (already by score), per class:
+/// NMS on candidates (step 6) and the seam merge on detections (step 8).
+fn suppress<T>(items: Vec<T>, threshold: f64, class: impl Fn(&T) -> i64, iou: impl Fn(&T, &T) -> f64) -> Vec<T> {
+    let mut kept: Vec<T> = Vec::with_capacity(items.len());
+    for c in items {
+        if !kept.iter().any(|k| class(k) == class(&c) && iou(k, &c) > threshold) {
             kept.push(c);
         }
     }
@@ -216,7 +217,7 @@ pub fn decode(
     candidates.retain(|c| [c.x1, c.y1, c.x2, c.y2, c.score].iter().all(|v| v.is_finite()));
     candidates.sort_by(|a, b| b.score.total_cmp(&a.score));
     if let Some(threshold) = spec.nms_iou() {
-        candidates = suppress(candidates, threshold, planar_iou);
+        candidates = suppress(candidates, threshold, |c| c.class, planar_iou);
     }
 
     let g = geometry;
@@ -242,13 +243,9 @@ pub fn decode(
         let measure =
             OverlapMeasure::new(Overlap::Hpv, false, ErpFrame { width: g.frame_width, height: g.frame_height });
         let threshold = spec.nms_iou().unwrap_or(0.7);
-        let mut kept: Vec<Detection> = Vec::with_capacity(detections.len());
-        for d in detections {
-            if !kept.iter().any(|k| k.class == d.class && measure.iou(&k.bbox, &d.bbox) > threshold) {
-                kept.push(d);
-            }
-        }
-        detections = kept;
+        // every detection here carries its class (set above)
+        let class = |d: &Detection| d.class.unwrap_or(-1);
+        detections = suppress(detections, threshold, class, |a, b| measure.iou(&a.bbox, &b.bbox));
     }
     detections.truncate(spec.decoder.max_detections);
     Ok(detections)

@@ -20,7 +20,6 @@ use super::runtime::{Provider, Runtime};
 use crate::tracker::Detection;
 use crate::{Error, Result};
 use prometheus::{Histogram, HistogramOpts, IntGauge};
-use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -29,8 +28,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+/// The pool's knobs; configured as `[detector]` keys (`DetectorSettings`).
+#[derive(Debug, Clone, PartialEq)]
 pub struct PoolSettings {
     /// Worker threads, each with its own ONNX Runtime session.
     pub workers: usize,

@@ -213,6 +213,12 @@ pub struct SessionManager {
     detector: DetectorState,
 }
 
+/// What the detector stage made of an image frame.
+enum ImageStep {
+    Detected(crate::detector::Detected),
+    Replayed(Box<FrameResult>),
+}
+
 /// The detector as the sessions see it.
 pub enum DetectorState {
     /// No model configured.
@@ -640,8 +646,8 @@ impl SessionManager {
         };
         let _in_order = session.frame_gate.lock().await;
         let detected = match self.detect(session, frame.frame_index, image).await {
-            Ok(Ok(detected)) => detected,
-            Ok(Err(replay)) => return Ok(*replay),
+            Ok(ImageStep::Detected(detected)) => detected,
+            Ok(ImageStep::Replayed(replay)) => return Ok(*replay),
             Err(e) => {
                 self.metrics.count_error(e.code_name());
                 return Err(e);
@@ -660,14 +666,9 @@ impl SessionManager {
         Ok(result)
     }
 
-    /// The detector's part of an image frame; `Ok(Err(_))` is the cached
-    /// answer to a retried last frame, which does not run the detector again.
-    async fn detect(
-        &self,
-        session: &Session,
-        frame_index: u64,
-        image: ImageInput,
-    ) -> Result<std::result::Result<crate::detector::Detected, Box<FrameResult>>> {
+    /// The detector's part of an image frame; a retried last frame is
+    /// answered from the tracker without running the detector again.
+    async fn detect(&self, session: &Session, frame_index: u64, image: ImageInput) -> Result<ImageStep> {
         let pool = match &self.detector {
             DetectorState::Running(pool) => pool,
             DetectorState::Off => {
@@ -685,11 +686,11 @@ impl SessionManager {
             let state = session.state.lock().expect("session lock");
             Self::check_live(session, &state)?;
             if let Some(replay) = Self::replay_or_reject(&state, frame_index)? {
-                return Ok(Err(Box::new(replay)));
+                return Ok(ImageStep::Replayed(Box::new(replay)));
             }
         }
         let _slot = self.acquire_inflight()?;
-        pool.detect(image, (session.spec.width, session.spec.height)).await.map(Ok)
+        pool.detect(image, (session.spec.width, session.spec.height)).await.map(ImageStep::Detected)
     }
 
     fn acquire_inflight(&self) -> Result<InflightSlot<'_>> {
