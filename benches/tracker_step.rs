@@ -7,6 +7,8 @@
 //! of the sequence a fresh tracker starts, outside the timed region.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use cylindtrack::geometry::ErpFrame;
+use cylindtrack::service::loadgen::synthetic_detections;
 use cylindtrack::sim::bench_scene;
 use cylindtrack::tracker::{Preset, Tracker};
 use std::time::{Duration, Instant};
@@ -42,10 +44,41 @@ fn step(c: &mut Criterion) {
     group.finish();
 }
 
+/// The stream `cylindtrack loadgen` and `bench service` send (20 boxes with
+/// depth on 2048x480): with depth on both sides the paper's cost lets pairs
+/// with zero overlap pass, so nearly every pair is feasible and assigned.
+fn service_stream(c: &mut Criterion) {
+    let mut group = c.benchmark_group("service_stream");
+    group.sample_size(20).measurement_time(Duration::from_secs(4)).warm_up_time(Duration::from_secs(1));
+    let frames: Vec<_> = (1..=1000u64).map(|f| synthetic_detections(f, 20, 2048, 480)).collect();
+    let erp = ErpFrame::new(2048.0, 480.0).unwrap();
+    group.throughput(Throughput::Elements(1));
+    group.bench_function("cylindtrack/20", |b| {
+        let mut tracker = Tracker::new(Preset::Cylindtrack.config(), erp, 30.0).unwrap();
+        let mut next = 0usize;
+        b.iter_custom(|iters| {
+            let mut total = Duration::ZERO;
+            for _ in 0..iters {
+                if next == frames.len() {
+                    tracker = Tracker::new(Preset::Cylindtrack.config(), erp, 30.0).unwrap();
+                    next = 0;
+                }
+                let start = Instant::now();
+                let out = tracker.step(next as u64 + 1, &frames[next], None).unwrap();
+                total += start.elapsed();
+                std::hint::black_box(out);
+                next += 1;
+            }
+            total
+        });
+    });
+    group.finish();
+}
+
 // Text reports only: the HTML plots need system fonts these machines lack.
 criterion_group! {
     name = benches;
     config = Criterion::default().without_plots();
-    targets = step
+    targets = step, service_stream
 }
 criterion_main!(benches);

@@ -222,6 +222,9 @@ enum BenchCommand {
         frames: u64,
         #[arg(long, default_value_t = 20)]
         detections: usize,
+        /// Service-echo pairs per row, run back to back; medians are reported.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
         #[arg(long)]
         json: bool,
     },
@@ -365,9 +368,9 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 print!("{}", report.to_text());
             }
         }
-        Command::Bench { command: BenchCommand::Service { sessions, frames, detections, json } } => {
+        Command::Bench { command: BenchCommand::Service { sessions, frames, detections, rounds, json } } => {
             let sessions = bench::parse_list(&sessions)?;
-            let report = runtime()?.block_on(bench::service(&sessions, frames, detections))?;
+            let report = runtime()?.block_on(bench::service(&sessions, frames, detections, rounds))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
             } else {

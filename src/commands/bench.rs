@@ -57,45 +57,94 @@ pub fn parse_list(s: &str) -> Result<Vec<usize>> {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ServiceBenchRow {
     pub sessions: usize,
+    /// The round whose throughput ratio is the median.
     pub service: LoadReport,
     pub echo: LoadReport,
-    /// Service frames/s over echo frames/s.
+    /// Median over rounds of service frames/s over echo frames/s, each
+    /// round's pair measured back to back.
     pub throughput_ratio: f64,
-    /// Service p50 minus echo p50, microseconds.
+    /// Median over rounds of service p50 minus echo p50, microseconds.
     pub p50_overhead_us: i64,
+    /// Every round's ratio and p50 difference, in the order run.
+    pub round_ratios: Vec<f64>,
+    pub round_p50_overheads_us: Vec<i64>,
 }
 
-/// Starts the service and the echo in this process on loopback, runs the
-/// same load against each, alternating, and returns both.
-pub async fn service(sessions: &[usize], frames: u64, detections: usize) -> Result<Vec<ServiceBenchRow>> {
+fn median<T: Copy + PartialOrd>(values: &[T]) -> T {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(|a, b| a.partial_cmp(b).expect("no NaN"));
+    sorted[sorted.len() / 2]
+}
+
+/// Starts the service and the echo in this process on loopback and runs the
+/// same load against each, `rounds` times per row. The two of a round run
+/// back to back, in alternating order, so that a machine whose speed drifts
+/// (these are shared) affects both alike; the medians over rounds are
+/// reported.
+pub async fn service(
+    sessions: &[usize],
+    frames: u64,
+    detections: usize,
+    rounds: usize,
+) -> Result<Vec<ServiceBenchRow>> {
     let config =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
     let server = crate::service::start(config).await?;
     let (echo_addr, echo_task) = crate::service::echo::spawn("127.0.0.1:0").await?;
     let mut rows = Vec::new();
-    for (round, &n) in sessions.iter().enumerate() {
+    let mut run_index = 0usize;
+    for &n in sessions {
         // Fewer frames per session at high concurrency keeps the run short.
         let per_session = (frames / n.max(1) as u64).max(20);
-        let options = |target: String| LoadOptions {
-            target,
-            sessions: n,
-            frames: per_session,
-            detections,
-            rate: 0.0,
-            width: 2048,
-            height: 480,
-            preset: "cylindtrack".into(),
-            prefix: format!("bench-{round}"),
-            images: None,
-        };
-        let echo = crate::service::loadgen::run(options(echo_addr.to_string())).await?;
-        let service = crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?;
+        let mut pairs = Vec::new();
+        for round in 0..rounds.max(1) {
+            let mut options = |target: String| {
+                run_index += 1;
+                LoadOptions {
+                    target,
+                    sessions: n,
+                    frames: per_session,
+                    detections,
+                    rate: 0.0,
+                    width: 2048,
+                    height: 480,
+                    preset: "cylindtrack".into(),
+                    prefix: format!("bench-{run_index}"),
+                    images: None,
+                }
+            };
+            let (echo, service) = if round % 2 == 0 {
+                let echo = crate::service::loadgen::run(options(echo_addr.to_string())).await?;
+                (echo, crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?)
+            } else {
+                let service = crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?;
+                (crate::service::loadgen::run(options(echo_addr.to_string())).await?, service)
+            };
+            // Sessions of a finished round are closed so that later rows
+            // measure a server holding only their own.
+            for i in 0..n {
+                let key = crate::service::sessions::SessionKey::new("default", &format!("bench-{run_index}-{i}"))?;
+                let _ = server.manager.close(&key);
+            }
+            pairs.push((service, echo));
+        }
+        let round_ratios: Vec<f64> = pairs.iter().map(|(s, e)| s.frames_per_second / e.frames_per_second).collect();
+        let round_p50_overheads_us: Vec<i64> =
+            pairs.iter().map(|(s, e)| s.latency_us.p50 as i64 - e.latency_us.p50 as i64).collect();
+        let throughput_ratio = median(&round_ratios);
+        let (service, echo) = pairs
+            .iter()
+            .find(|(s, e)| s.frames_per_second / e.frames_per_second == throughput_ratio)
+            .cloned()
+            .expect("the median is one of the rounds");
         rows.push(ServiceBenchRow {
             sessions: n,
-            throughput_ratio: service.frames_per_second / echo.frames_per_second,
-            p50_overhead_us: service.latency_us.p50 as i64 - echo.latency_us.p50 as i64,
             service,
             echo,
+            throughput_ratio,
+            p50_overhead_us: median(&round_p50_overheads_us),
+            round_ratios,
+            round_p50_overheads_us,
         });
     }
     echo_task.abort();
@@ -105,19 +154,22 @@ pub async fn service(sessions: &[usize], frames: u64, detections: usize) -> Resu
 
 pub fn service_table(rows: &[ServiceBenchRow]) -> String {
     let mut s = String::from(
-        "| sessions | service frames/s | echo frames/s | ratio | service p50 us | echo p50 us | service p99 us | echo p99 us |\n|---|---|---|---|---|---|---|---|\n",
+        "| sessions | service frames/s | echo frames/s | ratio (median) | service p50 us | echo p50 us | p50 overhead us (median) | service p99 us | echo p99 us | ratios by round |\n|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
+        let by_round: Vec<String> = r.round_ratios.iter().map(|v| format!("{v:.2}")).collect();
         s.push_str(&format!(
-            "| {} | {:.0} | {:.0} | {:.2} | {} | {} | {} | {} |\n",
+            "| {} | {:.0} | {:.0} | {:.2} | {} | {} | {:+} | {} | {} | {} |\n",
             r.sessions,
             r.service.frames_per_second,
             r.echo.frames_per_second,
             r.throughput_ratio,
             r.service.latency_us.p50,
             r.echo.latency_us.p50,
+            r.p50_overhead_us,
             r.service.latency_us.p99,
-            r.echo.latency_us.p99
+            r.echo.latency_us.p99,
+            by_round.join(" ")
         ));
     }
     s

@@ -1,12 +1,18 @@
 //! A bare tonic echo of the same messages, the baseline the service's
-//! throughput is measured against: it answers every frame with one output
-//! track per detection, without a tracker or sessions.
+//! throughput is measured against: it reads the same requests and answers
+//! every frame with a response of the service's shape and size (one output
+//! track per detection with every field set, timings and the session id),
+//! computed from the detection alone, without a tracker or sessions. The
+//! ratio then compares what the service does per frame beyond moving those
+//! bytes through tonic.
 
 use super::proto::tracking_service_server::{TrackingService, TrackingServiceServer};
 use super::proto::{self as pb, track_request};
 use crate::{Error, Result};
+use std::f64::consts::{PI, TAU};
 use std::net::SocketAddr;
 use std::pin::Pin;
+use std::time::Instant;
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
@@ -15,25 +21,50 @@ use tonic::{Request, Response, Status, Streaming};
 #[derive(Default)]
 pub struct EchoService;
 
-fn echo(frame: pb::Frame, session_id: &str) -> pb::TrackResponse {
+/// A full output track from one detection: the cylindrical state read off
+/// the box, velocities as small non-zero numbers so that they take the same
+/// bytes on the wire as a filter's.
+fn echo_track(index: usize, d: pb::Detection, width: f64, frame_index: u64) -> pb::TrackOut {
+    let b = d.r#box.unwrap_or_default();
+    let theta = TAU * ((b.x + 0.5 * b.w) / width - 0.5);
+    let (h, a, y) = (b.h, b.w / b.h.max(f64::MIN_POSITIVE), b.y + 0.5 * b.h);
+    pb::TrackOut {
+        id: index as u64 + 1,
+        r#box: Some(b),
+        theta,
+        theta_velocity: theta * 1e-3 + PI * 1e-4,
+        y,
+        a,
+        h,
+        y_velocity: y * 1e-3 + 1e-4,
+        a_velocity: a * 1e-3 + 1e-4,
+        h_velocity: h * 1e-3 + 1e-4,
+        depth: d.depth,
+        depth_velocity: d.depth.map(|r| r * 1e-3 + 1e-4),
+        observed_depth: d.depth,
+        score: d.score,
+        class_id: d.class_id,
+        state: pb::TrackState::Tracked as i32,
+        age: frame_index,
+        hits: frame_index,
+        ground_x: d.depth.map(|r| r * theta.sin()),
+        ground_z: d.depth.map(|r| r * theta.cos()),
+    }
+}
+
+fn echo(frame: pb::Frame, session_id: &str, width: f64) -> pb::TrackResponse {
+    let start = Instant::now();
     let tracks = match frame.input {
-        Some(pb::frame::Input::Detections(d)) => d
-            .items
-            .into_iter()
-            .enumerate()
-            .map(|(i, d)| pb::TrackOut {
-                id: i as u64 + 1,
-                r#box: d.r#box,
-                score: d.score,
-                depth: d.depth,
-                ..Default::default()
-            })
-            .collect(),
+        Some(pb::frame::Input::Detections(d)) => {
+            d.items.into_iter().enumerate().map(|(i, d)| echo_track(i, d, width, frame.frame_index)).collect()
+        }
         _ => Vec::new(),
     };
+    let elapsed_us = start.elapsed().as_micros() as u64 + 1;
     pb::TrackResponse {
         frame_index: frame.frame_index,
         tracks,
+        timings: Some(pb::Timings { tracker_us: elapsed_us, server_us: elapsed_us, ..Default::default() }),
         session_id: session_id.to_string(),
         ..Default::default()
     }
@@ -49,14 +80,15 @@ impl TrackingService for EchoService {
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(32);
         tokio::spawn(async move {
-            let mut session = String::new();
+            let (mut session, mut width) = (String::new(), 1.0);
             while let Ok(Some(req)) = inbound.message().await {
                 let reply = match req.kind {
                     Some(track_request::Kind::Open(o)) => {
                         session = o.session_id;
+                        width = f64::from(o.width.max(1));
                         continue;
                     }
-                    Some(track_request::Kind::Frame(f)) => echo(f, &session),
+                    Some(track_request::Kind::Frame(f)) => echo(f, &session, width),
                     None => continue,
                 };
                 if tx.send(Ok(reply)).await.is_err() {
@@ -69,7 +101,7 @@ impl TrackingService for EchoService {
 
     async fn track_frame(&self, r: Request<pb::TrackFrameRequest>) -> Result<Response<pb::TrackResponse>, Status> {
         let r = r.into_inner();
-        Ok(Response::new(echo(r.frame.unwrap_or_default(), &r.session_id)))
+        Ok(Response::new(echo(r.frame.unwrap_or_default(), &r.session_id, 2048.0)))
     }
 
     async fn create_session(&self, _: Request<pb::CreateSessionRequest>) -> Result<Response<pb::Session>, Status> {

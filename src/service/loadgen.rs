@@ -7,6 +7,8 @@
 
 use super::proto::tracking_service_client::TrackingServiceClient;
 use super::proto::{self as pb, track_request};
+use crate::geometry::BBox;
+use crate::tracker::Detection;
 use crate::{Error, Result};
 use hdrhistogram::Histogram;
 use serde::Serialize;
@@ -81,24 +83,35 @@ impl LoadReport {
     }
 }
 
-/// K boxes walking across the panorama, the same for every session.
-pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: u32) -> pb::Frame {
+/// K boxes walking across the panorama, the same for every session, as the
+/// tracker takes them (`benches/tracker_step.rs` times the tracker alone on
+/// exactly this stream).
+pub fn synthetic_detections(frame_index: u64, detections: usize, width: u32, height: u32) -> Vec<Detection> {
     let (w, h) = (width as f64, height as f64);
-    let items = (0..detections)
+    (0..detections)
         .map(|k| {
             let lane = k as f64;
             let xc = (lane * w / detections.max(1) as f64 + (1.0 + lane % 3.0) * frame_index as f64).rem_euclid(w);
             let bh = 0.2 * h;
             let y = (lane * 37.0).rem_euclid(h - bh);
-            pb::Detection {
-                r#box: Some(pb::Box { x: xc - 0.2 * bh, y, w: 0.4 * bh, h: bh }),
-                score: 0.6 + 0.39 * ((lane * 0.7 + frame_index as f64 * 0.1).sin() * 0.5 + 0.5),
-                // People at distinct distances, as in a real scene; equal
-                // depths would let far-apart boxes match on depth alone.
-                depth: Some(1.5 + 0.37 * lane),
-                class_id: None,
-                embedding: Vec::new(),
-            }
+            let score = 0.6 + 0.39 * ((lane * 0.7 + frame_index as f64 * 0.1).sin() * 0.5 + 0.5);
+            // People at distinct distances, as in a real scene; equal
+            // depths would let far-apart boxes match on depth alone.
+            Detection::new(BBox::new(xc - 0.2 * bh, y, 0.4 * bh, bh), score).with_depth(1.5 + 0.37 * lane)
+        })
+        .collect()
+}
+
+/// [`synthetic_detections`] as the wire carries them.
+pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: u32) -> pb::Frame {
+    let items = synthetic_detections(frame_index, detections, width, height)
+        .into_iter()
+        .map(|d| pb::Detection {
+            r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
+            score: d.score,
+            depth: d.depth,
+            class_id: None,
+            embedding: Vec::new(),
         })
         .collect();
     pb::Frame {
