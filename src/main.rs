@@ -270,8 +270,14 @@ enum BenchCommand {
     },
     /// Time Tracker::step per frame on the benchmark scene; prints JSON.
     Speed {
+        /// Objects of the benchmark scene (`--scene bench`) or detections per
+        /// frame of the loadgen stream (`--scene service`).
         #[arg(long)]
         objects: usize,
+        /// `bench`: the tracker-core issue's 3840x1920 scene; `service`: the
+        /// 2048x480 stream with depth that loadgen and `bench service` send.
+        #[arg(long, default_value = "bench")]
+        scene: String,
         #[arg(long, default_value_t = 1000)]
         frames: usize,
         #[arg(long, default_value_t = 1)]
@@ -438,8 +444,8 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             let scene = cylindtrack::sim::bench_scene(objects, frames, seed);
             cylindtrack::io::write_atomically(&out, &scene.to_mot())?;
         }
-        Command::Bench { command: BenchCommand::Speed { objects, frames, seed, preset, repeats } } => {
-            let report = bench::speed(&preset, objects, frames, seed, repeats)?;
+        Command::Bench { command: BenchCommand::Speed { objects, scene, frames, seed, preset, repeats } } => {
+            let report = bench::speed(&preset, &scene, objects, frames, seed, repeats)?;
             println!("{}", serde_json::to_string(&report).expect("report serializes"));
         }
         Command::Simulate { scenario, seed, out, frames, width, height, fps, seam_padding, render } => {

@@ -308,6 +308,7 @@ fn invalid_input_is_rejected_by_field_and_index_and_changes_nothing() {
         (det(100.0, 100.0, 40.0, -1.0, 0.9), "detections[1].h"),
         (det(100.0, 100.0, 40.0, 80.0, 1.01), "detections[1].score"),
         (det(100.0, 100.0, 40.0, 80.0, 0.5).with_depth(f64::INFINITY), "detections[1].depth"),
+        (Detection { class: Some(i64::MIN), ..det(100.0, 100.0, 40.0, 80.0, 0.5) }, "detections[1].class"),
     ];
     for (bad, field) in cases {
         let err = t.step(2, &[good.clone(), bad], None).unwrap_err();
@@ -318,7 +319,10 @@ fn invalid_input_is_rejected_by_field_and_index_and_changes_nothing() {
     let err = t.step(1, std::slice::from_ref(&good), None).unwrap_err();
     assert!(matches!(err, Error::FailedPrecondition(_)));
     assert!(err.to_string().contains("frame index 1") && err.to_string().contains("last frame 1"));
-    assert!(t.step(2, &[good], Some(f64::NAN)).unwrap_err().to_string().contains("ego_yaw"));
+    assert!(t.step(2, std::slice::from_ref(&good), Some(f64::NAN)).unwrap_err().to_string().contains("ego_yaw"));
+    // u64::MAX stands for "never" in a track's removal frame.
+    let err = t.step(u64::MAX, &[good], None).unwrap_err();
+    assert!(matches!(err, Error::InvalidInput { .. }) && err.to_string().contains("frame_index"), "{err}");
     assert_eq!(t, before);
 }
 

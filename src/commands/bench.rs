@@ -3,7 +3,9 @@
 //! against Python trackers in one run.
 
 use crate::Result;
+use crate::geometry::ErpFrame;
 use crate::service::config::ServiceConfig;
+use crate::service::loadgen::synthetic_detections;
 use crate::service::loadgen::{LoadOptions, LoadReport};
 use crate::sim::bench_scene;
 use crate::tracker::{Tracker, TrackerConfig};
@@ -21,20 +23,39 @@ pub struct SpeedReport {
 
 /// Times every frame of the scene, `repeats` times over, and keeps the best
 /// pass (the least disturbed by the rest of the machine).
-pub fn speed(preset: &str, objects: usize, frames: usize, seed: u64, repeats: usize) -> Result<SpeedReport> {
+pub fn speed(
+    preset: &str,
+    scene: &str,
+    objects: usize,
+    frames: usize,
+    seed: u64,
+    repeats: usize,
+) -> Result<SpeedReport> {
     let config = TrackerConfig::named(preset)?;
-    let scene = bench_scene(objects, frames, seed);
+    let (erp, sequence) = match scene {
+        "bench" => {
+            let s = bench_scene(objects, frames, seed);
+            (s.frame, s.frames)
+        }
+        "service" => (
+            ErpFrame::new(2048.0, 480.0)?,
+            (1..=frames as u64).map(|f| synthetic_detections(f, objects, 2048, 480)).collect(),
+        ),
+        other => {
+            return Err(crate::Error::invalid("--scene", format!("{other:?} is not one of bench, service")));
+        }
+    };
     let mut best = f64::INFINITY;
     let mut tracks_last_frame = 0;
     for _ in 0..repeats.max(1) {
-        let mut tracker = Tracker::new(config.clone(), scene.frame, 30.0)?;
+        let mut tracker = Tracker::new(config.clone(), erp, 30.0)?;
         let start = Instant::now();
-        for (i, dets) in scene.frames.iter().enumerate() {
+        for (i, dets) in sequence.iter().enumerate() {
             tracks_last_frame = tracker.step(i as u64 + 1, dets, None)?.tracks.len();
         }
         best = best.min(start.elapsed().as_secs_f64());
     }
-    let total: usize = scene.frames.iter().map(Vec::len).sum();
+    let total: usize = sequence.iter().map(Vec::len).sum();
     Ok(SpeedReport {
         preset: preset.to_string(),
         objects,

@@ -84,11 +84,14 @@ impl CostModel {
 
     #[cfg(test)]
     fn pair(&self, m: &Matrix, r: &Party, c: &Party) -> f64 {
-        self.pair_with_iou(m, r, c, self.measure.iou_of(&r.footprint, &c.footprint))
+        let iou = self.measure.iou_of(&r.footprint, &c.footprint);
+        self.pair_with_iou(m, r, c, iou, wrap(r.theta - c.theta).abs())
     }
 
+    /// `angle_apart` is `|wrap(theta_r - theta_c)|`, which the caller has
+    /// already computed for its window test.
     #[inline]
-    fn pair_with_iou(&self, m: &Matrix, r: &Party, c: &Party, iou: f64) -> f64 {
+    fn pair_with_iou(&self, m: &Matrix, r: &Party, c: &Party, iou: f64, angle_apart: f64) -> f64 {
         let c_hp = 1.0 - iou;
         if m.kind == CostKind::OverlapOnly {
             return c_hp;
@@ -98,7 +101,7 @@ impl CostModel {
             cost = (1.0 - self.lambda_z) * cost + self.lambda_z * (dr - dc).abs() / norm;
         }
         if self.lambda_theta > 0.0 {
-            cost = (1.0 - self.lambda_theta) * cost + self.lambda_theta * wrap(r.theta - c.theta).abs() / PI;
+            cost = (1.0 - self.lambda_theta) * cost + self.lambda_theta * angle_apart / PI;
         }
         if self.lambda_a > 0.0
             && let (Some(er), Some(ec)) = (r.embedding, c.embedding)
@@ -174,11 +177,10 @@ impl CostModel {
 
         // `overlap_reach`: beyond this longitude distance the boxes cannot
         // overlap, so IoU is known to be 0 without computing it.
-        let visit = |r: usize, overlap_reach: f64, column: &SortedColumn, edges: &mut Vec<Edge>| {
+        let visit = |r: usize, row_v: (f64, f64), overlap_reach: f64, column: &SortedColumn, edges: &mut Vec<Edge>| {
             let row = &rows[r];
-            let (v_lo, v_hi) = row.footprint.vertical_extent();
-            let apart = v_hi.min(column.v_hi) - v_lo.max(column.v_lo) + one <= 0.0
-                || wrap(row.theta - column.theta).abs() > overlap_reach;
+            let angle_apart = wrap(row.theta - column.theta).abs();
+            let apart = row_v.1.min(column.v_hi) - row_v.0.max(column.v_lo) + one <= 0.0 || angle_apart > overlap_reach;
             if apart && !zero_overlap_can_pass {
                 return;
             }
@@ -187,17 +189,22 @@ impl CostModel {
             if iou == 0.0 && !zero_overlap_can_pass {
                 return;
             }
-            let cost = self.pair_with_iou(&m, row, &cols[c], iou);
+            let cost = self.pair_with_iou(&m, row, &cols[c], iou, angle_apart);
             if cost <= tau {
                 edges.push(Edge { row: r, col: c, cost });
             }
         };
+        if zero_overlap_can_pass {
+            // Most pairs will be feasible: one allocation instead of doublings.
+            edges.reserve(rows.len() * cols.len());
+        }
         for (r, row) in rows.iter().enumerate() {
+            let row_v = row.footprint.vertical_extent();
             let overlap_reach = half(row) + max_col_half + plus_one + WINDOW_SLACK;
             let reach = overlap_reach.max(angle_reach + WINDOW_SLACK);
             if reach >= PI {
                 for column in &sorted {
-                    visit(r, overlap_reach, column, &mut edges);
+                    visit(r, row_v, overlap_reach, column, &mut edges);
                 }
                 continue;
             }
@@ -205,7 +212,7 @@ impl CostModel {
                 let start = sorted.partition_point(|c| c.theta < lo);
                 let end = sorted.partition_point(|c| c.theta <= hi);
                 for column in &sorted[start..end] {
-                    visit(r, overlap_reach, column, &mut edges);
+                    visit(r, row_v, overlap_reach, column, &mut edges);
                 }
             }
         }

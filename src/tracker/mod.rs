@@ -7,7 +7,7 @@ mod cost;
 mod track;
 
 pub use config::{AblationRow, DepthMode, MotionModel, Preset, TrackerConfig, ablation_rows};
-pub use track::{Detection, Track, TrackDepth, TrackState};
+pub use track::{Compact, Detection, Sentinel, Track, TrackDepth, TrackState};
 
 use crate::geometry::{BBox, ErpFrame, OverlapMeasure, lift, wrap};
 use crate::motion::{BoxKalman, DepthKalman};
@@ -199,6 +199,9 @@ impl Tracker {
     }
 
     fn validate(&self, frame: u64, detections: &[Detection], ego_yaw: Option<f64>) -> Result<()> {
+        if frame == <u64 as Sentinel>::NONE {
+            return Err(Error::invalid("frame_index", format!("{frame} is reserved; frame indices stay below it")));
+        }
         if let Some(last) = self.last_frame
             && frame <= last
         {
@@ -371,7 +374,9 @@ impl Tracker {
         t.state = TrackState::Tracked;
         t.is_activated = true;
         t.score = d.score;
-        t.class = d.class.or(t.class);
+        if d.class.is_some() {
+            t.class = Compact::new(d.class);
+        }
         t.last_frame = frame;
         t.hits = t.hits.saturating_add(1);
     }
@@ -406,11 +411,11 @@ impl Tracker {
                 state: TrackState::Tracked,
                 is_activated: first_frame,
                 score: d.score,
-                class: d.class,
+                class: Compact::new(d.class),
                 start_frame: frame,
                 last_frame: frame,
                 hits: 1,
-                first_removed_frame: None,
+                first_removed_frame: Compact::NONE,
             };
             self.next_id += 1;
             if let Some(e) = &d.embedding {
@@ -448,7 +453,7 @@ impl Tracker {
             (0..arena.tracked_before).filter(|&i| arena.tracks[i].state == TrackState::Tracked).collect();
         tracked.extend(activated.iter().copied().filter(|&i| i >= arena.existing));
         tracked.extend(refound.iter().copied());
-        let removed_earlier = |i: usize| arena.tracks[i].first_removed_frame.is_some_and(|f| f < frame);
+        let removed_earlier = |i: usize| arena.tracks[i].first_removed_frame.get().is_some_and(|f| f < frame);
         let lost = (arena.tracked_before..arena.existing)
             .filter(|&i| arena.tracks[i].state != TrackState::Tracked)
             .chain(newly_lost.iter().copied())
@@ -520,7 +525,7 @@ impl Tracker {
             depth_velocity: t.depth.as_ref().map(|d| d.filter.velocity()),
             observed_depth: t.depth.as_ref().map(|d| d.observed),
             score: t.score,
-            class: t.class,
+            class: t.class.get(),
             state: t.state,
             age: frame - t.start_frame,
             hits: t.hits as u64,
