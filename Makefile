@@ -41,9 +41,10 @@ bench:
 bench-python: build python-env
 	.venv/bin/python tools/bench_trackers.py --objects 20,100,500 --frames 1000
 
-# The service against a bare tonic echo of the same messages (one run, loopback).
+# The service against a bare tonic echo of the same messages (loopback; nine
+# back-to-back service/echo pairs per row, medians reported).
 bench-service: build
-	./target/release/cylindtrack bench service --sessions 1,16,256 --frames 4000
+	./target/release/cylindtrack bench service --sessions 1,16,256 --frames 6000 --rounds 9
 	./target/release/cylindtrack bench memory --sessions 10000 --tracks 50
 
 # history = all against none on SQLite and PostgreSQL (loadgen against serve).

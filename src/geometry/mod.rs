@@ -18,7 +18,15 @@ use std::f64::consts::{PI, TAU};
 pub fn wrap(delta: f64) -> f64 {
     // In range already: returned untouched, which is both faster and exact
     // (`(d + pi) - pi` loses the low bits of a small d).
-    if (-PI..PI).contains(&delta) { delta } else { (delta + PI).rem_euclid(TAU) - PI }
+    if (-PI..PI).contains(&delta) {
+        return delta;
+    }
+    // The difference of two wrapped angles is one turn off at most: one
+    // subtraction, exact (Sterbenz: |delta| is within a factor 2 of TAU),
+    // where `rem_euclid` cost a tenth of a tracker step on frames with
+    // depth, whose every pair's angle is compared.
+    let shifted = if delta > 0.0 { delta - TAU } else { delta + TAU };
+    if (-PI..PI).contains(&shifted) { shifted } else { (delta + PI).rem_euclid(TAU) - PI }
 }
 
 /// The observed angle's equivalent nearest to the prediction:
@@ -149,6 +157,21 @@ mod tests {
         assert_eq!(wrap(PI), -PI);
         assert_eq!(wrap(-PI), -PI);
         assert!(wrap(PI - 1e-9) > 0.0);
+    }
+
+    #[test]
+    fn one_turn_off_is_wrapped_like_the_general_formula() {
+        // Differences of wrapped angles, the one-subtraction path, against
+        // the general formula; the edges of the interval included.
+        let general = |d: f64| (d + PI).rem_euclid(TAU) - PI;
+        let mut edges = vec![PI, 3.0 * PI - 1e-12, -PI - 1e-12, -3.0 * PI + 1e-12, 2.0 * PI, -2.0 * PI];
+        edges.extend((0..2000).map(|i| -2.0 * PI + 4.0 * PI * i as f64 / 1999.0));
+        for d in edges {
+            let w = wrap(d);
+            assert!((-PI..PI).contains(&w), "wrap({d}) = {w}");
+            let diff = wrap(w - general(d)).abs();
+            assert!(diff < 1e-15, "wrap({d}) = {w}, general {}", general(d));
+        }
     }
 
     #[test]

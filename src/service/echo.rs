@@ -9,7 +9,7 @@
 use super::proto::tracking_service_server::{TrackingService, TrackingServiceServer};
 use super::proto::{self as pb, track_request};
 use crate::{Error, Result};
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::TAU;
 use std::net::SocketAddr;
 use std::pin::Pin;
 use std::time::Instant;
@@ -21,26 +21,45 @@ use tonic::{Request, Response, Status, Streaming};
 #[derive(Default)]
 pub struct EchoService;
 
-/// A full output track from one detection: the cylindrical state read off
-/// the box, velocities as small non-zero numbers so that they take the same
-/// bytes on the wire as a filter's.
-fn echo_track(index: usize, d: pb::Detection, width: f64, frame_index: u64) -> pb::TrackOut {
+/// The cylindrical state read off a box: `(theta, y, a, h)`.
+fn box_state(b: &pb::Box, width: f64) -> [f64; 4] {
+    [TAU * ((b.x + 0.5 * b.w) / width - 0.5), b.y + 0.5 * b.h, b.w / b.h.max(f64::MIN_POSITIVE), b.h]
+}
+
+/// A full output track from one detection: the state read off its box, and
+/// velocities as the change from the previous frame's detection at the same
+/// position in the list (zero where nothing moves, as a filter's would be, so
+/// the two encode to the same fields).
+fn echo_track(
+    index: usize,
+    d: &pb::Detection,
+    previous: Option<&pb::Detection>,
+    width: f64,
+    frame_index: u64,
+) -> pb::TrackOut {
     let b = d.r#box.unwrap_or_default();
-    let theta = TAU * ((b.x + 0.5 * b.w) / width - 0.5);
-    let (h, a, y) = (b.h, b.w / b.h.max(f64::MIN_POSITIVE), b.y + 0.5 * b.h);
+    let [theta, y, a, h] = box_state(&b, width);
+    let [d_theta, d_y, d_a, d_h] = match previous.and_then(|p| p.r#box.as_ref()) {
+        Some(p) => {
+            let [pt, py, pa, ph] = box_state(p, width);
+            [crate::geometry::wrap(theta - pt), y - py, a - pa, h - ph]
+        }
+        None => [0.0; 4],
+    };
+    let depth_velocity = d.depth.map(|r| previous.and_then(|p| p.depth).map_or(0.0, |q| r - q));
     pb::TrackOut {
         id: index as u64 + 1,
         r#box: Some(b),
         theta,
-        theta_velocity: theta * 1e-3 + PI * 1e-4,
+        theta_velocity: d_theta,
         y,
         a,
         h,
-        y_velocity: y * 1e-3 + 1e-4,
-        a_velocity: a * 1e-3 + 1e-4,
-        h_velocity: h * 1e-3 + 1e-4,
+        y_velocity: d_y,
+        a_velocity: d_a,
+        h_velocity: d_h,
         depth: d.depth,
-        depth_velocity: d.depth.map(|r| r * 1e-3 + 1e-4),
+        depth_velocity,
         observed_depth: d.depth,
         score: d.score,
         class_id: d.class_id,
@@ -52,11 +71,20 @@ fn echo_track(index: usize, d: pb::Detection, width: f64, frame_index: u64) -> p
     }
 }
 
-fn echo(frame: pb::Frame, session_id: &str, width: f64) -> pb::TrackResponse {
+/// Answers one frame; `previous` holds the last frame's detections and is
+/// replaced by this frame's.
+fn echo(frame: pb::Frame, session_id: &str, width: f64, previous: &mut Vec<pb::Detection>) -> pb::TrackResponse {
     let start = Instant::now();
     let tracks = match frame.input {
         Some(pb::frame::Input::Detections(d)) => {
-            d.items.into_iter().enumerate().map(|(i, d)| echo_track(i, d, width, frame.frame_index)).collect()
+            let tracks = d
+                .items
+                .iter()
+                .enumerate()
+                .map(|(i, det)| echo_track(i, det, previous.get(i), width, frame.frame_index))
+                .collect();
+            *previous = d.items;
+            tracks
         }
         _ => Vec::new(),
     };
@@ -80,7 +108,7 @@ impl TrackingService for EchoService {
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(32);
         tokio::spawn(async move {
-            let (mut session, mut width) = (String::new(), 1.0);
+            let (mut session, mut width, mut previous) = (String::new(), 1.0, Vec::new());
             while let Ok(Some(req)) = inbound.message().await {
                 let reply = match req.kind {
                     Some(track_request::Kind::Open(o)) => {
@@ -88,7 +116,7 @@ impl TrackingService for EchoService {
                         width = f64::from(o.width.max(1));
                         continue;
                     }
-                    Some(track_request::Kind::Frame(f)) => echo(f, &session, width),
+                    Some(track_request::Kind::Frame(f)) => echo(f, &session, width, &mut previous),
                     None => continue,
                 };
                 if tx.send(Ok(reply)).await.is_err() {
@@ -101,7 +129,9 @@ impl TrackingService for EchoService {
 
     async fn track_frame(&self, r: Request<pb::TrackFrameRequest>) -> Result<Response<pb::TrackResponse>, Status> {
         let r = r.into_inner();
-        Ok(Response::new(echo(r.frame.unwrap_or_default(), &r.session_id, 2048.0)))
+        // A unary call carries no geometry and no previous frame: a nominal
+        // width, and velocities of zero.
+        Ok(Response::new(echo(r.frame.unwrap_or_default(), &r.session_id, 2048.0, &mut Vec::new())))
     }
 
     async fn create_session(&self, _: Request<pb::CreateSessionRequest>) -> Result<Response<pb::Session>, Status> {

@@ -40,7 +40,8 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
     for e in edges.iter().filter(feasible) {
         component_of_root[root_of_row[e.row]] = HAS_EDGES;
     }
-    let mut start = vec![0usize];
+    let mut start = Vec::with_capacity(rows + 1);
+    start.push(0usize);
     for slot in component_of_root.iter_mut().filter(|c| **c == HAS_EDGES) {
         *slot = start.len() - 1;
         start.push(0);
@@ -59,10 +60,10 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
         next[k] += 1;
     }
 
-    let mut matches = Vec::new();
+    let mut matches = Vec::with_capacity(rows.min(cols));
     let mut local_row = vec![usize::MAX; rows];
     let mut local_col = vec![usize::MAX; cols];
-    let (mut row_ids, mut col_ids, mut cost) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut row_ids, mut col_ids, mut cost) = (Vec::with_capacity(rows), Vec::with_capacity(cols), Vec::new());
     for run in start.windows(2).map(|w| &grouped[w[0]..w[1]]) {
         if let [e] = run {
             matches.push((e.row, e.col));

@@ -92,24 +92,41 @@ impl CostModel {
     /// already computed for its window test.
     #[inline]
     fn pair_with_iou(&self, m: &Matrix, r: &Party, c: &Party, iou: f64, angle_apart: f64) -> f64 {
-        let c_hp = 1.0 - iou;
+        let embeddings = r.embedding.zip(c.embedding);
+        self.combine(m, 1.0 - iou, r.depth, c.depth, angle_apart, embeddings, c.score)
+    }
+
+    /// The cost from its terms, in the order of the module's formulas (the
+    /// windowed search and the dense reference must agree to the bit).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn combine(
+        &self,
+        m: &Matrix,
+        c_hp: f64,
+        row_depth: Option<f64>,
+        col_depth: Option<f64>,
+        angle_apart: f64,
+        embeddings: Option<(&[f32], &[f32])>,
+        col_score: f64,
+    ) -> f64 {
         if m.kind == CostKind::OverlapOnly {
             return c_hp;
         }
         let mut cost = c_hp;
-        if let (Some(norm), Some(dr), Some(dc)) = (m.depth_norm, r.depth, c.depth) {
+        if let (Some(norm), Some(dr), Some(dc)) = (m.depth_norm, row_depth, col_depth) {
             cost = (1.0 - self.lambda_z) * cost + self.lambda_z * (dr - dc).abs() / norm;
         }
         if self.lambda_theta > 0.0 {
             cost = (1.0 - self.lambda_theta) * cost + self.lambda_theta * angle_apart / PI;
         }
         if self.lambda_a > 0.0
-            && let (Some(er), Some(ec)) = (r.embedding, c.embedding)
+            && let Some((er, ec)) = embeddings
         {
             let cos: f32 = er.iter().zip(ec).map(|(a, b)| a * b).sum();
             cost = (1.0 - self.lambda_a) * cost + self.lambda_a * (1.0 - cos as f64) / 2.0;
         }
-        if self.fuse_score { 1.0 - (1.0 - cost) * c.score } else { cost }
+        if self.fuse_score { 1.0 - (1.0 - cost) * col_score } else { cost }
     }
 
     /// Largest |wrap(theta_i - theta_j)| at which a pair with zero overlap can
@@ -165,54 +182,60 @@ impl CostModel {
         // Columns sorted by longitude, with what the quick vertical test
         // needs stored beside the key so the scan stays in one cache line.
         let one = if self.measure.plus_one_pixel { 1.0 } else { 0.0 };
+        let any_embedding = rows.iter().any(|r| r.embedding.is_some()) && cols.iter().any(|c| c.embedding.is_some());
         let mut sorted: Vec<SortedColumn> = cols
             .iter()
             .enumerate()
             .map(|(index, c)| {
                 let (v_lo, v_hi) = c.footprint.vertical_extent();
-                SortedColumn { theta: c.theta, v_lo, v_hi, index }
+                SortedColumn { theta: c.theta, v_lo, v_hi, depth: c.depth, score: c.score, index }
             })
             .collect();
         sorted.sort_unstable_by(|a, b| a.theta.total_cmp(&b.theta));
 
-        // `overlap_reach`: beyond this longitude distance the boxes cannot
-        // overlap, so IoU is known to be 0 without computing it.
-        let visit = |r: usize, row_v: (f64, f64), overlap_reach: f64, column: &SortedColumn, edges: &mut Vec<Edge>| {
-            let row = &rows[r];
-            let angle_apart = wrap(row.theta - column.theta).abs();
-            let apart = row_v.1.min(column.v_hi) - row_v.0.max(column.v_lo) + one <= 0.0 || angle_apart > overlap_reach;
-            if apart && !zero_overlap_can_pass {
-                return;
-            }
-            let c = column.index;
-            let iou = if apart { 0.0 } else { self.measure.iou_of(&row.footprint, &cols[c].footprint) };
-            if iou == 0.0 && !zero_overlap_can_pass {
-                return;
-            }
-            let cost = self.pair_with_iou(&m, row, &cols[c], iou, angle_apart);
-            if cost <= tau {
-                edges.push(Edge { row: r, col: c, cost });
-            }
-        };
         if zero_overlap_can_pass {
             // Most pairs will be feasible: one allocation instead of doublings.
             edges.reserve(rows.len() * cols.len());
         }
         for (r, row) in rows.iter().enumerate() {
-            let row_v = row.footprint.vertical_extent();
+            let (row_v_lo, row_v_hi) = row.footprint.vertical_extent();
+            // `overlap_reach`: beyond this longitude distance the boxes cannot
+            // overlap, so IoU is known to be 0 without computing it.
             let overlap_reach = half(row) + max_col_half + plus_one + WINDOW_SLACK;
             let reach = overlap_reach.max(angle_reach + WINDOW_SLACK);
+            let mut spans: [&[SortedColumn]; 2] = [&[], &[]];
             if reach >= PI {
-                for column in &sorted {
-                    visit(r, row_v, overlap_reach, column, &mut edges);
+                spans[0] = &sorted;
+            } else {
+                for (span, (lo, hi)) in spans.iter_mut().zip(circular_window(row.theta, reach)) {
+                    let start = sorted.partition_point(|c| c.theta < lo);
+                    let end = sorted.partition_point(|c| c.theta <= hi);
+                    *span = &sorted[start..end];
                 }
-                continue;
             }
-            for (lo, hi) in circular_window(row.theta, reach) {
-                let start = sorted.partition_point(|c| c.theta < lo);
-                let end = sorted.partition_point(|c| c.theta <= hi);
-                for column in &sorted[start..end] {
-                    visit(r, row_v, overlap_reach, column, &mut edges);
+            // One loop body, inlined: on frames with depth nearly every pair
+            // is visited, and a call per pair cost more than the pair.
+            for column in spans.into_iter().flatten() {
+                let angle_apart = wrap(row.theta - column.theta).abs();
+                let apart =
+                    row_v_hi.min(column.v_hi) - row_v_lo.max(column.v_lo) + one <= 0.0 || angle_apart > overlap_reach;
+                if apart && !zero_overlap_can_pass {
+                    continue;
+                }
+                let c = column.index;
+                let cost = if apart && !any_embedding {
+                    // No overlap to compute and nothing to read beyond the
+                    // sorted column.
+                    self.combine(&m, 1.0, row.depth, column.depth, angle_apart, None, column.score)
+                } else {
+                    let iou = if apart { 0.0 } else { self.measure.iou_of(&row.footprint, &cols[c].footprint) };
+                    if iou == 0.0 && !zero_overlap_can_pass {
+                        continue;
+                    }
+                    self.pair_with_iou(&m, row, &cols[c], iou, angle_apart)
+                };
+                if cost <= tau {
+                    edges.push(Edge { row: r, col: c, cost });
                 }
             }
         }
@@ -231,6 +254,8 @@ struct SortedColumn {
     theta: f64,
     v_lo: f64,
     v_hi: f64,
+    depth: Option<f64>,
+    score: f64,
     index: usize,
 }
 

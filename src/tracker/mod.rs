@@ -157,8 +157,8 @@ impl Tracker {
         let (unconfirmed, pool) = self.unconfirmed_and_pool(&arena);
         self.predict(&mut arena, &pool, frames_elapsed);
 
-        let mut activated = Vec::new();
-        let mut refound = Vec::new();
+        let mut activated = Vec::with_capacity(arena.tracks.len() + detections.len());
+        let mut refound = Vec::with_capacity(arena.tracks.len() - arena.tracked_before);
 
         // Stage 1: the pool against high detections, full fused cost.
         let (matches, unmatched_pool, leftover_high) =
