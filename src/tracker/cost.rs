@@ -215,10 +215,14 @@ impl CostModel {
             }
             // One loop body, inlined: on frames with depth nearly every pair
             // is visited, and a call per pair cost more than the pair.
-            for column in spans.into_iter().flatten() {
+            for column in spans.iter().flat_map(|span| span.iter()) {
                 let angle_apart = wrap(row.theta - column.theta).abs();
-                let apart =
-                    row_v_hi.min(column.v_hi) - row_v_lo.max(column.v_lo) + one <= 0.0 || angle_apart > overlap_reach;
+                // Plain comparisons, not `f64::min`/`max`: the extents are
+                // finite (validated boxes), and the NaN handling of those is
+                // measurable in this loop.
+                let top = if row_v_hi < column.v_hi { row_v_hi } else { column.v_hi };
+                let bottom = if row_v_lo > column.v_lo { row_v_lo } else { column.v_lo };
+                let apart = top - bottom + one <= 0.0 || angle_apart > overlap_reach;
                 if apart && !zero_overlap_can_pass {
                     continue;
                 }
