@@ -122,12 +122,14 @@ pub fn assign_dense(rows: usize, cols: usize, cost: &[f64], tau: f64) -> Vec<(us
         }));
     }
     let assignment = hungarian(n, m, &weights);
-    let mut matches: Vec<(usize, usize)> = assignment
-        .into_iter()
-        .enumerate()
-        .map(|(i, j)| if transpose { (j, i) } else { (i, j) })
-        .filter(|&(r, c)| cost[r * cols + c] <= tau)
-        .collect();
+    let mut matches: Vec<(usize, usize)> = Vec::with_capacity(n);
+    matches.extend(
+        assignment
+            .into_iter()
+            .enumerate()
+            .map(|(i, j)| if transpose { (j, i) } else { (i, j) })
+            .filter(|&(r, c)| cost[r * cols + c] <= tau),
+    );
     matches.sort_unstable();
     matches
 }

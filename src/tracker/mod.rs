@@ -84,6 +84,15 @@ pub struct Tracker {
     embedding_dim: Option<usize>,
 }
 
+/// Collects into a vector of `capacity`: a filtered iterator gives no size
+/// hint, so a plain collect grows from empty, reallocating and copying
+/// several times per list in every step.
+fn collect_within<T>(capacity: usize, items: impl Iterator<Item = T>) -> Vec<T> {
+    let mut out = Vec::with_capacity(capacity);
+    out.extend(items);
+    out
+}
+
 /// The tracks of one step, addressed by index while the stages run.
 struct Arena {
     tracks: Vec<Track>,
@@ -128,7 +137,10 @@ impl Tracker {
     /// what that step returned: nothing has changed since).
     pub fn last_output(&self) -> Option<StepOutput> {
         let frame = self.last_frame?;
-        let tracks = self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)).collect();
+        let tracks = collect_within(
+            self.tracked.len(),
+            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
+        );
         Some(StepOutput { frame, tracks, removed: self.last_removed.clone() })
     }
 
@@ -167,8 +179,10 @@ impl Tracker {
 
         // Stage 2: still-unmatched Tracked tracks against low detections,
         // overlap alone; whoever stays unmatched is Lost.
-        let remaining: Vec<usize> =
-            unmatched_pool.into_iter().filter(|&i| arena.tracks[i].state == TrackState::Tracked).collect();
+        let remaining: Vec<usize> = collect_within(
+            unmatched_pool.len(),
+            unmatched_pool.into_iter().filter(|&i| arena.tracks[i].state == TrackState::Tracked),
+        );
         let (matches, still_unmatched, _) =
             self.associate(&arena, &remaining, detections, &low, CostKind::OverlapOnly, self.config.tau_second);
         self.apply_matches(&mut arena, detections, frame, &matches, &mut activated, &mut refound);
@@ -258,13 +272,14 @@ impl Tracker {
         let (tau_h, tau_l) = (self.config.tau_high, self.config.tau_low);
         let strict = self.config.strict_high_threshold;
         let is_high = |s: f64| if strict { s > tau_h } else { s >= tau_h };
-        let high = (0..detections.len()).filter(|&i| is_high(detections[i].score)).collect();
-        let low = (0..detections.len())
-            .filter(|&i| {
+        let high = collect_within(detections.len(), (0..detections.len()).filter(|&i| is_high(detections[i].score)));
+        let low = collect_within(
+            detections.len(),
+            (0..detections.len()).filter(|&i| {
                 let s = detections[i].score;
                 s > tau_l && s < tau_h
-            })
-            .collect();
+            }),
+        );
         (high, low)
     }
 
@@ -272,8 +287,8 @@ impl Tracker {
     /// order, then the Lost tracks.
     fn unconfirmed_and_pool(&self, arena: &Arena) -> (Vec<usize>, Vec<usize>) {
         let (tracked, lost) = (0..arena.tracked_before, arena.tracked_before..arena.tracks.len());
-        let unconfirmed = tracked.clone().filter(|&i| !arena.tracks[i].is_activated).collect();
-        let pool = tracked.filter(|&i| arena.tracks[i].is_activated).chain(lost).collect();
+        let unconfirmed = collect_within(tracked.len(), tracked.clone().filter(|&i| !arena.tracks[i].is_activated));
+        let pool = collect_within(arena.tracks.len(), tracked.filter(|&i| arena.tracks[i].is_activated).chain(lost));
         (unconfirmed, pool)
     }
 
@@ -315,6 +330,7 @@ impl Tracker {
         let local = assign::assign_sparse(rows.len(), cols.len(), &edges, tau);
         let mut row_used = vec![false; rows.len()];
         let mut col_used = vec![false; cols.len()];
+        let local_len = local.len();
         let matches = local
             .into_iter()
             .map(|(r, c)| {
@@ -323,8 +339,10 @@ impl Tracker {
                 (rows[r], cols[c])
             })
             .collect();
-        let unmatched_rows = (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]).collect();
-        let unmatched_cols = (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]).collect();
+        let unmatched_rows =
+            collect_within(rows.len() - local_len, (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]));
+        let unmatched_cols =
+            collect_within(cols.len() - local_len, (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]));
         (matches, unmatched_rows, unmatched_cols)
     }
 
@@ -449,16 +467,20 @@ impl Tracker {
         newly_lost: &[usize],
         frame: u64,
     ) -> (Vec<usize>, Vec<usize>) {
-        let mut tracked: Vec<usize> =
-            (0..arena.tracked_before).filter(|&i| arena.tracks[i].state == TrackState::Tracked).collect();
+        let mut tracked: Vec<usize> = collect_within(
+            arena.tracks.len(),
+            (0..arena.tracked_before).filter(|&i| arena.tracks[i].state == TrackState::Tracked),
+        );
         tracked.extend(activated.iter().copied().filter(|&i| i >= arena.existing));
         tracked.extend(refound.iter().copied());
         let removed_earlier = |i: usize| arena.tracks[i].first_removed_frame.get().is_some_and(|f| f < frame);
-        let lost = (arena.tracked_before..arena.existing)
-            .filter(|&i| arena.tracks[i].state != TrackState::Tracked)
-            .chain(newly_lost.iter().copied())
-            .filter(|&i| !removed_earlier(i))
-            .collect();
+        let lost = collect_within(
+            arena.existing - arena.tracked_before + newly_lost.len(),
+            (arena.tracked_before..arena.existing)
+                .filter(|&i| arena.tracks[i].state != TrackState::Tracked)
+                .chain(newly_lost.iter().copied())
+                .filter(|&i| !removed_earlier(i)),
+        );
         (tracked, lost)
     }
 
@@ -499,7 +521,10 @@ impl Tracker {
         self.lost = lost.iter().map(|&i| slots[i].take().expect("a track is in one list")).collect();
         let removed: Vec<u64> = slots.into_iter().flatten().filter(|t| t.is_activated).map(|t| t.id).collect();
         self.last_removed.clone_from(&removed);
-        let tracks = self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)).collect();
+        let tracks = collect_within(
+            self.tracked.len(),
+            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
+        );
         StepOutput { frame, tracks, removed }
     }
 
