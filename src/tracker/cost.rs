@@ -213,31 +213,38 @@ impl CostModel {
                     *span = &sorted[start..end];
                 }
             }
-            // One loop body, inlined: on frames with depth nearly every pair
-            // is visited, and a call per pair cost more than the pair.
+            // Loop bodies inlined: on frames with depth nearly every pair is
+            // visited, and a call per pair cost more than the pair.
+            if zero_overlap_can_pass && !any_embedding {
+                // Every visited pair is a candidate: no early exits, and for
+                // pairs that cannot overlap nothing to read beyond the sorted
+                // column.
+                for column in spans.iter().flat_map(|span| span.iter()) {
+                    let angle_apart = wrap(row.theta - column.theta).abs();
+                    let c_hp = if overlap_possible(row_v_lo, row_v_hi, column, one, angle_apart, overlap_reach) {
+                        1.0 - self.measure.iou_of(&row.footprint, &cols[column.index].footprint)
+                    } else {
+                        1.0
+                    };
+                    let cost = self.combine(&m, c_hp, row.depth, column.depth, angle_apart, None, column.score);
+                    if cost <= tau {
+                        edges.push(Edge { row: r, col: column.index, cost });
+                    }
+                }
+                continue;
+            }
             for column in spans.iter().flat_map(|span| span.iter()) {
                 let angle_apart = wrap(row.theta - column.theta).abs();
-                // Plain comparisons, not `f64::min`/`max`: the extents are
-                // finite (validated boxes), and the NaN handling of those is
-                // measurable in this loop.
-                let top = if row_v_hi < column.v_hi { row_v_hi } else { column.v_hi };
-                let bottom = if row_v_lo > column.v_lo { row_v_lo } else { column.v_lo };
-                let apart = top - bottom + one <= 0.0 || angle_apart > overlap_reach;
+                let apart = !overlap_possible(row_v_lo, row_v_hi, column, one, angle_apart, overlap_reach);
                 if apart && !zero_overlap_can_pass {
                     continue;
                 }
                 let c = column.index;
-                let cost = if apart && !any_embedding {
-                    // No overlap to compute and nothing to read beyond the
-                    // sorted column.
-                    self.combine(&m, 1.0, row.depth, column.depth, angle_apart, None, column.score)
-                } else {
-                    let iou = if apart { 0.0 } else { self.measure.iou_of(&row.footprint, &cols[c].footprint) };
-                    if iou == 0.0 && !zero_overlap_can_pass {
-                        continue;
-                    }
-                    self.pair_with_iou(&m, row, &cols[c], iou, angle_apart)
-                };
+                let iou = if apart { 0.0 } else { self.measure.iou_of(&row.footprint, &cols[c].footprint) };
+                if iou == 0.0 && !zero_overlap_can_pass {
+                    continue;
+                }
+                let cost = self.pair_with_iou(&m, row, &cols[c], iou, angle_apart);
                 if cost <= tau {
                     edges.push(Edge { row: r, col: c, cost });
                 }
@@ -252,6 +259,24 @@ impl CostModel {
         let m = self.prepare(kind, rows, cols);
         rows.iter().flat_map(|r| cols.iter().map(|c| self.pair(&m, r, c)).collect::<Vec<_>>()).collect()
     }
+}
+
+/// Whether the boxes can overlap: their vertical extents meet and their
+/// longitudes are within `overlap_reach`. Plain comparisons, not
+/// `f64::min`/`max`: the extents are finite (validated boxes), and the NaN
+/// handling of those was measurable in the pair loop.
+#[inline(always)]
+fn overlap_possible(
+    row_v_lo: f64,
+    row_v_hi: f64,
+    column: &SortedColumn,
+    one: f64,
+    angle_apart: f64,
+    overlap_reach: f64,
+) -> bool {
+    let top = if row_v_hi < column.v_hi { row_v_hi } else { column.v_hi };
+    let bottom = if row_v_lo > column.v_lo { row_v_lo } else { column.v_lo };
+    top - bottom + one > 0.0 && angle_apart <= overlap_reach
 }
 
 struct SortedColumn {
