@@ -91,9 +91,9 @@ pub struct ServiceBenchRow {
     pub round_p50_overheads_us: Vec<i64>,
 }
 
-fn median<T: Copy + PartialOrd>(values: &[T]) -> T {
+fn median(values: &[i64]) -> i64 {
     let mut sorted = values.to_vec();
-    sorted.sort_by(|a, b| a.partial_cmp(b).expect("no NaN"));
+    sorted.sort_unstable();
     sorted[sorted.len() / 2]
 }
 
@@ -152,12 +152,13 @@ pub async fn service(
         let round_ratios: Vec<f64> = pairs.iter().map(|(s, e)| s.frames_per_second / e.frames_per_second).collect();
         let round_p50_overheads_us: Vec<i64> =
             pairs.iter().map(|(s, e)| s.latency_us.p50 as i64 - e.latency_us.p50 as i64).collect();
-        let throughput_ratio = median(&round_ratios);
-        let (service, echo) = pairs
-            .iter()
-            .find(|(s, e)| s.frames_per_second / e.frames_per_second == throughput_ratio)
-            .cloned()
-            .expect("the median is one of the rounds");
+        // The round whose ratio is the median; a NaN ratio (a round that
+        // answered nothing on either side) sorts as equal instead of panicking.
+        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        order.sort_by(|&a, &b| round_ratios[a].partial_cmp(&round_ratios[b]).unwrap_or(std::cmp::Ordering::Equal));
+        let middle = order[order.len() / 2];
+        let throughput_ratio = round_ratios[middle];
+        let (service, echo) = pairs[middle].clone();
         rows.push(ServiceBenchRow {
             sessions: n,
             service,
