@@ -83,33 +83,43 @@ impl LoadReport {
     }
 }
 
-/// K boxes walking across the panorama, the same for every session, as the
-/// tracker takes them (`benches/tracker_step.rs` times the tracker alone on
-/// exactly this stream).
-pub fn synthetic_detections(frame_index: u64, detections: usize, width: u32, height: u32) -> Vec<Detection> {
+/// K boxes walking across the panorama, the same for every session: box,
+/// score and depth of each.
+fn synthetic_boxes(
+    frame_index: u64,
+    detections: usize,
+    width: u32,
+    height: u32,
+) -> impl Iterator<Item = (BBox, f64, f64)> {
     let (w, h) = (width as f64, height as f64);
-    (0..detections)
-        .map(|k| {
-            let lane = k as f64;
-            let xc = (lane * w / detections.max(1) as f64 + (1.0 + lane % 3.0) * frame_index as f64).rem_euclid(w);
-            let bh = 0.2 * h;
-            let y = (lane * 37.0).rem_euclid(h - bh);
-            let score = 0.6 + 0.39 * ((lane * 0.7 + frame_index as f64 * 0.1).sin() * 0.5 + 0.5);
-            // People at distinct distances, as in a real scene; equal
-            // depths would let far-apart boxes match on depth alone.
-            Detection::new(BBox::new(xc - 0.2 * bh, y, 0.4 * bh, bh), score).with_depth(1.5 + 0.37 * lane)
-        })
+    (0..detections).map(move |k| {
+        let lane = k as f64;
+        let xc = (lane * w / detections.max(1) as f64 + (1.0 + lane % 3.0) * frame_index as f64).rem_euclid(w);
+        let bh = 0.2 * h;
+        let y = (lane * 37.0).rem_euclid(h - bh);
+        let score = 0.6 + 0.39 * ((lane * 0.7 + frame_index as f64 * 0.1).sin() * 0.5 + 0.5);
+        // People at distinct distances, as in a real scene; equal depths
+        // would let far-apart boxes match on depth alone.
+        (BBox::new(xc - 0.2 * bh, y, 0.4 * bh, bh), score, 1.5 + 0.37 * lane)
+    })
+}
+
+/// The loadgen stream as the tracker takes it (`benches/tracker_step.rs` and
+/// `bench speed --scene service` time the tracker alone on it).
+pub fn synthetic_detections(frame_index: u64, detections: usize, width: u32, height: u32) -> Vec<Detection> {
+    synthetic_boxes(frame_index, detections, width, height)
+        .map(|(b, score, depth)| Detection::new(b, score).with_depth(depth))
         .collect()
 }
 
-/// [`synthetic_detections`] as the wire carries them.
+/// The loadgen stream as the wire carries it, built directly: the client's
+/// cost is part of both sides of `bench service`.
 pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: u32) -> pb::Frame {
-    let items = synthetic_detections(frame_index, detections, width, height)
-        .into_iter()
-        .map(|d| pb::Detection {
-            r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
-            score: d.score,
-            depth: d.depth,
+    let items = synthetic_boxes(frame_index, detections, width, height)
+        .map(|(b, score, depth)| pb::Detection {
+            r#box: Some(pb::Box { x: b.x, y: b.y, w: b.w, h: b.h }),
+            score,
+            depth: Some(depth),
             class_id: None,
             embedding: Vec::new(),
         })

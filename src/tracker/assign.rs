@@ -21,57 +21,30 @@ pub struct Edge {
 /// Matches as `(row, col)` in ascending row order, the order ByteTrack's
 /// `linear_assignment` returns them in.
 pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<(usize, usize)> {
-    let feasible = |e: &&Edge| e.cost <= tau;
-    if !edges.iter().any(|e| e.cost <= tau) {
+    let mut edges: Vec<Edge> = edges.iter().copied().filter(|e| e.cost <= tau).collect();
+    if edges.is_empty() {
         return Vec::new();
     }
     let mut components = UnionFind::new(rows + cols);
-    for e in edges.iter().filter(feasible) {
+    for e in &edges {
         components.union(e.row, rows + e.col);
     }
-    // Component ids in ascending order of their root (the smallest node),
-    // and edges grouped by component in their given order: a counting sort,
-    // linear where sorting the edges by root was the step's largest cost on
-    // frames whose pairs are nearly all feasible.
-    const NO_EDGES: usize = usize::MAX;
-    const HAS_EDGES: usize = usize::MAX - 1;
-    let root_of_row: Vec<usize> = (0..rows).map(|r| components.find(r)).collect();
-    let mut component_of_root = vec![NO_EDGES; rows + cols];
-    for e in edges.iter().filter(feasible) {
-        component_of_root[root_of_row[e.row]] = HAS_EDGES;
-    }
-    let mut start = Vec::with_capacity(rows + 1);
-    start.push(0usize);
-    for slot in component_of_root.iter_mut().filter(|c| **c == HAS_EDGES) {
-        *slot = start.len() - 1;
-        start.push(0);
-    }
-    for e in edges.iter().filter(feasible) {
-        start[component_of_root[root_of_row[e.row]] + 1] += 1;
-    }
-    for k in 1..start.len() {
-        start[k] += start[k - 1];
-    }
-    let mut next = start.clone();
-    let mut grouped = vec![Edge { row: 0, col: 0, cost: 0.0 }; *start.last().expect("starts at 0")];
-    for e in edges.iter().filter(feasible) {
-        let k = component_of_root[root_of_row[e.row]];
-        grouped[next[k]] = *e;
-        next[k] += 1;
-    }
+    // Edges of one component become one contiguous run.
+    let mut keyed: Vec<(usize, Edge)> = edges.drain(..).map(|e| (components.find(e.row), e)).collect();
+    keyed.sort_by_key(|(root, _)| *root);
 
     let mut matches = Vec::with_capacity(rows.min(cols));
     let mut local_row = vec![usize::MAX; rows];
     let mut local_col = vec![usize::MAX; cols];
-    let (mut row_ids, mut col_ids, mut cost) = (Vec::with_capacity(rows), Vec::with_capacity(cols), Vec::new());
-    for run in start.windows(2).map(|w| &grouped[w[0]..w[1]]) {
-        if let [e] = run {
+    let (mut row_ids, mut col_ids, mut cost) = (Vec::new(), Vec::new(), Vec::new());
+    for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+        if let [(_, e)] = run {
             matches.push((e.row, e.col));
             continue;
         }
         row_ids.clear();
         col_ids.clear();
-        for e in run {
+        for (_, e) in run {
             if local_row[e.row] == usize::MAX {
                 local_row[e.row] = row_ids.len();
                 row_ids.push(e.row);
@@ -83,7 +56,7 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
         }
         cost.clear();
         cost.resize(row_ids.len() * col_ids.len(), f64::INFINITY);
-        for e in run {
+        for (_, e) in run {
             cost[local_row[e.row] * col_ids.len() + local_col[e.col]] = e.cost;
         }
         for (r, c) in assign_dense(row_ids.len(), col_ids.len(), &cost, tau) {
@@ -113,15 +86,12 @@ pub fn assign_dense(rows: usize, cols: usize, cost: &[f64], tau: f64) -> Vec<(us
     // its feasible pairs, with the same objective.
     let transpose = rows > cols;
     let (n, m) = if transpose { (cols, rows) } else { (rows, cols) };
-    // The solver reads each weight many times: computed once, row-major.
-    let mut weights = Vec::with_capacity(n * m);
-    for i in 0..n {
-        weights.extend((0..m).map(|j| {
-            let c = if transpose { cost[j * cols + i] } else { cost[i * cols + j] };
-            if c <= tau { c - tau } else { 0.0 }
-        }));
-    }
-    let assignment = hungarian(n, m, &weights);
+    let weight = |i: usize, j: usize| {
+        let c = if transpose { cost[j * cols + i] } else { cost[i * cols + j] };
+        if c <= tau { c - tau } else { 0.0 }
+    };
+    let assignment = hungarian(n, m, weight);
+    // Sized up front: a filtered collect grows from empty.
     let mut matches: Vec<(usize, usize)> = Vec::with_capacity(n);
     matches.extend(
         assignment
@@ -137,7 +107,7 @@ pub fn assign_dense(rows: usize, cols: usize, cost: &[f64], tau: f64) -> Vec<(us
 /// Minimum-cost assignment of each of `n` rows to a distinct one of `m >= n`
 /// columns (shortest augmenting paths with potentials, O(n^2 m)).
 /// Returns the column of each row.
-fn hungarian(n: usize, m: usize, weights: &[f64]) -> Vec<usize> {
+fn hungarian(n: usize, m: usize, weight: impl Fn(usize, usize) -> f64) -> Vec<usize> {
     debug_assert!(n <= m);
     // 1-based with column 0 as the virtual start, as in the textbook algorithm.
     let mut u = vec![0.0f64; n + 1];
@@ -156,10 +126,9 @@ fn hungarian(n: usize, m: usize, weights: &[f64]) -> Vec<usize> {
             let i0 = row_of_col[j0];
             let mut delta = f64::INFINITY;
             let mut j1 = 0usize;
-            let row = &weights[(i0 - 1) * m..i0 * m];
             for j in 1..=m {
                 if !used[j] {
-                    let reduced = row[j - 1] - u[i0] - v[j];
+                    let reduced = weight(i0 - 1, j - 1) - u[i0] - v[j];
                     if reduced < min_to[j] {
                         min_to[j] = reduced;
                         way[j] = j0;

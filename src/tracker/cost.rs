@@ -132,7 +132,7 @@ impl CostModel {
     /// Largest |wrap(theta_i - theta_j)| at which a pair with zero overlap can
     /// still have cost <= tau; `None` when no zero-overlap pair can, `Some(pi)`
     /// or more when any angle can.
-    fn zero_overlap_angle_reach(&self, m: &Matrix, rows: &[Party], cols: &[Party], tau: f64) -> Option<f64> {
+    fn zero_overlap_angle_reach(&self, m: &Matrix, cols: &[Party], any_embedding: bool, tau: f64) -> Option<f64> {
         if m.kind == CostKind::OverlapOnly {
             return (tau >= 1.0).then_some(PI);
         }
@@ -143,7 +143,6 @@ impl CostModel {
         // Largest pre-fusion cost that fuses to <= tau.
         let budget = 1.0 - (1.0 - tau) / max_score;
         let lambda_z = if m.depth_norm.is_some() { self.lambda_z } else { 0.0 };
-        let any_embedding = rows.iter().any(|r| r.embedding.is_some()) && cols.iter().any(|c| c.embedding.is_some());
         let lambda_a = if any_embedding { self.lambda_a } else { 0.0 };
         if lambda_a >= 1.0 {
             return Some(PI);
@@ -169,7 +168,8 @@ impl CostModel {
             return edges;
         }
         let m = self.prepare(kind, rows, cols);
-        let zero_overlap_reach = self.zero_overlap_angle_reach(&m, rows, cols, tau);
+        let any_embedding = rows.iter().any(|r| r.embedding.is_some()) && cols.iter().any(|c| c.embedding.is_some());
+        let zero_overlap_reach = self.zero_overlap_angle_reach(&m, cols, any_embedding, tau);
         let zero_overlap_can_pass = zero_overlap_reach.is_some();
         let angle_reach = zero_overlap_reach.unwrap_or(0.0);
         let periodic = self.measure.kind.is_periodic();
@@ -182,7 +182,6 @@ impl CostModel {
         // Columns sorted by longitude, with what the quick vertical test
         // needs stored beside the key so the scan stays in one cache line.
         let one = if self.measure.plus_one_pixel { 1.0 } else { 0.0 };
-        let any_embedding = rows.iter().any(|r| r.embedding.is_some()) && cols.iter().any(|c| c.embedding.is_some());
         let mut sorted: Vec<SortedColumn> = cols
             .iter()
             .enumerate()
