@@ -87,5 +87,10 @@ async fn every_row_reports_its_rounds_and_their_median() {
         assert!(r.service.errors.is_empty() && r.echo.errors.is_empty(), "{:?} {:?}", r.service.errors, r.echo.errors);
         assert_eq!(r.service.frames_answered, r.service.frames_sent);
         assert_eq!(r.echo.frames_answered, r.echo.frames_sent);
+        // The server's own time, read from its responses, lies inside the
+        // round trip and holds the tracker's.
+        let (server, round_trip) = (&r.service.server_us, &r.service.latency_us);
+        assert!(server.server_mean > 0.0 && server.server_mean <= round_trip.mean, "{server:?} {round_trip:?}");
+        assert!(server.tracker_mean <= server.server_mean, "{server:?}");
     }
 }

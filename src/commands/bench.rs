@@ -176,12 +176,12 @@ pub async fn service(
 
 pub fn service_table(rows: &[ServiceBenchRow]) -> String {
     let mut s = String::from(
-        "| sessions | service frames/s | echo frames/s | ratio (median) | service p50 us | echo p50 us | p50 overhead us (median) | service p99 us | echo p99 us | ratios by round |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| sessions | service frames/s | echo frames/s | ratio (median) | service p50 us | echo p50 us | p50 overhead us (median) | service in-server p50 us (tracker) | service p99 us | echo p99 us | ratios by round |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let by_round: Vec<String> = r.round_ratios.iter().map(|v| format!("{v:.2}")).collect();
         s.push_str(&format!(
-            "| {} | {:.0} | {:.0} | {:.2} | {} | {} | {:+} | {} | {} | {} |\n",
+            "| {} | {:.0} | {:.0} | {:.2} | {} | {} | {:+} | {} ({}) | {} | {} | {} |\n",
             r.sessions,
             r.service.frames_per_second,
             r.echo.frames_per_second,
@@ -189,6 +189,8 @@ pub fn service_table(rows: &[ServiceBenchRow]) -> String {
             r.service.latency_us.p50,
             r.echo.latency_us.p50,
             r.p50_overhead_us,
+            r.service.server_us.server_p50,
+            r.service.server_us.tracker_p50,
             r.service.latency_us.p99,
             r.echo.latency_us.p99,
             by_round.join(" ")

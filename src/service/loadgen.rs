@@ -45,7 +45,19 @@ pub struct LoadReport {
     pub seconds: f64,
     pub frames_per_second: f64,
     pub latency_us: LatencyUs,
+    /// What the server reported inside its responses (`timings`): its own
+    /// time per frame and the tracker's part of it, so that a round trip
+    /// splits into the server's work and everything around it.
+    pub server_us: ServerTimingsUs,
     pub errors: BTreeMap<String, u64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ServerTimingsUs {
+    pub server_p50: u64,
+    pub server_mean: f64,
+    pub tracker_p50: u64,
+    pub tracker_mean: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -73,6 +85,13 @@ impl LoadReport {
             self.latency_us.max,
             self.latency_us.mean
         );
+        s.push_str(&format!(
+            "server-side us: p50 {}  mean {:.1}  (tracker p50 {}  mean {:.1})\n",
+            self.server_us.server_p50,
+            self.server_us.server_mean,
+            self.server_us.tracker_p50,
+            self.server_us.tracker_mean
+        ));
         if self.errors.is_empty() {
             s.push_str("errors: none\n");
         } else {
@@ -144,13 +163,19 @@ async fn connect(target: &str) -> Result<Channel> {
 
 struct SessionOutcome {
     latencies: Vec<u64>,
+    /// `(server_us, tracker_us)` of each answered frame.
+    server_timings: Vec<(u64, u64)>,
     sent: u64,
     errors: BTreeMap<String, u64>,
 }
 
 async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> SessionOutcome {
-    let mut outcome =
-        SessionOutcome { latencies: Vec::with_capacity(options.frames as usize), sent: 0, errors: BTreeMap::new() };
+    let mut outcome = SessionOutcome {
+        latencies: Vec::with_capacity(options.frames as usize),
+        server_timings: Vec::with_capacity(options.frames as usize),
+        sent: 0,
+        errors: BTreeMap::new(),
+    };
     let mut client = TrackingServiceClient::new(channel).max_decoding_message_size(64 << 20);
     let (tx, rx) = mpsc::channel(4);
     let open = pb::SessionOpen {
@@ -194,6 +219,9 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
         match responses.message().await {
             Ok(Some(r)) => {
                 outcome.latencies.push(sent_at.elapsed().as_micros() as u64);
+                if let Some(t) = &r.timings {
+                    outcome.server_timings.push((t.server_us, t.tracker_us));
+                }
                 if let Some(e) = r.error {
                     *outcome.errors.entry(e.code).or_default() += 1;
                 }
@@ -239,6 +267,8 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
         .map(|i| tokio::spawn(run_session(channels[i % connections].clone(), options.clone(), i)))
         .collect();
     let mut histogram = Histogram::<u64>::new(3).expect("valid precision");
+    let mut server_histogram = Histogram::<u64>::new(3).expect("valid precision");
+    let mut tracker_histogram = Histogram::<u64>::new(3).expect("valid precision");
     let mut errors = BTreeMap::new();
     let mut sent = 0;
     for t in tasks {
@@ -246,6 +276,11 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
         sent += outcome.sent;
         for l in outcome.latencies {
             histogram.record(l.max(1)).expect("latency fits");
+        }
+        for (server, tracker) in outcome.server_timings {
+            // Saturating: a server's figures are not trusted to fit.
+            server_histogram.saturating_record(server);
+            tracker_histogram.saturating_record(tracker);
         }
         for (k, v) in outcome.errors {
             *errors.entry(k).or_default() += v;
@@ -266,6 +301,12 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
             p99: histogram.value_at_quantile(0.99),
             max: histogram.max(),
             mean: histogram.mean(),
+        },
+        server_us: ServerTimingsUs {
+            server_p50: server_histogram.value_at_quantile(0.5),
+            server_mean: server_histogram.mean(),
+            tracker_p50: tracker_histogram.value_at_quantile(0.5),
+            tracker_mean: tracker_histogram.mean(),
         },
         errors,
     })

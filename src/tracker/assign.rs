@@ -21,6 +21,9 @@ pub struct Edge {
 /// Matches as `(row, col)` in ascending row order, the order ByteTrack's
 /// `linear_assignment` returns them in.
 pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<(usize, usize)> {
+    if let Some(matches) = distinct_row_minima(rows, cols, edges, tau) {
+        return matches;
+    }
     let mut edges: Vec<Edge> = edges.iter().copied().filter(|e| e.cost <= tau).collect();
     if edges.is_empty() {
         return Vec::new();
@@ -71,6 +74,44 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
     }
     matches.sort_unstable();
     matches
+}
+
+/// The frame-to-frame common case, solved without the components and the
+/// cubic solver: every row's cheapest feasible pair is strictly cheaper than
+/// its other pairs and than tau, and no two rows want the same column. Then
+/// those pairs are the one optimal matching: a row adds either nothing (0) or
+/// one of its pairs (`c - tau`), so no matching goes below the sum of the rows'
+/// strictly negative minima, and only this one reaches it. An exact solver
+/// would return it too; any tie, or two rows after one column, returns `None`
+/// and the full solver decides.
+fn distinct_row_minima(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Option<Vec<(usize, usize)>> {
+    // (cheapest cost, its column, second cheapest cost) per row.
+    let mut best = vec![(f64::INFINITY, usize::MAX, f64::INFINITY); rows];
+    for e in edges {
+        // Negated so that a NaN cost is skipped, as the full solver skips it.
+        if !(e.cost <= tau) {
+            continue;
+        }
+        let b = &mut best[e.row];
+        if e.cost < b.0 {
+            *b = (e.cost, e.col, b.0);
+        } else if e.cost < b.2 {
+            b.2 = e.cost;
+        }
+    }
+    let mut column_taken = vec![false; cols];
+    let mut matches = Vec::with_capacity(rows.min(cols));
+    for (row, &(cheapest, col, second)) in best.iter().enumerate() {
+        if col == usize::MAX {
+            // No feasible pair: unmatched in every solution.
+            continue;
+        }
+        if !(cheapest < tau && cheapest < second) || std::mem::replace(&mut column_taken[col], true) {
+            return None;
+        }
+        matches.push((row, col));
+    }
+    Some(matches)
 }
 
 /// Dense version over a row-major `rows x cols` matrix; infeasible entries may
@@ -258,6 +299,78 @@ mod tests {
             let got = objective(&matches, &cost, cols, tau);
             assert!((got - best).abs() < 1e-9, "{rows}x{cols} tau {tau}: {got} vs {best}, {cost:?}");
         }
+    }
+
+    /// The cubic solver on the whole matrix, the shortcut's reference.
+    fn dense_from_edges(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<(usize, usize)> {
+        let mut cost = vec![f64::INFINITY; rows * cols];
+        for e in edges {
+            cost[e.row * cols + e.col] = e.cost;
+        }
+        assign_dense(rows, cols, &cost, tau)
+    }
+
+    #[test]
+    fn distinct_row_minima_is_the_unique_optimum_or_declines() {
+        let mut rng = ChaCha8Rng::seed_from_u64(19);
+        let (mut taken, mut declined) = (0, 0);
+        for trial in 0..4000 {
+            let rows = rng.random_range(0..7);
+            let cols = rng.random_range(0..7);
+            let tau = 0.8;
+            // Costs on a coarse grid in some trials, so that exact ties and
+            // pairs at exactly tau occur; near-diagonal costs in others, the
+            // shape of a tracked frame, so that the shortcut fires often.
+            let coarse = trial % 3 == 0;
+            let mut edges = Vec::new();
+            for r in 0..rows {
+                for c in 0..cols {
+                    let w = if coarse {
+                        f64::from(rng.random_range(0..6u8)) * 0.2
+                    } else if r == c {
+                        rng.random_range(0.0..0.5)
+                    } else {
+                        rng.random_range(0.3..1.2)
+                    };
+                    if w <= tau && rng.random_bool(0.8) {
+                        edges.push(Edge { row: r, col: c, cost: w });
+                    }
+                }
+            }
+            let full = dense_from_edges(rows, cols, &edges, tau);
+            match distinct_row_minima(rows, cols, &edges, tau) {
+                Some(quick) => {
+                    taken += 1;
+                    assert_eq!(quick, full, "trial {trial}: {edges:?}");
+                }
+                None => declined += 1,
+            }
+            // Where it declines, the components decide: the same optimum,
+            // though with exact ties not always the same pairs as the dense solve.
+            let mut cost = vec![f64::INFINITY; rows * cols];
+            for e in &edges {
+                cost[e.row * cols + e.col] = e.cost;
+            }
+            let sparse = assign_sparse(rows, cols, &edges, tau);
+            check_valid(&sparse, &cost, cols, tau);
+            let (a, b) = (objective(&sparse, &cost, cols, tau), objective(&full, &cost, cols, tau));
+            assert!((a - b).abs() < 1e-9, "trial {trial}: {a} vs {b}");
+        }
+        assert!(taken > 500 && declined > 500, "both paths exercised: {taken} taken, {declined} declined");
+    }
+
+    #[test]
+    fn shortcut_declines_ties_shared_columns_and_pairs_at_tau() {
+        let e = |row, col, cost| Edge { row, col, cost };
+        // two rows whose cheapest pair is the same column
+        assert_eq!(distinct_row_minima(2, 2, &[e(0, 0, 0.1), e(1, 0, 0.2), e(1, 1, 0.3)], 0.8), None);
+        // a row with two equally cheap pairs
+        assert_eq!(distinct_row_minima(1, 2, &[e(0, 0, 0.4), e(0, 1, 0.4)], 0.8), None);
+        // a cheapest pair at exactly tau is worth as much as no pair
+        assert_eq!(distinct_row_minima(1, 1, &[e(0, 0, 0.8)], 0.8), None);
+        // pairs over tau and NaN are ignored, rows without pairs stay unmatched
+        let edges = [e(0, 1, 0.2), e(0, 0, 0.9), e(0, 0, f64::NAN), e(2, 0, 0.5)];
+        assert_eq!(distinct_row_minima(3, 2, &edges, 0.8), Some(vec![(0, 1), (2, 0)]));
     }
 
     #[test]
