@@ -88,8 +88,8 @@ fn distinct_row_minima(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Op
     // (cheapest cost, its column, second cheapest cost) per row.
     let mut best = vec![(f64::INFINITY, usize::MAX, f64::INFINITY); rows];
     for e in edges {
-        // Negated so that a NaN cost is skipped, as the full solver skips it.
-        if !(e.cost <= tau) {
+        // A NaN cost is skipped, as the full solver's `cost <= tau` skips it.
+        if e.cost.is_nan() || e.cost > tau {
             continue;
         }
         let b = &mut best[e.row];
@@ -106,7 +106,8 @@ fn distinct_row_minima(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Op
             // No feasible pair: unmatched in every solution.
             continue;
         }
-        if !(cheapest < tau && cheapest < second) || std::mem::replace(&mut column_taken[col], true) {
+        // Costs here are never NaN, so `>=` is the negation of `<`.
+        if cheapest >= tau || cheapest >= second || std::mem::replace(&mut column_taken[col], true) {
             return None;
         }
         matches.push((row, col));
