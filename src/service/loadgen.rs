@@ -250,6 +250,27 @@ pub fn load_images(dir: &std::path::Path) -> Result<Vec<pb::Image>> {
         .collect()
 }
 
+/// p50 and mean of the `(server_us, tracker_us)` pairs the responses carried.
+fn summarize_server_timings(timings: &[(u64, u64)]) -> ServerTimingsUs {
+    let mut server = Histogram::<u64>::new(3).expect("valid precision");
+    let mut tracker = Histogram::<u64>::new(3).expect("valid precision");
+    // A server's figures are not trusted to fit: clamped to about 13 days,
+    // well inside what an auto-resizing histogram holds (`saturating_record`
+    // would not resize, and would count every figure past its first range as
+    // its top, 2 us).
+    const MOST_US: u64 = 1 << 40;
+    for &(s, t) in timings {
+        server.record(s.min(MOST_US)).expect("clamped figure fits");
+        tracker.record(t.min(MOST_US)).expect("clamped figure fits");
+    }
+    ServerTimingsUs {
+        server_p50: server.value_at_quantile(0.5),
+        server_mean: server.mean(),
+        tracker_p50: tracker.value_at_quantile(0.5),
+        tracker_mean: tracker.mean(),
+    }
+}
+
 /// Runs the load and returns the report.
 pub async fn run(options: LoadOptions) -> Result<LoadReport> {
     if options.sessions == 0 || options.frames == 0 {
@@ -267,8 +288,7 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
         .map(|i| tokio::spawn(run_session(channels[i % connections].clone(), options.clone(), i)))
         .collect();
     let mut histogram = Histogram::<u64>::new(3).expect("valid precision");
-    let mut server_histogram = Histogram::<u64>::new(3).expect("valid precision");
-    let mut tracker_histogram = Histogram::<u64>::new(3).expect("valid precision");
+    let mut server_timings = Vec::new();
     let mut errors = BTreeMap::new();
     let mut sent = 0;
     for t in tasks {
@@ -277,11 +297,7 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
         for l in outcome.latencies {
             histogram.record(l.max(1)).expect("latency fits");
         }
-        for (server, tracker) in outcome.server_timings {
-            // Saturating: a server's figures are not trusted to fit.
-            server_histogram.saturating_record(server);
-            tracker_histogram.saturating_record(tracker);
-        }
+        server_timings.extend(outcome.server_timings);
         for (k, v) in outcome.errors {
             *errors.entry(k).or_default() += v;
         }
@@ -302,12 +318,26 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
             max: histogram.max(),
             mean: histogram.mean(),
         },
-        server_us: ServerTimingsUs {
-            server_p50: server_histogram.value_at_quantile(0.5),
-            server_mean: server_histogram.mean(),
-            tracker_p50: tracker_histogram.value_at_quantile(0.5),
-            tracker_mean: tracker_histogram.mean(),
-        },
+        server_us: summarize_server_timings(&server_timings),
         errors,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn server_timings_keep_slow_frames_and_clamp_absurd_ones() {
+        let summary = summarize_server_timings(&[(4, 3), (5_000, 4_000), (2_000_000, 1_000)]);
+        // hdrhistogram's three significant digits
+        let close = |got: f64, want: f64| (got - want).abs() <= want * 1e-3;
+        assert!(close(summary.server_mean, (4.0 + 5_000.0 + 2_000_000.0) / 3.0), "{summary:?}");
+        assert!(close(summary.tracker_mean, (3.0 + 4_000.0 + 1_000.0) / 3.0), "{summary:?}");
+        assert!(close(summary.server_p50 as f64, 5_000.0), "{summary:?}");
+        let absurd = summarize_server_timings(&[(u64::MAX, 0)]);
+        assert!(close(absurd.server_p50 as f64, (1u64 << 40) as f64), "{absurd:?}");
+        let none = summarize_server_timings(&[]);
+        assert_eq!((none.server_p50, none.tracker_p50), (0, 0));
+    }
 }

@@ -19,7 +19,8 @@ pub struct Edge {
 }
 
 /// Matches as `(row, col)` in ascending row order, the order ByteTrack's
-/// `linear_assignment` returns them in.
+/// `linear_assignment` returns them in. Each `(row, col)` appears at most once
+/// in `edges`, as `feasible_edges` gives them.
 pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<(usize, usize)> {
     if let Some(matches) = distinct_row_minima(rows, cols, edges, tau) {
         return matches;
@@ -85,6 +86,9 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
 /// would return it too; any tie, or two rows after one column, returns `None`
 /// and the full solver decides.
 fn distinct_row_minima(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Option<Vec<(usize, usize)>> {
+    if tau.is_nan() {
+        return None;
+    }
     // (cheapest cost, its column, second cheapest cost) per row.
     let mut best = vec![(f64::INFINITY, usize::MAX, f64::INFINITY); rows];
     for e in edges {
@@ -314,6 +318,8 @@ mod tests {
     #[test]
     fn distinct_row_minima_is_the_unique_optimum_or_declines() {
         let mut rng = ChaCha8Rng::seed_from_u64(19);
+        // `taken` counts only answers with a pair in them: an empty problem
+        // is answered by both paths alike and proves nothing.
         let (mut taken, mut declined) = (0, 0);
         for trial in 0..4000 {
             let rows = rng.random_range(0..7);
@@ -341,7 +347,7 @@ mod tests {
             let full = dense_from_edges(rows, cols, &edges, tau);
             match distinct_row_minima(rows, cols, &edges, tau) {
                 Some(quick) => {
-                    taken += 1;
+                    taken += usize::from(!quick.is_empty());
                     assert_eq!(quick, full, "trial {trial}: {edges:?}");
                 }
                 None => declined += 1,
@@ -372,6 +378,8 @@ mod tests {
         // pairs over tau and NaN are ignored, rows without pairs stay unmatched
         let edges = [e(0, 1, 0.2), e(0, 0, 0.9), e(0, 0, f64::NAN), e(2, 0, 0.5)];
         assert_eq!(distinct_row_minima(3, 2, &edges, 0.8), Some(vec![(0, 1), (2, 0)]));
+        // a NaN tau is the full solver's to judge
+        assert_eq!(distinct_row_minima(1, 1, &[e(0, 0, 0.1)], f64::NAN), None);
     }
 
     #[test]
