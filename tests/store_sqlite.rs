@@ -239,3 +239,38 @@ async fn an_evicted_idle_session_is_checkpointed_and_restored_on_its_next_attach
     drop(c);
     server.shutdown().await.unwrap();
 }
+
+/// Closing queues the session's last checkpoint and the release that marks
+/// it closed; an attach right after must see them, even while the writer has
+/// taken them from the queue and is still writing them. Each round leaves an
+/// older checkpoint in the database first, which an attach that missed the
+/// close would resume from. Repeated, because the window is the writer's own
+/// batch.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reopening_a_session_just_closed_always_starts_afresh() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = in_process(dir.path());
+    config.store.checkpoint_every = 2;
+    let server = cylindtrack::service::start(config).await.unwrap();
+    let http = server.http_addr.to_string();
+    let mut c = connect(server.grpc_addr).await;
+    for round in 0..40u64 {
+        let opened =
+            c.create_session(pb::CreateSessionRequest { open: Some(open_msg("again")) }).await.unwrap().into_inner();
+        assert_eq!((opened.resumed_from_frame, opened.last_frame), (None, None), "round {round}");
+        let written = metric(&http, "cylindtrack_store_checkpoints_total").await;
+        for f in 1..=3 {
+            let request = pb::TrackFrameRequest { session_id: "again".into(), frame: Some(frame_msg(f)) };
+            assert!(c.track_frame(request).await.unwrap().into_inner().error.is_none());
+            if f == 2 {
+                eventually(200, "the periodic checkpoint written", || async {
+                    metric(&http, "cylindtrack_store_checkpoints_total").await > written
+                })
+                .await;
+            }
+        }
+        c.close_session(pb::CloseSessionRequest { session_id: "again".into() }).await.unwrap();
+    }
+    drop(c);
+    server.shutdown().await.unwrap();
+}

@@ -114,6 +114,10 @@ struct Queue {
     /// History frames the writer has taken but not yet committed; they count
     /// against the bound like queued ones.
     inflight: usize,
+    /// Sessions whose checkpoint the writer has taken but not yet committed:
+    /// until it lands, a claim would read the one before it, and a shutdown
+    /// would lose it.
+    checkpoints_inflight: HashSet<SessionKey>,
 }
 
 /// Readiness as `/readyz` reports it.
@@ -405,10 +409,16 @@ impl Store {
     }
 
     async fn wait_for_pending_checkpoint(&self, key: &SessionKey) {
-        // A checkpoint of this session still queued (an eviction or close
-        // just before this attach) is newer than anything in the database.
+        // A checkpoint of this session still queued or being written (an
+        // eviction or close just before this attach) is newer than anything
+        // in the database: reading before it lands would resume a closed
+        // session, and the claim would then fence the close's own write.
         for _ in 0..200 {
-            if !self.queue.lock().expect("store queue").checkpoints.contains_key(key) {
+            let pending = {
+                let q = self.queue.lock().expect("store queue");
+                q.checkpoints.contains_key(key) || q.checkpoints_inflight.contains(key)
+            };
+            if !pending {
                 return;
             }
             self.wake.notify_one();
@@ -544,7 +554,7 @@ impl Store {
             self.wake.notify_one();
             let empty = {
                 let q = self.queue.lock().expect("store queue");
-                q.history.is_empty() && q.checkpoints.is_empty() && q.inflight == 0
+                q.history.is_empty() && q.checkpoints.is_empty() && q.inflight == 0 && q.checkpoints_inflight.is_empty()
             };
             if empty || Instant::now() >= deadline {
                 if !empty {
@@ -565,6 +575,7 @@ impl Store {
                 let history: Vec<HistoryItem> = q.history.drain(..n).collect();
                 q.inflight += history.len();
                 let checkpoints: Vec<CheckpointItem> = q.checkpoints.drain().map(|(_, c)| c).collect();
+                q.checkpoints_inflight.extend(checkpoints.iter().map(|c| c.lease.key.clone()));
                 (history, checkpoints)
             };
             if history.is_empty() && checkpoints.is_empty() {
@@ -586,6 +597,9 @@ impl Store {
                     {
                         let mut q = self.queue.lock().expect("store queue");
                         q.inflight -= history.len();
+                        for c in &checkpoints {
+                            q.checkpoints_inflight.remove(&c.lease.key);
+                        }
                         self.metrics.store_queue_depth.set((q.history.len() + q.inflight) as i64);
                     }
                     if let Some(top) = top {
@@ -619,6 +633,7 @@ impl Store {
             q.history.push_front(item);
         }
         for c in checkpoints {
+            q.checkpoints_inflight.remove(&c.lease.key);
             // A checkpoint queued meanwhile is newer; keep that one.
             q.checkpoints.entry(c.lease.key.clone()).or_insert(c);
         }
