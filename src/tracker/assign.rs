@@ -83,8 +83,10 @@ pub fn assign_sparse(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Vec<
 /// those pairs are the one optimal matching: a row adds either nothing (0) or
 /// one of its pairs (`c - tau`), so no matching goes below the sum of the rows'
 /// strictly negative minima, and only this one reaches it. An exact solver
-/// would return it too; any tie, or two rows after one column, returns `None`
-/// and the full solver decides.
+/// would return it too (on the costs themselves: where subtracting tau rounds
+/// two costs to one weight, the dense solver sees a tie, and this keeps the
+/// strictly cheaper pair, as lapjv comparing costs does); any tie, or two rows
+/// after one column, returns `None` and the full solver decides.
 fn distinct_row_minima(rows: usize, cols: usize, edges: &[Edge], tau: f64) -> Option<Vec<(usize, usize)>> {
     if tau.is_nan() {
         return None;
