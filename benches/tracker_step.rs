@@ -7,8 +7,8 @@
 //! of the sequence a fresh tracker starts, outside the timed region.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use cylindtrack::client::loadgen::synthetic_detections;
 use cylindtrack::geometry::ErpFrame;
-use cylindtrack::service::loadgen::synthetic_detections;
 use cylindtrack::sim::bench_scene;
 use cylindtrack::tracker::{Preset, Tracker};
 use std::time::{Duration, Instant};

@@ -40,6 +40,18 @@ pub enum Error {
     #[error("{0}")]
     LeaseLost(String),
 
+    /// A request body in a media type the route does not take.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+
+    /// A request larger than a configured limit (the message names it).
+    #[error("{0}")]
+    TooLarge(String),
+
+    /// A route that exists, asked with a method it does not serve.
+    #[error("{0}")]
+    MethodNotAllowed(String),
+
     /// An unexpected failure inside the service.
     #[error("internal error: {0}")]
     Internal(String),
@@ -68,9 +80,11 @@ impl Error {
     pub fn grpc_code(&self) -> tonic::Code {
         match self {
             Error::InvalidInput { .. } | Error::Config(_) | Error::Parse { .. } => tonic::Code::InvalidArgument,
+            Error::UnsupportedMediaType(_) => tonic::Code::InvalidArgument,
             Error::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
             Error::NotFound(_) => tonic::Code::NotFound,
-            Error::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
+            Error::ResourceExhausted(_) | Error::TooLarge(_) => tonic::Code::ResourceExhausted,
+            Error::MethodNotAllowed(_) => tonic::Code::Unimplemented,
             Error::Unavailable(_) => tonic::Code::Unavailable,
             Error::LeaseLost(_) => tonic::Code::Aborted,
             Error::Internal(_) | Error::Io { .. } => tonic::Code::Internal,
@@ -78,13 +92,16 @@ impl Error {
     }
 
     pub fn http_status(&self) -> u16 {
-        match self.grpc_code() {
-            tonic::Code::InvalidArgument => 400,
-            tonic::Code::NotFound => 404,
-            tonic::Code::FailedPrecondition | tonic::Code::Aborted => 409,
-            tonic::Code::ResourceExhausted => 429,
-            tonic::Code::Unavailable => 503,
-            _ => 500,
+        match self {
+            Error::InvalidInput { .. } | Error::Config(_) | Error::Parse { .. } => 400,
+            Error::UnsupportedMediaType(_) => 415,
+            Error::TooLarge(_) => 413,
+            Error::MethodNotAllowed(_) => 405,
+            Error::NotFound(_) => 404,
+            Error::FailedPrecondition(_) | Error::LeaseLost(_) => 409,
+            Error::ResourceExhausted(_) => 429,
+            Error::Unavailable(_) => 503,
+            Error::Internal(_) | Error::Io { .. } => 500,
         }
     }
 

@@ -5,6 +5,7 @@
 //! Rust with no runtime, I/O or network: a researcher can use it as a
 //! library, and a benchmark can call [`tracker::Tracker::step`] directly.
 
+pub mod client;
 pub mod commands;
 pub mod detector;
 pub mod error;
@@ -13,6 +14,7 @@ pub mod geometry;
 pub mod io;
 pub mod motion;
 pub mod service;
+pub mod session;
 pub mod sim;
 pub mod store;
 pub mod tracker;

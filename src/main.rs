@@ -82,8 +82,12 @@ enum Command {
         fps: f64,
         #[arg(long, default_value = "cylindtrack")]
         preset: String,
-        #[arg(long, default_value = "demo/cam-0")]
-        session: String,
+        /// The session to open or attach to (default: a fresh `stream-<unix time>-<pid>`).
+        #[arg(long)]
+        session: Option<String>,
+        /// Close the session once every frame is answered.
+        #[arg(long)]
+        close: bool,
         /// Write the tracks here instead of stdout.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -116,38 +120,7 @@ enum Command {
         json: bool,
     },
     /// Score tracker output against ground truth: HOTA, CLEAR, Identity, BCIC.
-    Eval {
-        /// A gt.txt, or a MOTChallenge tree of <seq>/gt/gt.txt with <seq>/seqinfo.ini.
-        #[arg(long)]
-        gt: PathBuf,
-        /// A tracker file, or (directory mode) a directory of <seq>.txt.
-        #[arg(long)]
-        tracks: PathBuf,
-        /// Frame width in pixels (file mode).
-        #[arg(long)]
-        width: Option<f64>,
-        /// Frame height in pixels (file mode).
-        #[arg(long)]
-        height: Option<f64>,
-        /// Last frame of the sequence (file mode; default: the last frame in either file).
-        #[arg(long)]
-        length: Option<u64>,
-        /// BCIC window radius Delta in frames (15 QuadTrack-like, 45 JRDB-like).
-        #[arg(long, default_value_t = 15)]
-        bcic_delta: u64,
-        /// Also report BCIC for Delta in 5, 10, 15, 30, 45, 60, 90.
-        #[arg(long)]
-        bcic_sweep: bool,
-        /// Use the seam-aware HPV-IoU instead of planar IoU in every metric.
-        #[arg(long)]
-        wrap_aware: bool,
-        /// TrackEval's MOTChallenge preprocessing (distractor classes): mot17 (default) or mot20.
-        #[arg(long, value_name = "BENCHMARK", num_args = 0..=1, default_missing_value = "mot17")]
-        preproc: Option<cylindtrack::eval::Preproc>,
-        /// Print JSON instead of a table.
-        #[arg(long)]
-        json: bool,
-    },
+    Eval(eval::EvalArgs),
     /// Benchmark helpers.
     Bench {
         #[command(subcommand)]
@@ -155,49 +128,14 @@ enum Command {
     },
     /// Simulate a panoramic scene as a MOTChallenge tree (gt, det with depth, ego yaw, frames).
     Simulate {
-        /// seam, crowd, turning or mixed.
-        #[arg(long)]
-        scenario: String,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        #[command(flatten)]
+        args: simulate::SimulateArgs,
         /// Root of the tree; the sequence goes to <out>/<scenario>-<seed>.
         #[arg(long)]
         out: PathBuf,
-        /// Frames (default: the scenario's, 450).
-        #[arg(long)]
-        frames: Option<u64>,
-        #[arg(long, default_value_t = 2048.0)]
-        width: f64,
-        #[arg(long, default_value_t = 480.0)]
-        height: f64,
-        #[arg(long, default_value_t = 30.0)]
-        fps: f64,
-        /// Detector seam padding (default: the scenario's; false splits a person on the seam in two).
-        #[arg(long)]
-        seam_padding: Option<bool>,
-        /// Also write the frames as JPEG under <seq>/img1/.
-        #[arg(long)]
-        render: bool,
     },
     /// Draw pictures of a sequence: space-time plot per preset, top-down lifted tracks, a frame with boxes.
-    Render {
-        /// A MOTChallenge sequence folder (as `simulate` writes it)...
-        #[arg(long, conflicts_with = "scenario")]
-        sequence: Option<PathBuf>,
-        /// ...or a scenario to simulate on the spot (seam, crowd, turning, mixed).
-        #[arg(long)]
-        scenario: Option<String>,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Presets side by side in the space-time plot; the first also draws the other pictures.
-        #[arg(long, value_delimiter = ',', default_value = "cylindtrack,bytetrack")]
-        presets: Vec<String>,
-        /// Frame for the boxes picture (default: the first with a box on the seam).
-        #[arg(long)]
-        frame: Option<u64>,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Render(render::RenderArgs),
 }
 
 #[derive(Subcommand)]
@@ -288,26 +226,7 @@ enum BenchCommand {
         repeats: usize,
     },
     /// Accuracy on the simulated suite: presets and the paper's ablation rows (HOTA, IDF1, AssA, MOTA, IDSW, BCIC).
-    Accuracy {
-        /// Also write accuracy.md and accuracy.json (sweep.*, params.png, depth_diagnostic.*) here.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// The one-factor parameter sweeps (cylindtrack against deptr) instead of the table.
-        #[arg(long)]
-        sweep: bool,
-        /// The depth-only diagnostic (raw adjacent-frame Acc against recursive DTM IDF1_diag).
-        #[arg(long)]
-        depth_diagnostic: bool,
-        /// Frames per sequence (default 450; the published table uses the default).
-        #[arg(long)]
-        frames: Option<u64>,
-        /// Frame rate of the simulated suite (default 30; sequences keep 15 s).
-        #[arg(long)]
-        fps: Option<f64>,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-    },
+    Accuracy(accuracy::AccuracyArgs),
 }
 
 fn runtime() -> cylindtrack::Result<tokio::runtime::Runtime> {
@@ -330,15 +249,16 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
         }
-        Command::Stream { target, detections, images, width, height, fps, preset, session, out } => {
+        Command::Stream { target, detections, images, width, height, fps, preset, session, close, out } => {
             let source = match (&detections, &images) {
-                (Some(d), _) => service::client::StreamSource::Detections(d),
-                (None, Some(i)) => service::client::StreamSource::Images(i),
+                (Some(d), _) => cylindtrack::client::stream::StreamSource::Detections(d),
+                (None, Some(i)) => cylindtrack::client::stream::StreamSource::Images(i),
                 (None, None) => {
                     return Err(cylindtrack::Error::invalid("--detections", "give a detection file or --images"));
                 }
             };
-            let options = service::client::StreamOptions {
+            let session = session.unwrap_or_else(cylindtrack::client::stream::fresh_session_id);
+            let options = cylindtrack::client::stream::StreamOptions {
                 target: &target,
                 source,
                 width,
@@ -346,16 +266,19 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 fps,
                 preset: &preset,
                 session_id: &session,
+                close,
             };
-            let text = runtime()?.block_on(service::client::stream_file(&options))?;
+            let summary = runtime()?.block_on(cylindtrack::client::stream::stream_file(&options))?;
             match out {
-                Some(path) => cylindtrack::io::write_atomically(&path, &text)?,
-                None => print!("{text}"),
+                Some(path) => cylindtrack::io::write_atomically(&path, &summary.text)?,
+                None => print!("{}", summary.text),
             }
+            eprintln!("{}", summary.line(&session));
         }
         Command::Loadgen { target, sessions, frames, detections, rate, preset, images, width, height, json } => {
-            let images = images.as_deref().map(service::loadgen::load_images).transpose()?.map(std::sync::Arc::new);
-            let options = service::loadgen::LoadOptions {
+            let images =
+                images.as_deref().map(cylindtrack::client::loadgen::load_images).transpose()?.map(std::sync::Arc::new);
+            let options = cylindtrack::client::loadgen::LoadOptions {
                 target,
                 sessions,
                 frames,
@@ -367,7 +290,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 prefix: format!("loadgen-{}", std::process::id()),
                 images,
             };
-            let report = runtime()?.block_on(service::loadgen::run(options))?;
+            let report = runtime()?.block_on(cylindtrack::client::loadgen::run(options))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
             } else {
@@ -423,7 +346,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
         }
         Command::Bench { command: BenchCommand::Echo { grpc_addr } } => {
             runtime()?.block_on(async {
-                let (addr, task) = service::echo::spawn(&grpc_addr).await?;
+                let (addr, task) = bench::echo::spawn(&grpc_addr).await?;
                 eprintln!("echo serving on {addr}");
                 let _ = task.await;
                 Ok::<(), cylindtrack::Error>(())
@@ -435,9 +358,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 eprintln!("wrote {}", path.display());
             }
         }
-        Command::Eval { gt, tracks, width, height, length, bcic_delta, bcic_sweep, wrap_aware, preproc, json } => {
-            let args =
-                eval::EvalArgs { gt, tracks, width, height, length, bcic_delta, bcic_sweep, wrap_aware, preproc, json };
+        Command::Eval(args) => {
             print!("{}", eval::run(&args)?);
         }
         Command::Bench { command: BenchCommand::Scene { objects, frames, seed, out } } => {
@@ -448,18 +369,15 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             let report = bench::speed(&preset, &scene, objects, frames, seed, repeats)?;
             println!("{}", serde_json::to_string(&report).expect("report serializes"));
         }
-        Command::Simulate { scenario, seed, out, frames, width, height, fps, seam_padding, render } => {
-            let args = simulate::SimulateArgs { scenario, seed, frames, width, height, fps, seam_padding, render };
+        Command::Simulate { args, out } => {
             eprintln!("wrote {}", simulate::run(&args, &out)?.display());
         }
-        Command::Render { sequence, scenario, seed, presets, frame, out } => {
-            let args = render::RenderArgs { sequence, scenario, seed, presets, frame, out };
+        Command::Render(args) => {
             for path in render::run(&args)? {
                 eprintln!("wrote {}", path.display());
             }
         }
-        Command::Bench { command: BenchCommand::Accuracy { out, sweep, depth_diagnostic, frames, fps, threads } } => {
-            let args = accuracy::AccuracyArgs { out, sweep, depth_diagnostic, frames, fps, threads };
+        Command::Bench { command: BenchCommand::Accuracy(args) } => {
             let (printed, written) = accuracy::run(&args)?;
             print!("{printed}");
             for path in written {
@@ -481,8 +399,8 @@ fn main() -> ExitCode {
 }
 
 // The tracker and the gRPC stack allocate many small, short-lived buffers per
-// frame; glibc's allocator took 14 % of the service's CPU in a profile, and
-// with mimalloc the service answers 1.6x the frames (README, bench service).
+// frame, where mimalloc beats glibc's allocator by a wide margin (the
+// measurement is in docs/benchmarks.md, under the allocator).
 #[cfg(feature = "mimalloc")]
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

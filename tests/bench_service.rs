@@ -2,10 +2,10 @@
 //! answers the same stream with responses of the service's shape and size,
 //! and every row reports each of its rounds.
 
+use cylindtrack::client::loadgen::synthetic_frame;
 use cylindtrack::commands::bench;
+use cylindtrack::commands::bench::echo;
 use cylindtrack::service::config::ServiceConfig;
-use cylindtrack::service::echo;
-use cylindtrack::service::loadgen::synthetic_frame;
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb, track_request};
 use prost::Message;
@@ -50,9 +50,9 @@ async fn the_echo_answers_with_the_services_shape_and_size() {
             [
                 t.theta != 0.0,
                 t.theta_velocity != 0.0,
-                t.y_velocity != 0.0,
-                t.a_velocity != 0.0,
-                t.h_velocity != 0.0,
+                t.y_center_velocity != 0.0,
+                t.aspect_velocity != 0.0,
+                t.height_velocity != 0.0,
                 t.depth.is_some(),
                 t.depth_velocity.is_some(),
                 t.observed_depth.is_some(),

@@ -56,18 +56,35 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
     let mut server = ServerProcess(child);
     let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
 
-    let online = dir.path().join("online.txt");
-    let status = cylindtrack()
-        .args(["stream", "--target", &grpc, "--width", "3840", "--height", "1920", "--detections"])
-        .arg(&det)
-        .arg("--out")
-        .arg(&online)
-        .status()
-        .unwrap();
-    assert!(status.success());
-    let (a, b) = (std::fs::read_to_string(&offline).unwrap(), std::fs::read_to_string(&online).unwrap());
+    let stream = |extra: &[&str]| {
+        let online = dir.path().join("online.txt");
+        let out = cylindtrack()
+            .args(["stream", "--target", &grpc, "--width", "3840", "--height", "1920", "--detections"])
+            .arg(&det)
+            .arg("--out")
+            .arg(&online)
+            .args(extra)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{stderr}");
+        (std::fs::read_to_string(&online).unwrap(), stderr)
+    };
+    let a = std::fs::read_to_string(&offline).unwrap();
     assert!(a.lines().count() > 1000);
+    let (b, summary) = stream(&[]);
     assert_eq!(a, b, "the service must answer what the offline tracker writes");
+    let ids: std::collections::HashSet<&str> = a.lines().map(|l| l.split(',').nth(1).unwrap()).collect();
+    assert!(
+        summary.contains("120 frames") && summary.contains(&format!("{} tracks", ids.len())),
+        "one summary line: {summary}"
+    );
+    // Each run without --session is a session of its own, so the same
+    // command runs again (it used to reuse one id and refuse frame 1).
+    assert_eq!(stream(&[]).0, a);
+    // --close ends the named session, so the same id starts afresh.
+    assert_eq!(stream(&["--session", "named/cam-0", "--close"]).0, a);
+    assert_eq!(stream(&["--session", "named/cam-0"]).0, a);
 
     // A stream against a server that is gone fails with a clear message.
     let _ = Command::new("kill").arg("-TERM").arg(server.0.id().to_string()).status();
@@ -79,5 +96,7 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot connect"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("cannot connect"), "{stderr}");
+    assert!(stderr.contains(&grpc) && stderr.contains("cylindtrack serve"), "names the address and a fix: {stderr}");
 }

@@ -236,7 +236,7 @@ async fn http_clients_post_images_and_get_tracks() {
     assert!(!last["tracks"].as_array().unwrap().is_empty(), "{last}");
     let (status, body) =
         http_post(&server, "/v1/sessions/robot-4%2Fcam-0/images?frame_index=9", "text/plain", b"x").await;
-    assert_eq!(status, 400);
+    assert_eq!(status, 415);
     assert!(body["message"].as_str().unwrap().contains("content-type"), "{body}");
     let (status, body) =
         http_post(&server, "/v1/sessions/robot-4%2Fcam-0/images?frame_index=9", "image/png", b"xyz").await;

@@ -247,7 +247,7 @@ async fn unary_calls_return_statuses_and_manage_sessions() {
     let no_size = pb::SessionOpen { session_id: "y".into(), width: 0, ..open_msg };
     let err = c.create_session(pb::CreateSessionRequest { open: Some(no_size) }).await.unwrap_err();
     assert!(err.message().contains("width"));
-    c.close_session(pb::CloseSessionRequest { session_id: "unary".into() }).await.unwrap();
+    c.close_session(pb::CloseSessionRequest { session_id: "unary".into(), purge: false }).await.unwrap();
     let err = c.get_session(pb::GetSessionRequest { session_id: "unary".into() }).await.unwrap_err();
     assert_eq!(err.code(), Code::NotFound);
     server.shutdown().await.unwrap();
@@ -274,7 +274,10 @@ async fn limits_answer_resource_exhausted_naming_the_limit() {
     assert!(e.message.contains("limits.max_detections_per_frame"));
     let (status, body) = http_get(&server, "GET", "/metrics", None).await;
     assert_eq!(status, 200);
-    assert!(body.contains("cylindtrack_frame_errors_total{code=\"RESOURCE_EXHAUSTED\"} 2"), "{body}");
+    // The refused stream is a request's outcome, the refused frame a frame's.
+    assert!(body.contains("cylindtrack_frame_errors_total{code=\"RESOURCE_EXHAUSTED\"} 1"), "{body}");
+    let refused_stream = r#"cylindtrack_requests_total{code="RESOURCE_EXHAUSTED",door="grpc",method="/cylindtrack.v1.TrackingService/Track"} 1"#;
+    assert!(body.contains(refused_stream), "{body}");
     drop((a, _b));
     server.shutdown().await.unwrap();
 }
@@ -357,7 +360,7 @@ async fn http_endpoints_follow_the_same_rules() {
     let frame = |f: u64| {
         let dets: Vec<String> = scene(f)
             .into_iter()
-            .map(|(x, y, w, h, s)| format!(r#"{{"x":{x},"y":{y},"w":{w},"h":{h},"score":{s}}}"#))
+            .map(|(x, y, w, h, s)| format!(r#"{{"box":{{"x":{x},"y":{y},"w":{w},"h":{h}}},"score":{s}}}"#))
             .collect();
         format!(r#"{{"frame_index":{f},"detections":[{}]}}"#, dets.join(","))
     };
@@ -372,7 +375,7 @@ async fn http_endpoints_follow_the_same_rules() {
     assert_eq!(status, 409);
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["code"], "FAILED_PRECONDITION");
-    let bad = r#"{"frame_index":3,"detections":[{"x":1,"y":1,"w":1,"h":1,"score":2}]}"#;
+    let bad = r#"{"frame_index":3,"detections":[{"box":{"x":1,"y":1,"w":1,"h":1},"score":2}]}"#;
     let (status, body) = http_get(&server, "POST", path, Some(bad)).await;
     assert_eq!(status, 400);
     assert!(body.contains("detections[0].score"), "{body}");

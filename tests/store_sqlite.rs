@@ -53,7 +53,7 @@ async fn kill_9_mid_stream_then_restart_resumes_from_the_checkpoint_with_the_sam
     // History: every frame the second server answered, over HTTP and gRPC.
     eventually(200, "history rows", || async { second.metric("cylindtrack_store_history_rows_total").await >= 40.0 })
         .await;
-    let path = format!("/v1/sessions/{}/tracks?from=41&to=80", "robot-3%2Fcam-0");
+    let path = format!("/v1/sessions/{}/tracks?from_frame=41&to_frame=80", "robot-3%2Fcam-0");
     let (status, body) = http(&second.http, "GET", &path).await;
     assert_eq!(status, 200, "{body}");
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
@@ -65,11 +65,12 @@ async fn kill_9_mid_stream_then_restart_resumes_from_the_checkpoint_with_the_sam
         assert_eq!(tracks.len(), want.tracks.len());
         for (g, w) in tracks.iter().zip(&want.tracks) {
             assert_eq!(g["id"], w.id);
-            assert!((g["x"].as_f64().unwrap() - w.bbox.x).abs() < 1e-3);
+            assert!((g["box"]["x"].as_f64().unwrap() - w.bbox.x).abs() < 1e-3);
+            assert_eq!(g["state"], "tracked");
             assert!((g["depth"].as_f64().unwrap() - w.depth.unwrap()).abs() < 1e-5);
         }
     }
-    assert!(v["next_from"].is_null());
+    assert!(v.get("next_from_frame").is_some_and(|n| n.is_null()), "{v}");
     let page = c
         .get_track_history(pb::TrackHistoryRequest {
             session_id: id.into(),
@@ -128,7 +129,7 @@ async fn sigterm_drains_a_checkpoint_of_every_session_and_a_second_process_on_th
         c.create_session(pb::CreateSessionRequest { open: Some(open_msg("drained")) }).await.unwrap().into_inner();
     assert_eq!(session.resumed_from_frame, Some(17));
     // Closing writes a last checkpoint; reopening a closed id starts afresh.
-    c.close_session(pb::CloseSessionRequest { session_id: "drained".into() }).await.unwrap();
+    c.close_session(pb::CloseSessionRequest { session_id: "drained".into(), purge: false }).await.unwrap();
     let fresh =
         c.create_session(pb::CreateSessionRequest { open: Some(open_msg("drained")) }).await.unwrap().into_inner();
     assert_eq!((fresh.resumed_from_frame, fresh.last_frame), (None, None));
@@ -223,7 +224,11 @@ async fn an_evicted_idle_session_is_checkpointed_and_restored_on_its_next_attach
     }
     eventually(200, "eviction", || {
         let mut c = c.clone();
-        async move { c.list_sessions(pb::ListSessionsRequest {}).await.unwrap().into_inner().sessions.is_empty() }
+        // Evicted: still listed, from the store, no longer in memory.
+        async move {
+            let listed = c.list_sessions(pb::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+            matches!(listed.as_slice(), [s] if s.session_id == "idle" && s.status == pb::SessionStatus::Stored as i32)
+        }
     })
     .await;
     let back = c.create_session(pb::CreateSessionRequest { open: Some(open_msg("idle")) }).await.unwrap().into_inner();
@@ -269,7 +274,7 @@ async fn reopening_a_session_just_closed_always_starts_afresh() {
                 .await;
             }
         }
-        c.close_session(pb::CloseSessionRequest { session_id: "again".into() }).await.unwrap();
+        c.close_session(pb::CloseSessionRequest { session_id: "again".into(), purge: false }).await.unwrap();
     }
     drop(c);
     server.shutdown().await.unwrap();

@@ -11,7 +11,7 @@ from the same page, separately, and the Rust tests compare their outputs:
   5. decode                decode_yolo(), decode_detr(), decode_boxes()
   6. NMS                   nms() with planar_iou()
   7. map back              map_back()
-  8. seam merge            seam_merge() with hpv_iou() (SPEC 1)
+  8. seam merge            seam_merge() with hpv_iou() (docs/method.md §1)
   9. keep the best         keep_best()
 
 Everything is plain numpy. Arithmetic is float64 where the page says f64 (the
@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 TAU = 2.0 * math.pi
-HPV_EPS = 1e-12  # the epsilon of SPEC 1's periodic IoU
+HPV_EPS = 1e-12  # the epsilon of docs/method.md §1's periodic IoU
 
 
 # ---------------------------------------------------------------------------
@@ -433,7 +433,7 @@ def planar_iou(a: tuple, b: tuple) -> float:
 
 
 def wrap_angle(d: float) -> float:
-    """SPEC 1: wrap(d) = ((d + pi) mod 2 pi) - pi, in [-pi, pi)."""
+    """docs/method.md §1: wrap(d) = ((d + pi) mod 2 pi) - pi, in [-pi, pi)."""
     return ((d + math.pi) % TAU) - math.pi
 
 
@@ -449,7 +449,7 @@ def circular_intersection(c1: float, l1: float, c2: float, l2: float) -> float:
 
 
 def hpv_iou(a: tuple, b: tuple, frame_w: float) -> float:
-    """SPEC 1 `hpv` of two frame boxes (x, y, w, h): circular longitude
+    """docs/method.md §1 `hpv` of two frame boxes (x, y, w, h): circular longitude
     intervals times pixel rows, eps 1e-12 in the union."""
     def record(bx):
         x, y, w, h = bx

@@ -32,17 +32,37 @@ use std::path::{Path, PathBuf};
 pub const COMBINED: &str = "COMBINED";
 
 /// What `eval` was asked.
-#[derive(Debug, Clone)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct EvalArgs {
+    /// A gt.txt, or a MOTChallenge tree of <seq>/gt/gt.txt with <seq>/seqinfo.ini.
+    #[arg(long)]
     pub gt: PathBuf,
+    /// A tracker file, or (directory mode) a directory of <seq>.txt.
+    #[arg(long)]
     pub tracks: PathBuf,
+    /// Frame width in pixels (file mode).
+    #[arg(long)]
     pub width: Option<f64>,
+    /// Frame height in pixels (file mode).
+    #[arg(long)]
     pub height: Option<f64>,
+    /// Last frame of the sequence (file mode; default: the last frame in either file).
+    #[arg(long)]
     pub length: Option<u64>,
+    /// BCIC window radius Delta in frames (15 QuadTrack-like, 45 JRDB-like).
+    #[arg(long, default_value_t = 15)]
     pub bcic_delta: u64,
+    /// Also report BCIC for Delta in 5, 10, 15, 30, 45, 60, 90.
+    #[arg(long)]
     pub bcic_sweep: bool,
+    /// Use the seam-aware HPV-IoU instead of planar IoU in every metric.
+    #[arg(long)]
     pub wrap_aware: bool,
+    /// TrackEval's MOTChallenge preprocessing (distractor classes): mot17 (default) or mot20.
+    #[arg(long, value_name = "BENCHMARK", num_args = 0..=1, default_missing_value = "mot17")]
     pub preproc: Option<Preproc>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
     pub json: bool,
 }
 

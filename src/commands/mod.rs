@@ -5,6 +5,8 @@ pub mod accuracy;
 pub mod bench;
 pub mod bench_detector;
 pub mod eval;
+pub mod figure;
+pub mod progress;
 pub mod render;
 pub mod simulate;
 pub mod track;

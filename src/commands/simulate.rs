@@ -7,17 +7,27 @@ use crate::geometry::ErpFrame;
 use crate::sim::{self, ScenarioConfig, SimSequence};
 use std::path::{Path, PathBuf};
 
-#[derive(Debug, Clone)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct SimulateArgs {
+    /// seam, crowd, turning or mixed.
+    #[arg(long)]
     pub scenario: String,
+    #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Frames (default: the scenario's, 450).
+    #[arg(long)]
     pub frames: Option<u64>,
+    #[arg(long, default_value_t = 2048.0)]
     pub width: f64,
+    #[arg(long, default_value_t = 480.0)]
     pub height: f64,
+    #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
-    /// Overrides the scenario's detector: `Some(false)` splits people on
-    /// the seam into two truncated boxes.
+    /// Detector seam padding (default: the scenario's; false splits a person on the seam in two).
+    #[arg(long)]
     pub seam_padding: Option<bool>,
+    /// Also write the frames as JPEG under <seq>/img1/.
+    #[arg(long)]
     pub render: bool,
 }
 
@@ -58,7 +68,9 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
     let sequence = args.sequence()?;
     let dir = sequence.write_tree(out)?;
     if args.render {
-        sim::raster::write_frames(&sequence, &dir)?;
+        let bar = super::progress::bar("rendering", sequence.frames.len() as u64);
+        sim::raster::write_frames_with_progress(&sequence, &dir, |_| bar.inc(1))?;
+        bar.finish_and_clear();
     }
     Ok(dir)
 }

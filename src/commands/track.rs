@@ -4,7 +4,7 @@ use crate::geometry::ErpFrame;
 use crate::io::{self, FrameDetections};
 use crate::tracker::{Tracker, TrackerConfig};
 use crate::{Error, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -53,15 +53,7 @@ pub fn track_sequence(
 }
 
 fn progress_bar(label: String) -> ProgressBar {
-    // Draws to stderr only when it is a terminal (indicatif hides otherwise).
-    let bar = ProgressBar::new(0);
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(label);
-    bar
+    super::progress::bar(label, 0)
 }
 
 /// Single file: `detections` is a det.txt, `out` the tracks file.

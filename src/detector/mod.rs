@@ -47,7 +47,8 @@ pub struct DetectorSettings {
     pub required: bool,
     /// Worker threads, each with its own ONNX Runtime session.
     pub workers: usize,
-    /// Frames per inference call at most (Triton's `max_batch_size`).
+    /// Frames per inference call at most (Triton's `max_batch_size`); 0:
+    /// the running provider's default (1 on CPU, 8 on CUDA and TensorRT).
     pub max_batch: usize,
     /// How long the oldest queued frame waits for a fuller batch
     /// (Triton's `max_queue_delay_microseconds`).
@@ -69,7 +70,7 @@ impl Default for DetectorSettings {
             threads: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
             required: true,
             workers: PoolSettings::default().workers,
-            max_batch: PoolSettings::default().max_batch,
+            max_batch: 0,
             max_queue_delay_us: PoolSettings::default().max_queue_delay_us,
             queue_capacity: PoolSettings::default().queue_capacity,
         }
@@ -81,7 +82,8 @@ impl DetectorSettings {
         if self.threads == 0 {
             return Err(Error::Config("detector.threads must be at least 1".into()));
         }
-        self.pool().validate()
+        // max_batch 0 is resolved against the provider when the pool starts.
+        PoolSettings { max_batch: self.max_batch.max(1), ..self.pool() }.validate()
     }
 
     pub fn pool(&self) -> PoolSettings {

@@ -33,7 +33,8 @@ use tokio::sync::oneshot;
 pub struct PoolSettings {
     /// Worker threads, each with its own ONNX Runtime session.
     pub workers: usize,
-    /// Frames per inference call at most (1 for a model with a fixed batch of 1).
+    /// Frames per inference call at most (1 for a model with a fixed batch of
+    /// 1; 0: the provider's default, [`Provider::default_max_batch`]).
     pub max_batch: usize,
     /// How long the oldest queued frame may wait for a fuller batch.
     pub max_queue_delay_us: u64,
@@ -180,11 +181,15 @@ impl DetectorPool {
         settings: &PoolSettings,
         metrics: impl FnOnce(Provider) -> PoolMetrics,
     ) -> Result<Self> {
-        settings.validate()?;
+        // max_batch 0 (the provider's default) is resolved below.
+        PoolSettings { max_batch: settings.max_batch.max(1), ..settings.clone() }.validate()?;
         let engines: Vec<Engine> =
             (0..settings.workers).map(|_| Engine::load(runtime, model, spec.clone(), engine)).collect::<Result<_>>()?;
         let provider = engines[0].provider();
         let mut settings = settings.clone();
+        if settings.max_batch == 0 {
+            settings.max_batch = provider.default_max_batch();
+        }
         if let Some(fixed) = engines[0].fixed_batch() {
             // A fixed batch of 1 is served one frame per call; Engine::run
             // refuses other fixed sizes, so say so now rather than per frame.

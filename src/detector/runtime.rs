@@ -32,6 +32,18 @@ impl std::str::FromStr for Provider {
 }
 
 impl Provider {
+    /// `detector.max_batch` when the configuration leaves it at 0. On CPU
+    /// a batch costs its frames' compute in sequence, so waiting for a
+    /// fuller one only adds `max_queue_delay_us` to a lone frame
+    /// (docs/benchmarks.md, detector); a GPU runs a batch of 8 in about the
+    /// time of one.
+    pub fn default_max_batch(self) -> usize {
+        match self {
+            Provider::Cpu => 1,
+            Provider::Cuda | Provider::Tensorrt => 8,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Provider::Cpu => "cpu",

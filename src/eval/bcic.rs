@@ -1,6 +1,6 @@
 //! Boundary Crossing Identity Consistency (BCIC), as the CylindTrack
 //! paper's supplement defines it ("Boundary Crossing Identity Consistency",
-//! SPEC 9). It has no public reference implementation; every rule below is
+//! docs/method.md §9). It has no public reference implementation; every rule below is
 //! the supplement's, and `tests/eval_bcic.rs` has a hand-built case for
 //! each.
 //!

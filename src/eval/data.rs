@@ -16,7 +16,7 @@ pub enum Similarity {
     /// TrackEval computes and the published numbers use.
     #[default]
     Planar,
-    /// The wrap-aware option: HPV-IoU (SPEC 1), whose horizontal overlap is
+    /// The wrap-aware option: HPV-IoU (docs/method.md §1), whose horizontal overlap is
     /// measured on the circle, so a person split by the seam (reported at
     /// `x < 0`, at `x + w > W`, or on either edge) still matches. Equal to
     /// planar IoU for boxes away from the seam (up to the 1e-12 guard in

@@ -1,5 +1,5 @@
 //! Geometry of an equirectangular (ERP) frame: longitudes, the seam, boxes
-//! (SPEC 1).
+//! (docs/method.md §1).
 //!
 //! A frame covers 360 degrees horizontally, so the left and right edges touch.
 //! Horizontal positions are carried as longitudes `theta` in radians; the
@@ -135,7 +135,7 @@ impl BBox {
     }
 }
 
-/// A box as a longitude interval and a pixel-vertical interval (SPEC 1).
+/// A box as a longitude interval and a pixel-vertical interval (docs/method.md §1).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AngularBox {
     pub theta: f64,

@@ -1,4 +1,4 @@
-//! The four overlap measures of the paper's `G` axis (SPEC 1).
+//! The four overlap measures of the paper's `G` axis (docs/method.md §1).
 //!
 //! Each box is reduced once to a [`Footprint`]: a horizontal extent (a planar
 //! interval in pixels, or a circular interval of longitude) and a vertical
@@ -146,7 +146,7 @@ impl OverlapMeasure {
 
 /// Length of the intersection of two arcs `[c - r, c + r]` on a circle of
 /// length 2 pi. Wide arcs can meet on both sides of the circle; both pieces
-/// count, capped at the shorter arc (SPEC 1).
+/// count, capped at the shorter arc (docs/method.md §1).
 #[inline]
 fn circular_overlap(center_a: f64, half_a: f64, center_b: f64, half_b: f64) -> f64 {
     let delta = super::wrap(center_b - center_a);

@@ -15,30 +15,9 @@ fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
 }
 
-fn parse_error(path: &Path, line: usize, reason: impl Into<String>) -> Error {
-    Error::Parse { path: path.to_path_buf(), line, reason: reason.into() }
-}
+pub(crate) mod records;
 
-/// Numbered, trimmed, non-empty lines of a file, split on commas.
-fn records(text: &str) -> impl Iterator<Item = (usize, Vec<&str>)> {
-    text.lines()
-        .enumerate()
-        .map(|(i, l)| (i + 1, l.trim()))
-        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
-        .map(|(n, l)| (n, l.split(',').map(str::trim).collect()))
-}
-
-fn number(path: &Path, line: usize, column: &str, raw: &str) -> Result<f64> {
-    raw.parse::<f64>().map_err(|_| parse_error(path, line, format!("{column} {raw:?} is not a number")))
-}
-
-fn frame_index(path: &Path, line: usize, raw: &str) -> Result<u64> {
-    let v = number(path, line, "frame", raw)?;
-    if v < 0.0 || v.fract() != 0.0 || v > u32::MAX as f64 {
-        return Err(parse_error(path, line, format!("frame {raw:?} is not a non-negative integer")));
-    }
-    Ok(v as u64)
-}
+use records::{Fields, parse_error, records};
 
 /// Reads `frame,id,x,y,w,h,score` with 7, 10 or 11 columns (11: depth last).
 pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections> {
@@ -52,14 +31,15 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
                 format!("expected 7, 10 or 11 comma-separated columns, found {}", cols.len()),
             ));
         }
-        let f = frame_index(path, line, cols[0])?;
+        let fields = Fields { path, line, cols };
+        let f = fields.integer(0, "frame", 0.0)?;
         let mut v = [0.0; 5];
         for (k, name) in ["x", "y", "w", "h", "score"].iter().enumerate() {
-            v[k] = number(path, line, name, cols[2 + k])?;
+            v[k] = fields.number(2 + k, name)?;
         }
         let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
-        if cols.len() == 11 {
-            det.depth = Some(number(path, line, "depth", cols[10])?);
+        if fields.cols.len() == 11 {
+            det.depth = Some(fields.number(10, "depth")?);
         }
         let list = frames.entry(f).or_default();
         det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
@@ -80,11 +60,9 @@ pub fn read_ego(path: &Path) -> Result<BTreeMap<u64, f64>> {
                 format!("expected frame,yaw_change_radians, found {} columns", cols.len()),
             ));
         }
-        let f = frame_index(path, line, cols[0])?;
-        let v = number(path, line, "yaw", cols[1])?;
-        if !v.is_finite() {
-            return Err(parse_error(path, line, "yaw must be finite"));
-        }
+        let fields = Fields { path, line, cols };
+        let f = fields.integer(0, "frame", 0.0)?;
+        let v = fields.number(1, "yaw")?;
         if yaw.insert(f, v).is_some() {
             return Err(parse_error(path, line, format!("frame {f} appears twice")));
         }

@@ -1,4 +1,4 @@
-//! Kalman filters on nalgebra (SPEC 3 and 4).
+//! Kalman filters on nalgebra (docs/method.md §3 and 4).
 //!
 //! [`BoxKalman`] is ByteTrack's constant-velocity filter over
 //! `(x, y, a, h, x', y', a', h')`. Its horizontal coordinate is either the
@@ -113,7 +113,7 @@ impl BoxKalman {
     /// Working on those 2x2 blocks gives the same numbers as the dense
     /// products (the test `structured_filter_equals_dense_formulas` checks
     /// it) at a fraction of the cost, which the tracker's per-frame budget
-    /// needs (the filter was 40 % of a step before).
+    /// needs (the filter dominated a step before).
     pub fn predict(&self, state: &mut MotionState, frames: u64) {
         let dt = frames.max(1) as f64;
         let (pos_std, vel_std) = self.process_std(state.mean[3]);
@@ -159,7 +159,7 @@ impl BoxKalman {
     }
 }
 
-/// The DTM filter: weights `10/20` and `10/160` with floors (SPEC 4).
+/// The DTM filter: weights `10/20` and `10/160` with floors (docs/method.md §4).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DepthKalman {
     pub std_weight_position: f64,

@@ -8,6 +8,11 @@ use prometheus::{
 
 pub struct Metrics {
     registry: Registry,
+    /// Requests by front door (`grpc`, `http`), method or route, and code.
+    pub requests: IntCounterVec,
+    /// Request latency by door and method: unary calls and HTTP routes to
+    /// their response, streams to their end.
+    pub request_seconds: HistogramVec,
     pub frames: IntCounter,
     pub frame_errors: IntCounterVec,
     pub active_sessions: IntGauge,
@@ -27,6 +32,7 @@ pub struct Metrics {
     pub store_write_errors: IntCounter,
     pub store_degraded: IntGauge,
     pub store_batch_seconds: Histogram,
+    pub store_retention_deleted: IntCounter,
     pub detector_batch_size: HistogramVec,
     pub detector_queue_seconds: HistogramVec,
     pub detector_inference_seconds: HistogramVec,
@@ -58,7 +64,7 @@ impl Metrics {
             h
         };
         let frame_errors = IntCounterVec::new(
-            Opts::new("cylindtrack_frame_errors_total", "Rejected frames and calls by gRPC code"),
+            Opts::new("cylindtrack_frame_errors_total", "Rejected frames (both doors, streams included) by gRPC code"),
             &["code"],
         )
         .expect("valid metric");
@@ -75,7 +81,41 @@ impl Metrics {
         )
         .expect("valid metric");
         registry.register(Box::new(detector_info.clone())).expect("unique metric");
+        let requests = IntCounterVec::new(
+            Opts::new(
+                "cylindtrack_requests_total",
+                "Requests by front door, method or route, and gRPC code or HTTP status",
+            ),
+            &["door", "method", "code"],
+        )
+        .expect("valid metric");
+        registry.register(Box::new(requests.clone())).expect("unique metric");
+        let request_seconds = HistogramVec::new(
+            HistogramOpts::new(
+                "cylindtrack_request_seconds",
+                "Request latency by front door and method or route (streams: until they end)",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &["door", "method"],
+        )
+        .expect("valid metric");
+        registry.register(Box::new(request_seconds.clone())).expect("unique metric");
+        let build_info = IntGaugeVec::new(
+            Opts::new("cylindtrack_build_info", "The running build: 1, labelled with its version"),
+            &["version"],
+        )
+        .expect("valid metric");
+        build_info.with_label_values(&[env!("CARGO_PKG_VERSION")]).set(1);
+        registry.register(Box::new(build_info)).expect("unique metric");
+        // process_* (resident memory, CPU seconds, open and max fds, start
+        // time), read from /proc at each scrape.
+        #[cfg(target_os = "linux")]
+        registry
+            .register(Box::new(prometheus::process_collector::ProcessCollector::for_self()))
+            .expect("unique metric");
         Self {
+            requests,
+            request_seconds,
             detector_batch_size: per_provider(
                 "cylindtrack_detector_batch_size",
                 "Frames per detector inference call",
@@ -149,7 +189,28 @@ impl Metrics {
                 "Duration of one committed database batch",
                 LATENCY_BUCKETS.to_vec(),
             ),
+            store_retention_deleted: counter(
+                "cylindtrack_store_retention_deleted_total",
+                "History rows deleted by store.history_max_age_secs and store.history_max_bytes",
+            ),
             registry,
+        }
+    }
+
+    /// The store's handles.
+    pub fn store(&self) -> crate::store::StoreMetrics {
+        crate::store::StoreMetrics {
+            queue_depth: self.store_queue_depth.clone(),
+            history_rows: self.store_history_rows.clone(),
+            history_tracks: self.store_history_tracks.clone(),
+            checkpoints: self.store_checkpoints.clone(),
+            dropped: self.store_dropped.clone(),
+            fenced: self.store_fenced.clone(),
+            write_errors: self.store_write_errors.clone(),
+            degraded: self.store_degraded.clone(),
+            batch_seconds: self.store_batch_seconds.clone(),
+            sessions_restored: self.sessions_restored.clone(),
+            retention_deleted: self.store_retention_deleted.clone(),
         }
     }
 

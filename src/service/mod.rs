@@ -2,16 +2,15 @@
 //! session manager. The service owns all concurrency; the tracker below it is
 //! plain synchronous code.
 
-pub mod client;
 pub mod config;
-mod convert;
-pub mod echo;
+pub mod frames;
 pub mod grpc;
 pub mod http;
-pub mod loadgen;
+pub mod layers;
 pub mod metrics;
 pub mod proto;
 pub mod sessions;
+pub mod wire;
 
 use crate::detector::DetectorSettings;
 use crate::{Error, Result};
@@ -22,10 +21,11 @@ use sessions::{DetectorState, SessionManager};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
 use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 use tonic_health::ServingStatus;
 use tracing::info;
 
@@ -35,8 +35,9 @@ pub struct Server {
     pub http_addr: SocketAddr,
     pub manager: Arc<SessionManager>,
     health: tonic_health::server::HealthReporter,
-    drain_expired: watch::Sender<bool>,
-    stop_listeners: watch::Sender<bool>,
+    drain_expired: CancellationToken,
+    stop_listeners: CancellationToken,
+    streams: TaskTracker,
     grpc_task: JoinHandle<std::result::Result<(), tonic::transport::Error>>,
     http_task: JoinHandle<std::io::Result<()>>,
     sweeper: JoinHandle<()>,
@@ -57,11 +58,12 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
 
     let metrics = Arc::new(Metrics::new());
     let detector = start_detector(&config.detector, &metrics).await?;
-    let store = crate::store::Store::open(&config.store, metrics.clone()).await?;
+    let store = crate::store::Store::open(&config.store, metrics.store()).await?;
     let store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
-    let manager = Arc::new(SessionManager::with_store(config.clone(), metrics, store).with_detector(detector));
-    let (drain_expired, drain_expired_rx) = watch::channel(false);
-    let (stop_listeners, stop_rx) = watch::channel(false);
+    let manager = Arc::new(SessionManager::with_store(config.clone(), metrics.clone(), store).with_detector(detector));
+    let drain_expired = CancellationToken::new();
+    let stop_listeners = CancellationToken::new();
+    let streams = TaskTracker::new();
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<TrackingServiceServer<grpc::GrpcService>>().await;
@@ -77,15 +79,14 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         .build_v1alpha()
         .map_err(|e| Error::Internal(e.to_string()))?;
     let limit = config.limits.max_message_bytes;
-    let tracking = TrackingServiceServer::new(grpc::GrpcService::new(manager.clone(), drain_expired_rx))
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
+    let tracking =
+        TrackingServiceServer::new(grpc::GrpcService::new(manager.clone(), drain_expired.clone(), streams.clone()))
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
 
-    let shutdown = |mut rx: watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|stop| *stop).await;
-    };
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
+            .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), &config.sessions.default_tenant))
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
@@ -94,13 +95,14 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
             // TCP_NODELAY, Nagle and delayed ACKs add milliseconds to a round trip.
             .serve_with_incoming_shutdown(
                 tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
-                shutdown(stop_rx.clone()),
+                stop_listeners.clone().cancelled_owned(),
             ),
     );
     let ready = Arc::new(AtomicBool::new(false));
     let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone() });
-    let http_task =
-        tokio::spawn(axum::serve(http_listener, app).with_graceful_shutdown(shutdown(stop_rx)).into_future());
+    let http_task = tokio::spawn(
+        axum::serve(http_listener, app).with_graceful_shutdown(stop_listeners.clone().cancelled_owned()).into_future(),
+    );
     let sweeper = {
         let manager = manager.clone();
         let every = Duration::from_secs_f64(config.sessions.sweep_interval_secs);
@@ -124,6 +126,7 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         health,
         drain_expired,
         stop_listeners,
+        streams,
         grpc_task,
         http_task,
         sweeper,
@@ -166,17 +169,14 @@ impl Server {
         self.manager.start_draining();
         self.health.set_not_serving::<TrackingServiceServer<grpc::GrpcService>>().await;
         self.health.set_service_status("", ServingStatus::NotServing).await;
-        let deadline = Instant::now() + Duration::from_secs_f64(self.manager.config().drain_timeout_secs);
-        while self.manager.metrics().open_streams.get() > 0 && Instant::now() < deadline {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-        let _ = self.drain_expired.send(true);
+        // No stream opens after this: new attaches are refused while draining.
+        self.streams.close();
+        let drain = Duration::from_secs_f64(self.manager.config().drain_timeout_secs);
+        let _ = tokio::time::timeout(drain, self.streams.wait()).await;
+        self.drain_expired.cancel();
         // Give closing streams a moment to flush their last status.
-        let flush_deadline = Instant::now() + Duration::from_secs(2);
-        while self.manager.metrics().open_streams.get() > 0 && Instant::now() < flush_deadline {
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-        let _ = self.stop_listeners.send(true);
+        let _ = tokio::time::timeout(Duration::from_secs(2), self.streams.wait()).await;
+        self.stop_listeners.cancel();
         self.sweeper.abort();
         if let Some(store) = self.manager.store() {
             // Every session's state is written and its lease given up, so
@@ -184,9 +184,14 @@ impl Server {
             self.manager.checkpoint_all();
             store.flush_and_stop(Duration::from_secs(5)).await;
         }
-        for t in &self.store_tasks {
+        // Awaited, not only aborted: each holds the store, whose SQLite file
+        // lock is released when the last holder is gone, so that a server
+        // started right after this one on the same file can take it.
+        for t in self.store_tasks {
             t.abort();
+            let _ = t.await;
         }
+        let _ = self.sweeper.await;
         let grpc = self.grpc_task.await.map_err(|e| Error::Internal(e.to_string()))?;
         grpc.map_err(|e| Error::Internal(format!("gRPC server: {e}")))?;
         let http = self.http_task.await.map_err(|e| Error::Internal(e.to_string()))?;

@@ -1,10 +1,10 @@
 //! The robot's 360-degree camera: where a person standing on the ground
 //! plane lands in the ERP frame.
 //!
-//! Horizontally the frame covers 360 degrees (SPEC 1). Vertically it is a
+//! Horizontally the frame covers 360 degrees (docs/method.md §1). Vertically it is a
 //! band about the horizon with the same angular resolution, `W / 2 pi` pixels
 //! per radian, so a 2048 x 480 frame sees +-42 degrees of elevation (the
-//! shape of QuadTrack's frames). SPEC 1's latitude `phi = pi (1/2 - y / H)`
+//! shape of QuadTrack's frames). docs/method.md §1's latitude `phi = pi (1/2 - y / H)`
 //! assumes the full sphere instead; only the `sph` overlap reads latitude
 //! non-linearly, so only it is affected by the difference.
 

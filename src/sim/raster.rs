@@ -91,6 +91,15 @@ pub fn render_frame(frame: &ErpFrame, f: &SimFrame) -> RgbImage {
 
 /// Writes every frame as `<dir>/img1/000001.jpg`...
 pub fn write_frames(sequence: &SimSequence, dir: &Path) -> Result<Vec<PathBuf>> {
+    write_frames_with_progress(sequence, dir, |_| {})
+}
+
+/// [`write_frames`], calling `written` after each frame (a progress bar).
+pub fn write_frames_with_progress(
+    sequence: &SimSequence,
+    dir: &Path,
+    mut written: impl FnMut(usize),
+) -> Result<Vec<PathBuf>> {
     let img_dir = dir.join("img1");
     std::fs::create_dir_all(&img_dir).map_err(|e| Error::io(&img_dir, e))?;
     let mut paths = Vec::with_capacity(sequence.frames.len());
@@ -103,6 +112,7 @@ pub fn write_frames(sequence: &SimSequence, dir: &Path) -> Result<Vec<PathBuf>> 
             .encode_image(&img)
             .map_err(|e| Error::Internal(format!("cannot encode {}: {e}", path.display())))?;
         paths.push(path);
+        written(paths.len());
     }
     Ok(paths)
 }

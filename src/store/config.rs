@@ -49,6 +49,12 @@ pub struct StoreSettings {
     pub connect_timeout_secs: f64,
     /// With `durability = "sync"`: how long a frame waits for its commit.
     pub sync_timeout_secs: f64,
+    /// History rows older than this are deleted by the writer; 0 keeps them.
+    pub history_max_age_secs: f64,
+    /// Past this many bytes of stored track records (the rows' `tracks`
+    /// column, all sessions together) the writer deletes the oldest rows;
+    /// 0 is no bound. The database's own overhead comes on top.
+    pub history_max_bytes: u64,
 }
 
 impl Default for StoreSettings {
@@ -67,6 +73,8 @@ impl Default for StoreSettings {
             max_connections: 4,
             connect_timeout_secs: 3.0,
             sync_timeout_secs: 5.0,
+            history_max_age_secs: 0.0,
+            history_max_bytes: 0,
         }
     }
 }
@@ -119,6 +127,12 @@ impl StoreSettings {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::Config(format!("{name} must be a positive number of seconds, got {v}")));
             }
+        }
+        let age = self.history_max_age_secs;
+        if !(age.is_finite() && age >= 0.0) {
+            return Err(Error::Config(format!(
+                "store.history_max_age_secs must be 0 (keep) or a positive number of seconds, got {age}"
+            )));
         }
         Ok(())
     }

@@ -16,16 +16,25 @@ use serde::Serialize;
 const VERSION: u8 = 1;
 const RECORD: usize = 8 + 1 + 11 * 4;
 
-/// One track of one stored frame.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
-pub struct HistoryTrack {
-    pub id: u64,
-    /// tracked, lost or removed
-    pub state: String,
+/// A stored box, pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct HistoryBox {
     pub x: f32,
     pub y: f32,
     pub w: f32,
     pub h: f32,
+}
+
+/// One track of one stored frame, under the names of the live answer's
+/// fields (`TrackOut` in the proto).
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct HistoryTrack {
+    pub id: u64,
+    /// tracked, lost or removed
+    #[schema(value_type = String)]
+    pub state: TrackState,
+    #[serde(rename = "box")]
+    pub bbox: HistoryBox,
     pub theta: f32,
     pub theta_velocity: f32,
     pub y_center: f32,
@@ -88,15 +97,11 @@ pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
             HistoryTrack {
                 id: u64::from_le_bytes(r[..8].try_into().expect("8 bytes")),
                 state: match r[8] {
-                    0 => "tracked",
-                    1 => "lost",
-                    _ => "removed",
-                }
-                .into(),
-                x: f(0),
-                y: f(1),
-                w: f(2),
-                h: f(3),
+                    0 => TrackState::Tracked,
+                    1 => TrackState::Lost,
+                    _ => TrackState::Removed,
+                },
+                bbox: HistoryBox { x: f(0), y: f(1), w: f(2), h: f(3) },
                 theta: f(4),
                 theta_velocity: f(5),
                 y_center: f(6),
@@ -141,9 +146,9 @@ mod tests {
         let frame = decode(12, &encode(&[t, with_depth])).unwrap();
         assert_eq!(frame.frame_index, 12);
         assert_eq!(frame.tracks.len(), 2);
-        assert_eq!((frame.tracks[0].id, frame.tracks[0].state.as_str(), frame.tracks[0].depth), (7, "lost", None));
-        assert_eq!(frame.tracks[0].x, 2040.5);
-        assert_eq!((frame.tracks[1].depth, frame.tracks[1].state.as_str()), (Some(3.5), "tracked"));
+        assert_eq!((frame.tracks[0].id, frame.tracks[0].state, frame.tracks[0].depth), (7, TrackState::Lost, None));
+        assert_eq!(frame.tracks[0].bbox.x, 2040.5);
+        assert_eq!((frame.tracks[1].depth, frame.tracks[1].state), (Some(3.5), TrackState::Tracked));
         assert!(decode(1, &[]).is_err());
         assert!(decode(1, &[9]).unwrap_err().to_string().contains("version 9"));
         assert!(decode(1, &[1, 0, 0]).is_err());

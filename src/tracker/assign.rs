@@ -1,4 +1,4 @@
-//! Optimal assignment with rejection (SPEC 5).
+//! Optimal assignment with rejection (docs/method.md §5).
 //!
 //! Chooses the pairs that minimise `sum (c_ij - tau)`, where a pair with
 //! `c_ij > tau` can never be chosen: the semantics of ByteTrack's

@@ -1,5 +1,5 @@
 //! Tracker settings: every axis of the paper's ablations is its own setting,
-//! and the presets are named bundles of them (SPEC 7). Serde defaults are the
+//! and the presets are named bundles of them (docs/method.md §7). Serde defaults are the
 //! paper's full CylindTrack configuration.
 
 use crate::geometry::Overlap;
@@ -69,7 +69,7 @@ pub struct TrackerConfig {
     /// Lost buffer in frames at 30 fps; scaled by the stream's fps.
     pub track_buffer: u32,
     /// ByteTrack drops `s == tau_h` from both score sets (a known bug, off by
-    /// default as SPEC 6 decides). Turn on to replay the original bit for bit
+    /// default as docs/method.md §6 decides). Turn on to replay the original bit for bit
     /// on detections whose scores sit exactly on the threshold.
     pub strict_high_threshold: bool,
     /// Scale of the motion filter's process covariance Q.
@@ -115,7 +115,7 @@ impl Default for TrackerConfig {
     }
 }
 
-/// Named configurations (SPEC 7).
+/// Named configurations (docs/method.md §7).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {

@@ -1,4 +1,4 @@
-//! Association costs (SPEC 5) and the search for feasible pairs.
+//! Association costs (docs/method.md §5) and the search for feasible pairs.
 //!
 //! The first stage's cost fuses overlap, depth, angle, appearance and score:
 //!

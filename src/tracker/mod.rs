@@ -1,5 +1,5 @@
 //! The online tracker: ByteTrack's two-stage procedure in the cylindrical
-//! space (SPEC 6), one [`Tracker`] per camera stream.
+//! space (docs/method.md §6), one [`Tracker`] per camera stream.
 
 pub mod assign;
 pub mod config;
@@ -17,7 +17,7 @@ use nalgebra::Vector4;
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 
-/// One output track (SPEC 8): the posterior state, not the detection box.
+/// One output track (docs/method.md §8): the posterior state, not the detection box.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrackOutput {
     pub id: u64,

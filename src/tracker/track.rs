@@ -6,7 +6,7 @@ use crate::{Error, Result};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thin_vec::ThinVec;
 
-/// One detection `O = (box, s, d?, class?, e?)` (SPEC 2).
+/// One detection `O = (box, s, d?, class?, e?)` (docs/method.md §2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Detection {
     pub bbox: BBox,
@@ -30,7 +30,7 @@ impl Detection {
         self
     }
 
-    /// Checks SPEC 2's rules; the error names the field and the index.
+    /// Checks docs/method.md §2's rules; the error names the field and the index.
     pub fn validate(&self, index: usize, frame: &ErpFrame) -> Result<()> {
         let field = |name: &str| format!("detections[{index}].{name}");
         let b = &self.bbox;

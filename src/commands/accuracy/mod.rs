@@ -446,17 +446,25 @@ pub fn json_report(results: &[RowResult], wrap_aware: &[RowResult], suite: &[Sim
 }
 
 /// What `bench accuracy` was asked.
-#[derive(Debug, Clone, Default)]
+#[derive(clap::Args, Debug, Clone, Default)]
 pub struct AccuracyArgs {
+    /// Also write accuracy.md and accuracy.json (sweep.*, params.png, depth_diagnostic.*) here.
+    #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The one-factor parameter sweeps (cylindtrack against deptr) instead of the table.
+    #[arg(long)]
     pub sweep: bool,
+    /// The depth-only diagnostic (raw adjacent-frame Acc against recursive DTM IDF1_diag).
+    #[arg(long)]
     pub depth_diagnostic: bool,
-    /// Frames per sequence (default 450); shorter runs are for trying
-    /// things out, not for the README.
+    /// Frames per sequence (default 450; the published table uses the default).
+    #[arg(long)]
     pub frames: Option<u64>,
-    /// Frame rate of the suite (default 30); the sequences keep 15 s.
+    /// Frame rate of the simulated suite (default 30; sequences keep 15 s).
+    #[arg(long)]
     pub fps: Option<f64>,
     /// Worker threads (default: all cores).
+    #[arg(long)]
     pub threads: Option<usize>,
 }
 

@@ -10,10 +10,12 @@
 //! is constant there by construction.
 
 use super::{Headline, parallel};
+use crate::commands::figure::{err, save_png};
 use crate::eval::{self, EvalOptions, Metrics, bcic};
 use crate::sim::SimSequence;
 use crate::tracker::TrackerConfig;
 use crate::{Error, Result};
+use plotters::prelude::*;
 use serde_json::{Value, json};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -175,5 +177,123 @@ pub fn json_report(report: &SweepReport) -> Value {
 /// cylindtrack's HOTA, IDF1 and AssA over each sweep with bars for the
 /// IDF1 difference to deptr; panel (f) the BCIC window sweep.
 pub fn plot(report: &SweepReport, path: &Path) -> Result<()> {
-    crate::commands::render::params_figure(report, path).map_err(|e| Error::Internal(format!("plot: {e}")))
+    params_figure(report, path).map_err(|e| Error::Internal(format!("plot: {e}")))
+}
+
+/// The sweep figure: panels (a)-(e) and the BCIC window (f).
+fn params_figure(report: &SweepReport, path: &Path) -> Result<()> {
+    let colours = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44)];
+    save_png(path, (1500, 900), |root| {
+        let areas = root.split_evenly((2, 3));
+        let mut order: Vec<usize> = (0..report.params.len()).collect();
+        order.sort_by_key(|&k| report.params[k].0.title);
+        for (slot, &k) in order.iter().enumerate() {
+            let (param, points) = &report.params[k];
+            let n = points.len();
+            let values: Vec<[f64; 3]> =
+                points.iter().map(|p| [p.cylindtrack.hota, p.cylindtrack.idf1, p.cylindtrack.ass_a]).collect();
+            let gaps: Vec<f64> = points.iter().map(|p| p.cylindtrack.idf1 - p.deptr.idf1).collect();
+            let lo = values.iter().flatten().copied().fold(f64::INFINITY, f64::min).min(0.0);
+            let hi = values.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+            let gap_lo = gaps.iter().copied().fold(0.0, f64::min);
+            let gap_hi = gaps.iter().copied().fold(0.0, f64::max).max(1.0);
+            let labels: Vec<String> =
+                points.iter().map(|p| p.value.replace(['[', ']'], "").replace(", ", "/")).collect();
+            let mut chart = ChartBuilder::on(&areas[slot])
+                .caption(param.title, ("sans-serif", 18))
+                .margin(10)
+                .x_label_area_size(45)
+                .y_label_area_size(45)
+                .right_y_label_area_size(60)
+                .build_cartesian_2d(-0.5f64..n as f64 - 0.5, lo..hi + 5.0)
+                .map_err(err)?
+                .set_secondary_coord(-0.5f64..n as f64 - 0.5, (gap_lo * 1.2).min(-1.0)..gap_hi * 1.2);
+            chart
+                .configure_mesh()
+                .x_labels(n)
+                .x_label_formatter(&|x| {
+                    let k = x.round();
+                    if (x - k).abs() < 1e-6 && k >= 0.0 {
+                        labels.get(k as usize).cloned().unwrap_or_default()
+                    } else {
+                        String::new()
+                    }
+                })
+                .y_desc("cylindtrack (%)")
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .label_style(("sans-serif", 10))
+                .light_line_style(RGBColor(240, 240, 240))
+                .draw()
+                .map_err(err)?;
+            chart
+                .configure_secondary_axes()
+                .y_desc("IDF1: cylindtrack - deptr (bars)")
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .label_style(("sans-serif", 10))
+                .draw()
+                .map_err(err)?;
+            chart
+                .draw_secondary_series(gaps.iter().enumerate().map(|(i, &g)| {
+                    let x = i as f64;
+                    Rectangle::new([(x - 0.3, 0.0), (x + 0.3, g)], RGBColor(120, 120, 120).mix(0.3).filled())
+                }))
+                .map_err(err)?;
+            for (m, (name, colour)) in ["HOTA", "IDF1", "AssA"].iter().zip(colours).enumerate() {
+                let line: Vec<(f64, f64)> = values.iter().enumerate().map(|(i, v)| (i as f64, v[m])).collect();
+                chart
+                    .draw_series(LineSeries::new(line.clone(), colour.stroke_width(2)))
+                    .map_err(err)?
+                    .label(*name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
+                chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, colour.filled()))).map_err(err)?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .label_font(("sans-serif", 11))
+                .background_style(WHITE.mix(0.8))
+                .border_style(RGBColor(200, 200, 200))
+                .draw()
+                .map_err(err)?;
+        }
+        // (f) BCIC against the window length L = 2 Delta + 1
+        let w = &report.bcic_window;
+        let ls: Vec<f64> = w.iter().map(|(d, _, _)| (2 * d + 1) as f64).collect();
+        let top = w.iter().flat_map(|(_, c, p)| [c.unwrap_or(0.0), p.unwrap_or(0.0)]).fold(0.0, f64::max);
+        let mut chart = ChartBuilder::on(&areas[5])
+            .caption("(f) BCIC by window length L", ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(45)
+            .y_label_area_size(45)
+            .build_cartesian_2d(0f64..ls.last().copied().unwrap_or(1.0) + 10.0, 0f64..top + 10.0)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("L = 2 Delta + 1 (frames)")
+            .y_desc("BCIC")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 11))
+            .light_line_style(RGBColor(240, 240, 240))
+            .draw()
+            .map_err(err)?;
+        for (k, (name, colour)) in [("cylindtrack", colours[0]), ("deptr", colours[1])].into_iter().enumerate() {
+            let line: Vec<(f64, f64)> =
+                w.iter().zip(&ls).filter_map(|((_, c, p), &l)| if k == 0 { *c } else { *p }.map(|v| (l, v))).collect();
+            chart
+                .draw_series(LineSeries::new(line.clone(), colour.stroke_width(2)))
+                .map_err(err)?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
+            chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, colour.filled()))).map_err(err)?;
+        }
+        chart
+            .configure_series_labels()
+            .label_font(("sans-serif", 11))
+            .background_style(WHITE.mix(0.8))
+            .border_style(RGBColor(200, 200, 200))
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    })
 }

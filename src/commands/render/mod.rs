@@ -5,7 +5,7 @@
 //!   edges) against frame, one colour per track ID, ground truth faint
 //!   underneath, ID switches marked; one panel per preset, side by side.
 //! - `topdown.png`: the first preset's tracks lifted to the ground plane
-//!   (SPEC 8: `X = r sin theta`, `Z = r cos theta`, r the filtered depth)
+//!   (docs/method.md §8: `X = r sin theta`, `Z = r cos theta`, r the filtered depth)
 //!   around the robot, rotated by the accumulated ego yaw into the frame
 //!   the robot started in; ground-truth positions faint underneath when
 //!   the sequence is simulated in-process (`--scenario`).
@@ -18,8 +18,6 @@
 //! with `--seed`, the same sequence `simulate` would write).
 
 mod plots;
-
-pub use plots::params_figure;
 
 use crate::eval::mot::{GtRow, read_gt};
 use crate::eval::{self, EvalOptions, Metrics};
@@ -168,15 +166,23 @@ pub fn run_preset(view: &SequenceView, preset: &str) -> Result<TrackerRun> {
 }
 
 /// What `render` was asked.
-#[derive(Debug, Clone)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct RenderArgs {
+    /// A MOTChallenge sequence folder (as `simulate` writes it)...
+    #[arg(long, conflicts_with = "scenario")]
     pub sequence: Option<PathBuf>,
+    /// ...or a scenario to simulate on the spot (seam, crowd, turning, mixed).
+    #[arg(long)]
     pub scenario: Option<String>,
+    #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Presets side by side in the space-time plot; the first also draws the other pictures.
+    #[arg(long, value_delimiter = ',', default_value = "cylindtrack,bytetrack")]
     pub presets: Vec<String>,
-    /// Frame for `frame-<N>.png`; default: the first frame after the first
-    /// second in which one of the first preset's boxes straddles the seam.
+    /// Frame for the boxes picture (default: the first with a box on the seam).
+    #[arg(long)]
     pub frame: Option<u64>,
+    #[arg(long)]
     pub out: PathBuf,
 }
 

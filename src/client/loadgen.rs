@@ -5,9 +5,9 @@
 //! arrived), optionally paced to `rate` frames per second, so that the
 //! latency figures are round trips rather than queueing in the client.
 
-use super::proto::tracking_service_client::TrackingServiceClient;
-use super::proto::{self as pb, track_request};
 use crate::geometry::BBox;
+use crate::service::proto::tracking_service_client::TrackingServiceClient;
+use crate::service::proto::{self as pb, track_request};
 use crate::tracker::Detection;
 use crate::{Error, Result};
 use hdrhistogram::Histogram;
@@ -178,8 +178,9 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
     };
     let mut client = TrackingServiceClient::new(channel).max_decoding_message_size(64 << 20);
     let (tx, rx) = mpsc::channel(4);
+    let session_id = format!("{}-{index}", options.prefix);
     let open = pb::SessionOpen {
-        session_id: format!("{}-{index}", options.prefix),
+        session_id: session_id.clone(),
         width: options.width,
         height: options.height,
         fps: 30.0,
@@ -189,7 +190,7 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
     if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.is_err() {
         return outcome;
     }
-    let mut responses = match client.track(ReceiverStream::new(rx)).await {
+    let mut responses = match client.track(super::routed(ReceiverStream::new(rx), &session_id)).await {
         Ok(r) => r.into_inner(),
         Err(status) => {
             *outcome.errors.entry(crate::error::code_name(status.code()).to_string()).or_default() += 1;
@@ -241,7 +242,7 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
 
 /// Reads a folder of frames (as `simulate --render` writes them) for `images`.
 pub fn load_images(dir: &std::path::Path) -> Result<Vec<pb::Image>> {
-    super::client::image_files(dir)?
+    super::stream::image_files(dir)?
         .into_iter()
         .map(|(_, path, format)| {
             let data = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;

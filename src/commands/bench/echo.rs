@@ -6,8 +6,8 @@
 //! ratio then compares what the service does per frame beyond moving those
 //! bytes through tonic.
 
-use super::proto::tracking_service_server::{TrackingService, TrackingServiceServer};
-use super::proto::{self as pb, track_request};
+use crate::service::proto::tracking_service_server::{TrackingService, TrackingServiceServer};
+use crate::service::proto::{self as pb, track_request};
 use crate::{Error, Result};
 use std::f64::consts::TAU;
 use std::net::SocketAddr;
@@ -52,12 +52,12 @@ fn echo_track(
         r#box: Some(b),
         theta,
         theta_velocity: d_theta,
-        y,
-        a,
-        h,
-        y_velocity: d_y,
-        a_velocity: d_a,
-        h_velocity: d_h,
+        y_center: y,
+        aspect: a,
+        height: h,
+        y_center_velocity: d_y,
+        aspect_velocity: d_a,
+        height_velocity: d_h,
         depth: d.depth,
         depth_velocity,
         observed_depth: d.depth,

@@ -2,11 +2,13 @@
 //! `Tracker::step` on it, used by `tools/bench_trackers.py` to compare
 //! against Python trackers in one run.
 
+pub mod echo;
+
 use crate::Result;
+use crate::client::loadgen::synthetic_detections;
+use crate::client::loadgen::{LoadOptions, LoadReport};
 use crate::geometry::ErpFrame;
 use crate::service::config::ServiceConfig;
-use crate::service::loadgen::synthetic_detections;
-use crate::service::loadgen::{LoadOptions, LoadReport};
 use crate::sim::bench_scene;
 use crate::tracker::{Tracker, TrackerConfig};
 use std::time::Instant;
@@ -111,7 +113,7 @@ pub async fn service(
     let config =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
     let server = crate::service::start(config).await?;
-    let (echo_addr, echo_task) = crate::service::echo::spawn("127.0.0.1:0").await?;
+    let (echo_addr, echo_task) = echo::spawn("127.0.0.1:0").await?;
     let mut rows = Vec::new();
     let mut run_index = 0usize;
     for &n in sessions {
@@ -135,17 +137,17 @@ pub async fn service(
                 }
             };
             let (echo, service) = if round % 2 == 0 {
-                let echo = crate::service::loadgen::run(options(echo_addr.to_string())).await?;
-                (echo, crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?)
+                let echo = crate::client::loadgen::run(options(echo_addr.to_string())).await?;
+                (echo, crate::client::loadgen::run(options(server.grpc_addr.to_string())).await?)
             } else {
-                let service = crate::service::loadgen::run(options(server.grpc_addr.to_string())).await?;
-                (crate::service::loadgen::run(options(echo_addr.to_string())).await?, service)
+                let service = crate::client::loadgen::run(options(server.grpc_addr.to_string())).await?;
+                (crate::client::loadgen::run(options(echo_addr.to_string())).await?, service)
             };
             // Sessions of a finished round are closed so that later rows
             // measure a server holding only their own.
             for i in 0..n {
-                let key = crate::service::sessions::SessionKey::new("default", &format!("bench-{run_index}-{i}"))?;
-                let _ = server.manager.close(&key);
+                let key = crate::session::SessionKey::new("default", &format!("bench-{run_index}-{i}"))?;
+                let _ = server.manager.close(&key, false).await;
             }
             pairs.push((service, echo));
         }
@@ -223,8 +225,10 @@ fn rss_bytes() -> Result<u64> {
 /// resident memory they take.
 pub fn memory(sessions: usize, tracks: usize) -> Result<MemoryReport> {
     use crate::geometry::BBox;
+    use crate::service::frames::{FrameInput, FramePayload};
     use crate::service::metrics::Metrics;
-    use crate::service::sessions::{FrameInput, FramePayload, InputKind, SessionKey, SessionManager, SessionSpec};
+    use crate::service::sessions::SessionManager;
+    use crate::session::{InputKind, SessionKey, SessionSpec};
     use crate::tracker::Detection;
     let mut config = ServiceConfig::default();
     config.limits.max_sessions = sessions;

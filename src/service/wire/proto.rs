@@ -1,10 +1,11 @@
-//! Conversions between the wire types (proto) and the tracker's types, in
-//! one place.
+//! Conversions between the gRPC types (`service::proto`) and the service's.
 
-use super::proto as pb;
-use super::sessions::{FrameInput, FramePayload, FrameResult, InputKind, SessionInfo, SessionSpec};
 use crate::detector::{ImageFormat, ImageInput};
 use crate::geometry::BBox;
+use crate::service::frames::{FrameInput, FramePayload, FrameResult};
+use crate::service::proto as pb;
+use crate::session::{InputKind, SessionInfo, SessionSpec, SessionStatus};
+use crate::store::history::HistoryFrame;
 use crate::tracker::{Detection, TrackOutput, TrackState};
 use crate::{Error, Result};
 
@@ -61,6 +62,14 @@ fn detection_from_proto(index: usize, d: pb::Detection) -> Result<Detection> {
     })
 }
 
+fn state_to_proto(state: TrackState) -> pb::TrackState {
+    match state {
+        TrackState::Tracked => pb::TrackState::Tracked,
+        TrackState::Lost => pb::TrackState::Lost,
+        TrackState::Removed => pb::TrackState::Removed,
+    }
+}
+
 fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
     let ground = t.ground_position();
     pb::TrackOut {
@@ -68,22 +77,18 @@ fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
         r#box: Some(pb::Box { x: t.bbox.x, y: t.bbox.y, w: t.bbox.w, h: t.bbox.h }),
         theta: t.theta,
         theta_velocity: t.theta_velocity,
-        y: t.y,
-        a: t.a,
-        h: t.h,
-        y_velocity: t.y_velocity,
-        a_velocity: t.a_velocity,
-        h_velocity: t.h_velocity,
+        y_center: t.y,
+        aspect: t.a,
+        height: t.h,
+        y_center_velocity: t.y_velocity,
+        aspect_velocity: t.a_velocity,
+        height_velocity: t.h_velocity,
         depth: t.depth,
         depth_velocity: t.depth_velocity,
         observed_depth: t.observed_depth,
         score: t.score,
         class_id: t.class,
-        state: match t.state {
-            TrackState::Tracked => pb::TrackState::Tracked,
-            TrackState::Lost => pb::TrackState::Lost,
-            TrackState::Removed => pb::TrackState::Removed,
-        } as i32,
+        state: state_to_proto(t.state) as i32,
         age: t.age,
         hits: t.hits,
         ground_x: ground.map(|g| g.0),
@@ -91,19 +96,20 @@ fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
     }
 }
 
-pub fn response_from_result(session_id: &str, r: &FrameResult, server_us: u64) -> pb::TrackResponse {
+pub fn response_from_result(session_id: &str, r: &FrameResult) -> pb::TrackResponse {
+    let d = r.detector.as_ref();
     pb::TrackResponse {
         frame_index: r.step.frame,
         tracks: r.step.tracks.iter().map(track_to_proto).collect(),
         removed: r.step.removed.clone(),
         timings: Some(pb::Timings {
             tracker_us: r.tracker_us,
-            server_us,
-            preprocess_us: r.detector.as_ref().map_or(0, |d| d.preprocess_us),
-            detector_queue_us: r.detector.as_ref().map_or(0, |d| d.queue_us),
-            detector_us: r.detector.as_ref().map_or(0, |d| d.inference_us),
-            detector_batch: r.detector.as_ref().map_or(0, |d| d.batch_size as u32),
-            detections: r.detector.as_ref().map_or(0, |d| d.detections as u32),
+            server_us: r.server_us,
+            preprocess_us: d.map_or(0, |d| d.preprocess_us),
+            detector_queue_us: d.map_or(0, |d| d.queue_us),
+            detector_us: d.map_or(0, |d| d.inference_us),
+            detector_batch: d.map_or(0, |d| d.batch_size as u32),
+            detections: d.map_or(0, |d| d.detections as u32),
         }),
         error: None,
         replayed: r.replayed,
@@ -131,7 +137,7 @@ pub fn session_to_proto(s: &SessionInfo) -> pb::Session {
         fps: s.spec.fps,
         preset: s.spec.preset.clone(),
         settings: s.spec.settings.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
-        input: match s.spec.input {
+        input: match s.input {
             InputKind::Detections => pb::InputKind::Detections,
             InputKind::Images => pb::InputKind::Images,
         } as i32,
@@ -141,13 +147,14 @@ pub fn session_to_proto(s: &SessionInfo) -> pb::Session {
         created_unix: s.created_unix,
         idle_seconds: s.idle_seconds,
         resumed_from_frame: s.resumed_from_frame,
+        status: match s.status {
+            SessionStatus::Active => pb::SessionStatus::Active,
+            SessionStatus::Stored => pb::SessionStatus::Stored,
+        } as i32,
     }
 }
 
-pub fn history_to_proto(
-    frames: Vec<crate::store::history::HistoryFrame>,
-    next: Option<u64>,
-) -> pb::TrackHistoryResponse {
+pub fn history_to_proto(frames: Vec<HistoryFrame>, next: Option<u64>) -> pb::TrackHistoryResponse {
     let frames = frames
         .into_iter()
         .map(|f| pb::HistoryFrame {
@@ -157,15 +164,13 @@ pub fn history_to_proto(
                 .into_iter()
                 .map(|t| pb::HistoryTrack {
                     id: t.id,
-                    state: match t.state.as_str() {
-                        "tracked" => pb::TrackState::Tracked,
-                        "lost" => pb::TrackState::Lost,
-                        _ => pb::TrackState::Removed,
-                    } as i32,
-                    x: t.x,
-                    y: t.y,
-                    w: t.w,
-                    h: t.h,
+                    state: state_to_proto(t.state) as i32,
+                    r#box: Some(pb::Box {
+                        x: f64::from(t.bbox.x),
+                        y: f64::from(t.bbox.y),
+                        w: f64::from(t.bbox.w),
+                        h: f64::from(t.bbox.h),
+                    }),
                     theta: t.theta,
                     theta_velocity: t.theta_velocity,
                     y_center: t.y_center,

@@ -3,9 +3,9 @@
 //! service and prints the tracks it gets back, in the same format as the
 //! offline `track` command.
 
-use super::proto::tracking_service_client::TrackingServiceClient;
-use super::proto::{self as pb, track_request};
 use crate::geometry::ErpFrame;
+use crate::service::proto::tracking_service_client::TrackingServiceClient;
+use crate::service::proto::{self as pb, track_request};
 use crate::{Error, Result};
 use std::path::Path;
 use tokio::sync::mpsc;
@@ -29,20 +29,72 @@ pub struct StreamOptions<'a> {
     pub fps: f64,
     pub preset: &'a str,
     pub session_id: &'a str,
+    /// Close the session once every frame is answered.
+    pub close: bool,
+}
+
+/// What a run streamed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StreamSummary {
+    /// The tracks in the offline `track` format.
+    pub text: String,
+    pub frames: u64,
+    /// Distinct track ids in the answers.
+    pub tracks: usize,
+    pub seconds: f64,
+}
+
+impl StreamSummary {
+    /// One line for the terminal.
+    pub fn line(&self, session_id: &str) -> String {
+        let rate = if self.seconds > 0.0 { self.frames as f64 / self.seconds } else { f64::INFINITY };
+        format!(
+            "session {session_id:?}: {} frames, {} tracks, {} ({:.2} s)",
+            self.frames,
+            self.tracks,
+            crate::commands::progress::rate_text(rate),
+            self.seconds
+        )
+    }
+}
+
+/// A fresh session id for a run that names none.
+pub fn fresh_session_id() -> String {
+    let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    format!("stream-{unix}-{}", std::process::id())
+}
+
+/// Connects to a running service, with a message that names the address
+/// and how to start one when nothing answers there.
+pub async fn connect(target: &str) -> Result<TrackingServiceClient<tonic::transport::Channel>> {
+    let uri = if target.contains("://") { target.to_string() } else { format!("http://{target}") };
+    let client = TrackingServiceClient::connect(uri.clone()).await.map_err(|e| {
+        let mut cause = e.to_string();
+        let mut source = std::error::Error::source(&e);
+        while let Some(s) = source {
+            cause = format!("{cause}: {s}");
+            source = s.source();
+        }
+        Error::Unavailable(format!(
+            "cannot connect to the service at {uri} ({cause}); is it running? Start one with `cylindtrack serve` \
+             or point --target at it"
+        ))
+    })?;
+    Ok(client.max_decoding_message_size(64 << 20))
 }
 
 /// Streams every frame from 1 to the last (empty ones included, as the
-/// offline command steps them) and returns the MOTChallenge text.
-pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
+/// offline command steps them) and returns the MOTChallenge text with a
+/// summary; a progress bar shows on a terminal.
+pub async fn stream_file(o: &StreamOptions<'_>) -> Result<StreamSummary> {
     let frames = match o.source {
         StreamSource::Detections(path) => detection_frames(path, o)?,
         StreamSource::Images(dir) => image_frames(dir)?,
     };
-    let uri = if o.target.contains("://") { o.target.to_string() } else { format!("http://{}", o.target) };
-    let mut client = TrackingServiceClient::connect(uri.clone())
-        .await
-        .map_err(|e| Error::Unavailable(format!("cannot connect to {uri}: {e}")))?
-        .max_decoding_message_size(64 << 20);
+    let total = frames.len() as u64;
+    let mut client = connect(o.target).await?;
+    let started = std::time::Instant::now();
+    let bar = crate::commands::progress::bar(o.session_id, total);
     let (tx, rx) = mpsc::channel(64);
     let open = pb::SessionOpen {
         session_id: o.session_id.to_string(),
@@ -64,18 +116,24 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
         }
     });
     let mut responses = client
-        .track(ReceiverStream::new(rx))
+        .track(super::routed(ReceiverStream::new(rx), o.session_id))
         .await
         .map_err(|s| Error::Unavailable(s.message().to_string()))?
         .into_inner();
     let mut out = String::new();
+    let mut ids = std::collections::HashSet::new();
+    let mut answered = 0u64;
     while let Some(r) = responses.message().await.map_err(|s| Error::Unavailable(format!("stream ended: {s}")))? {
         if let Some(e) = r.error {
+            bar.abandon();
             return Err(Error::InvalidInput {
                 field: format!("frame {}", r.frame_index),
                 message: format!("{}: {}", e.code, e.message),
             });
         }
+        answered += 1;
+        bar.inc(1);
+        ids.extend(r.tracks.iter().map(|t| t.id));
         for t in &r.tracks {
             let b = t.r#box.unwrap_or_default();
             out.push_str(&format!(
@@ -85,7 +143,13 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<String> {
         }
     }
     let _ = sender.await;
-    Ok(out)
+    bar.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    if o.close {
+        let request = pb::CloseSessionRequest { session_id: o.session_id.to_string(), purge: false };
+        client.close_session(request).await.map_err(|s| Error::Unavailable(format!("close: {}", s.message())))?;
+    }
+    Ok(StreamSummary { text: out, frames: answered, tracks: ids.len(), seconds })
 }
 
 /// A frame built when the sender gets to it (images are read lazily).

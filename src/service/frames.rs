@@ -1,0 +1,271 @@
+//! What a frame does to a session: the frame-index rules (increasing, a gap
+//! is predicted across, the last index again replays, a lower one is
+//! refused), the in-flight limit, detect-then-track for image frames, the
+//! store's history row and the checkpoint cadence. Both front doors hand
+//! their frames to [`SessionManager::answer`].
+
+use super::sessions::{Session, SessionManager, SessionState};
+use crate::detector::ImageInput;
+use crate::session::InputKind;
+use crate::store::{Checkpoint, Durability};
+use crate::tracker::{Detection, StepOutput};
+use crate::{Error, Result};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+/// A frame as both front doors hand it over.
+#[derive(Debug, Clone)]
+pub struct FrameInput {
+    pub frame_index: u64,
+    pub ego_yaw: Option<f64>,
+    pub payload: FramePayload,
+}
+
+#[derive(Debug, Clone)]
+pub enum FramePayload {
+    Detections(Vec<Detection>),
+    /// An encoded or raw image, for the detector pool.
+    Image(ImageInput),
+}
+
+/// Where an image frame's time went in the detector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorTiming {
+    pub preprocess_us: u64,
+    pub queue_us: u64,
+    pub inference_us: u64,
+    pub batch_size: usize,
+    pub detections: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    pub step: Arc<StepOutput>,
+    pub tracker_us: u64,
+    /// Request decoded to answer ready (durability waited for), in µs.
+    pub server_us: u64,
+    /// The answer to a retry of the last frame, from the cache.
+    pub replayed: bool,
+    /// The store's sequence number of this frame's history row, when
+    /// `durability = "sync"` asks the response to wait for it.
+    pub sync_seq: Option<u64>,
+    /// Image frames: the detector's part.
+    pub detector: Option<DetectorTiming>,
+}
+
+/// What the detector stage made of an image frame.
+enum ImageStep {
+    Detected(crate::detector::Detected),
+    Replayed(Box<FrameResult>),
+}
+
+/// Holds one slot of the in-flight frame limit.
+struct InflightSlot<'a>(&'a SessionManager);
+
+impl Drop for InflightSlot<'_> {
+    fn drop(&mut self) {
+        self.0.inflight.fetch_sub(1, Ordering::SeqCst);
+        self.0.metrics.inflight_frames.dec();
+    }
+}
+
+impl SessionManager {
+    /// The one entry for a frame from either door: `frame` is the decoded
+    /// request (or why it did not decode). Counts the frame or its error
+    /// once, waits for durability where asked, and times the whole.
+    pub async fn answer(&self, session: &Session, frame: Result<FrameInput>, received: Instant) -> Result<FrameResult> {
+        let result = match frame {
+            Ok(frame) => self.track_frame(session, frame).await,
+            Err(e) => Err(e),
+        };
+        let result = match result {
+            Ok(r) => self.wait_durable(&r).await.map(|()| r),
+            Err(e) => Err(e),
+        };
+        match result {
+            Ok(mut r) => {
+                if !r.replayed {
+                    self.metrics.frames.inc();
+                }
+                self.metrics.frame_seconds.observe(received.elapsed().as_secs_f64());
+                r.server_us = received.elapsed().as_micros() as u64;
+                Ok(r)
+            }
+            Err(e) => {
+                self.metrics.count_error(e.code_name());
+                if matches!(e, Error::LeaseLost(_)) {
+                    self.forget_lost(session);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Any frame: an image goes through the detector pool first, under the
+    /// session's gate; detections go straight to the tracker.
+    async fn track_frame(&self, session: &Session, frame: FrameInput) -> Result<FrameResult> {
+        let FramePayload::Image(image) = frame.payload else {
+            session.note_input(InputKind::Detections);
+            return self.track(session, frame);
+        };
+        session.note_input(InputKind::Images);
+        let _in_order = session.frame_gate.lock().await;
+        let detected = match self.detect(session, frame.frame_index, image).await? {
+            ImageStep::Detected(detected) => detected,
+            ImageStep::Replayed(replay) => return Ok(*replay),
+        };
+        let timing = DetectorTiming {
+            preprocess_us: detected.preprocess_us,
+            queue_us: detected.queue_us,
+            inference_us: detected.inference_us,
+            batch_size: detected.batch_size,
+            detections: detected.detections.len(),
+        };
+        let input = FrameInput { payload: FramePayload::Detections(detected.detections), ..frame };
+        let mut result = self.track(session, input)?;
+        result.detector = Some(timing);
+        Ok(result)
+    }
+
+    /// Runs one frame of detections under the session rules (the benchmarks
+    /// call it directly; the front doors go through [`Self::answer`]).
+    pub(crate) fn track(&self, session: &Session, frame: FrameInput) -> Result<FrameResult> {
+        let _slot = self.acquire_inflight()?;
+        let FramePayload::Detections(detections) = frame.payload else {
+            return Err(Error::Internal("image frames are detected before they are tracked".into()));
+        };
+        let limit = self.config.limits.max_detections_per_frame;
+        if detections.len() > limit {
+            return Err(Error::ResourceExhausted(format!(
+                "frame {} has {} detections; limits.max_detections_per_frame is {limit}",
+                frame.frame_index,
+                detections.len()
+            )));
+        }
+        let mut state = session.state.lock().expect("session lock");
+        check_live(session, &state)?;
+        state.last_active = Instant::now();
+        if let Some(replay) = replay_or_reject(&state, frame.frame_index)? {
+            return Ok(replay);
+        }
+        self.metrics.detections.observe(detections.len() as f64);
+        let start = Instant::now();
+        let step = Arc::new(state.tracker.step(frame.frame_index, &detections, frame.ego_yaw)?);
+        let elapsed = start.elapsed();
+        self.metrics.tracker_step_seconds.observe(elapsed.as_secs_f64());
+        let tracker_us = elapsed.as_micros() as u64;
+        state.last_tracker_us = tracker_us;
+        state.frames += 1;
+        let sync_seq = self.persist(session, &mut state, &step, tracker_us);
+        Ok(FrameResult { step, tracker_us, server_us: 0, replayed: false, sync_seq, detector: None })
+    }
+
+    /// The history row of a stepped frame and, every `checkpoint_every`
+    /// frames, a checkpoint. Returns the row's sequence number when the
+    /// answer must wait for it (`durability = "sync"`).
+    fn persist(
+        &self,
+        session: &Session,
+        state: &mut SessionState,
+        step: &Arc<StepOutput>,
+        tracker_us: u64,
+    ) -> Option<u64> {
+        let (Some(store), Some(lease)) = (&self.store, &session.lease) else { return None };
+        let seq = store.record_frame(lease, step.clone());
+        state.since_checkpoint += 1;
+        if state.since_checkpoint >= store.settings().checkpoint_every {
+            state.since_checkpoint = 0;
+            match Checkpoint::encode(&state.tracker, state.frames, tracker_us) {
+                Ok(encoded) => store.checkpoint(lease, step.frame, Some(encoded), "periodic", None),
+                Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
+            }
+        }
+        seq.filter(|_| store.settings().durability == Durability::Sync)
+    }
+
+    /// With `durability = "sync"`: waits until the frame's history row is committed.
+    async fn wait_durable(&self, result: &FrameResult) -> Result<()> {
+        match (&self.store, result.sync_seq) {
+            (Some(store), Some(seq)) => store.wait_committed(seq).await,
+            _ => Ok(()),
+        }
+    }
+
+    /// The detector's part of an image frame; a retried last frame is
+    /// answered from the tracker without running the detector again.
+    async fn detect(&self, session: &Session, frame_index: u64, image: ImageInput) -> Result<ImageStep> {
+        use super::sessions::DetectorState;
+        let pool = match &self.detector {
+            DetectorState::Running(pool) => pool,
+            DetectorState::Off => {
+                return Err(Error::FailedPrecondition(
+                    "this frame carries an image, but no detector model is configured (detector.model); send detections".into(),
+                ));
+            }
+            DetectorState::Failed(reason) => {
+                return Err(Error::FailedPrecondition(format!(
+                    "this frame carries an image, but the detector could not be loaded: {reason}"
+                )));
+            }
+        };
+        {
+            let state = session.state.lock().expect("session lock");
+            check_live(session, &state)?;
+            if let Some(replay) = replay_or_reject(&state, frame_index)? {
+                return Ok(ImageStep::Replayed(Box::new(replay)));
+            }
+        }
+        let _slot = self.acquire_inflight()?;
+        pool.detect(image, (session.spec.width, session.spec.height)).await.map(ImageStep::Detected)
+    }
+
+    fn acquire_inflight(&self) -> Result<InflightSlot<'_>> {
+        let limit = self.config.limits.max_inflight_frames;
+        let previous = self.inflight.fetch_add(1, Ordering::SeqCst);
+        let slot = InflightSlot(self);
+        self.metrics.inflight_frames.inc();
+        if previous >= limit {
+            return Err(Error::ResourceExhausted(format!("limits.max_inflight_frames ({limit}) reached")));
+        }
+        Ok(slot)
+    }
+}
+
+fn check_live(session: &Session, state: &SessionState) -> Result<()> {
+    if state.closed {
+        return Err(Error::NotFound(format!("session {:?} was closed", session.key.id)));
+    }
+    if let Some(lease) = &session.lease
+        && lease.is_lost()
+    {
+        return Err(Error::LeaseLost(format!(
+            "session {:?} was taken over by another replica (epoch {} here is stale); reattach",
+            session.key.id, lease.epoch
+        )));
+    }
+    Ok(())
+}
+
+/// The frame-index rules: the last frame again is answered from the
+/// tracker (`Some`), a lower one is refused.
+fn replay_or_reject(state: &SessionState, frame_index: u64) -> Result<Option<FrameResult>> {
+    let Some(last) = state.tracker.last_frame() else { return Ok(None) };
+    if frame_index == last {
+        let step = Arc::new(state.tracker.last_output().expect("a last frame has an output"));
+        return Ok(Some(FrameResult {
+            step,
+            tracker_us: state.last_tracker_us,
+            server_us: 0,
+            replayed: true,
+            sync_seq: None,
+            detector: None,
+        }));
+    }
+    if frame_index < last {
+        return Err(Error::FailedPrecondition(format!(
+            "frame_index {frame_index} is below the session's last frame {last}; frame indices must increase"
+        )));
+    }
+    Ok(None)
+}

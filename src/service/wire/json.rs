@@ -1,0 +1,280 @@
+//! The JSON API's types and their conversions, under the proto's names.
+
+use crate::Error;
+use crate::geometry::BBox;
+use crate::service::frames::{FrameInput, FramePayload, FrameResult};
+use crate::session::{InputKind, SessionInfo, SessionSpec};
+use crate::store::history::HistoryFrame;
+use crate::tracker::{Detection, TrackOutput, TrackState};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use utoipa::ToSchema;
+
+/// An error body: the gRPC code name and a message naming the field.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    pub code: String,
+    pub message: String,
+}
+
+impl From<&Error> for ErrorBody {
+    fn from(e: &Error) -> Self {
+        Self { code: e.code_name().to_string(), message: e.to_string() }
+    }
+}
+
+/// A box in pixels: left and top edges, width and height.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BoxJson {
+    pub x: f64,
+    pub y: f64,
+    pub w: f64,
+    pub h: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionJson {
+    pub session_id: String,
+    pub tenant: String,
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    pub preset: String,
+    pub settings: BTreeMap<String, String>,
+    /// `detections` or `images`: the kind of frames fed last (declared before any).
+    pub input: String,
+    /// `active` (in memory here) or `stored` (resumes on the next attach).
+    pub status: String,
+    pub last_frame: Option<u64>,
+    pub frames: u64,
+    pub live_tracks: u64,
+    pub created_unix: f64,
+    pub idle_seconds: f64,
+    pub resumed_from_frame: Option<u64>,
+}
+
+impl From<SessionInfo> for SessionJson {
+    fn from(s: SessionInfo) -> Self {
+        Self {
+            session_id: s.session_id,
+            tenant: s.tenant,
+            width: s.spec.width,
+            height: s.spec.height,
+            fps: s.spec.fps,
+            preset: s.spec.preset,
+            settings: s.spec.settings,
+            input: s.input.name().into(),
+            status: s.status.name().into(),
+            last_frame: s.last_frame,
+            frames: s.frames,
+            live_tracks: s.live_tracks as u64,
+            created_unix: s.created_unix,
+            idle_seconds: s.idle_seconds,
+            resumed_from_frame: s.resumed_from_frame,
+        }
+    }
+}
+
+/// The gRPC `SessionOpen`.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSessionJson {
+    pub session_id: String,
+    /// Pixels.
+    pub width: u32,
+    pub height: u32,
+    /// Frames per second; 0 or absent: 30.
+    #[serde(default)]
+    pub fps: f64,
+    /// Absent: `cylindtrack`.
+    #[serde(default)]
+    pub preset: String,
+    #[serde(default)]
+    pub settings: BTreeMap<String, String>,
+    /// `detections` (default) or `images`.
+    #[serde(default)]
+    #[schema(value_type = Option<String>)]
+    pub input: InputKind,
+}
+
+impl From<CreateSessionJson> for SessionSpec {
+    fn from(body: CreateSessionJson) -> Self {
+        SessionSpec {
+            width: body.width,
+            height: body.height,
+            fps: body.fps,
+            preset: body.preset,
+            settings: body.settings,
+            input: body.input,
+        }
+        .with_defaults()
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DetectionJson {
+    #[serde(rename = "box")]
+    pub bbox: BoxJson,
+    pub score: f64,
+    /// Metres.
+    #[serde(default)]
+    pub depth: Option<f64>,
+    #[serde(default)]
+    pub class_id: Option<i64>,
+    #[serde(default)]
+    pub embedding: Option<Vec<f32>>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameJson {
+    pub frame_index: u64,
+    /// Camera yaw change since the last frame, radians.
+    #[serde(default)]
+    pub ego_yaw: Option<f64>,
+    #[serde(default)]
+    pub detections: Vec<DetectionJson>,
+}
+
+impl From<FrameJson> for FrameInput {
+    fn from(body: FrameJson) -> Self {
+        let detections = body
+            .detections
+            .into_iter()
+            .map(|d| Detection {
+                bbox: BBox::new(d.bbox.x, d.bbox.y, d.bbox.w, d.bbox.h),
+                score: d.score,
+                depth: d.depth,
+                class: d.class_id,
+                embedding: d.embedding.filter(|e| !e.is_empty()),
+            })
+            .collect();
+        FrameInput {
+            frame_index: body.frame_index,
+            ego_yaw: body.ego_yaw,
+            payload: FramePayload::Detections(detections),
+        }
+    }
+}
+
+/// The gRPC `TrackOut`, field for field.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct TrackJson {
+    pub id: u64,
+    #[serde(rename = "box")]
+    pub bbox: BoxJson,
+    pub theta: f64,
+    pub theta_velocity: f64,
+    pub y_center: f64,
+    pub aspect: f64,
+    pub height: f64,
+    pub y_center_velocity: f64,
+    pub aspect_velocity: f64,
+    pub height_velocity: f64,
+    pub depth: Option<f64>,
+    pub depth_velocity: Option<f64>,
+    pub observed_depth: Option<f64>,
+    pub score: f64,
+    pub class_id: Option<i64>,
+    /// `tracked`, `lost` or `removed`.
+    #[schema(value_type = String)]
+    pub state: TrackState,
+    pub age: u64,
+    pub hits: u64,
+    pub ground_x: Option<f64>,
+    pub ground_z: Option<f64>,
+}
+
+impl From<&TrackOutput> for TrackJson {
+    fn from(t: &TrackOutput) -> Self {
+        let ground = t.ground_position();
+        Self {
+            id: t.id,
+            bbox: BoxJson { x: t.bbox.x, y: t.bbox.y, w: t.bbox.w, h: t.bbox.h },
+            theta: t.theta,
+            theta_velocity: t.theta_velocity,
+            y_center: t.y,
+            aspect: t.a,
+            height: t.h,
+            y_center_velocity: t.y_velocity,
+            aspect_velocity: t.a_velocity,
+            height_velocity: t.h_velocity,
+            depth: t.depth,
+            depth_velocity: t.depth_velocity,
+            observed_depth: t.observed_depth,
+            score: t.score,
+            class_id: t.class,
+            state: t.state,
+            age: t.age,
+            hits: t.hits,
+            ground_x: ground.map(|g| g.0),
+            ground_z: ground.map(|g| g.1),
+        }
+    }
+}
+
+/// The gRPC `Timings`, microseconds.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct TimingsJson {
+    pub tracker_us: u64,
+    pub server_us: u64,
+    pub preprocess_us: u64,
+    pub detector_queue_us: u64,
+    pub detector_us: u64,
+    pub detector_batch: u32,
+    pub detections: u32,
+}
+
+/// The gRPC `TrackResponse` (errors are the HTTP status with an [`ErrorBody`]).
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct TrackResponseJson {
+    pub session_id: String,
+    pub frame_index: u64,
+    pub tracks: Vec<TrackJson>,
+    pub removed: Vec<u64>,
+    pub timings: TimingsJson,
+    pub replayed: bool,
+    pub resumed_from_frame: Option<u64>,
+}
+
+pub fn response_from_result(session_id: String, r: &FrameResult, resumed_from_frame: Option<u64>) -> TrackResponseJson {
+    let d = r.detector.as_ref();
+    TrackResponseJson {
+        session_id,
+        frame_index: r.step.frame,
+        tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
+        removed: r.step.removed.clone(),
+        timings: TimingsJson {
+            tracker_us: r.tracker_us,
+            server_us: r.server_us,
+            preprocess_us: d.map_or(0, |d| d.preprocess_us),
+            detector_queue_us: d.map_or(0, |d| d.queue_us),
+            detector_us: d.map_or(0, |d| d.inference_us),
+            detector_batch: d.map_or(0, |d| d.batch_size as u32),
+            detections: d.map_or(0, |d| d.detections as u32),
+        },
+        replayed: r.replayed,
+        resumed_from_frame,
+    }
+}
+
+/// The gRPC `TrackHistoryResponse`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct TracksJson {
+    pub session_id: String,
+    pub frames: Vec<HistoryFrame>,
+    /// Set when the page is full: ask again with `from_frame` = this.
+    pub next_from_frame: Option<u64>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ReadyJson {
+    pub ready: bool,
+    pub draining: bool,
+    /// Serving, but the database is not taking writes: tracking goes on and
+    /// history is buffered (then dropped and counted).
+    pub degraded: bool,
+    pub components: BTreeMap<String, String>,
+}

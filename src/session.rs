@@ -1,0 +1,175 @@
+//! What a session is, below both the service and the store: its key, the
+//! spec a client opens it with, and the rules on a spec (validation and the
+//! geometry an attach must agree with), each stated once.
+
+use crate::geometry::ErpFrame;
+use crate::tracker::{Tracker, TrackerConfig};
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// Sessions are keyed by tenant and id: the tenant comes from the request
+/// layer, never from a request field, so two tenants may use the same id.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct SessionKey {
+    pub tenant: String,
+    pub id: String,
+}
+
+impl SessionKey {
+    pub fn new(tenant: &str, id: &str) -> Result<Self> {
+        if id.is_empty() || id.len() > 256 || id.chars().any(char::is_control) {
+            return Err(Error::invalid("session_id", "must be 1-256 characters without control characters"));
+        }
+        Ok(Self { tenant: tenant.to_string(), id: id.to_string() })
+    }
+}
+
+/// The kind of frames a session is fed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InputKind {
+    #[default]
+    Detections,
+    Images,
+}
+
+impl InputKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            InputKind::Detections => "detections",
+            InputKind::Images => "images",
+        }
+    }
+}
+
+/// What a client asks for when it opens a session.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionSpec {
+    pub width: u32,
+    pub height: u32,
+    pub fps: f64,
+    pub preset: String,
+    pub settings: BTreeMap<String, String>,
+    pub input: InputKind,
+}
+
+impl SessionSpec {
+    /// The defaults a client may leave out (fps 0 means 30, no preset means
+    /// `cylindtrack`), filled in once at the edge so every reader of a stored
+    /// spec sees the values the tracker runs with.
+    pub fn with_defaults(mut self) -> Self {
+        if self.fps == 0.0 {
+            self.fps = 30.0;
+        }
+        if self.preset.is_empty() {
+            self.preset = "cylindtrack".into();
+        }
+        self
+    }
+
+    /// A new tracker for this spec; every field is checked here, so a spec
+    /// that builds a tracker is one that may be stored.
+    pub fn tracker(&self) -> Result<Tracker> {
+        if self.width == 0 {
+            return Err(Error::invalid("width", "must be > 0 to create a session"));
+        }
+        if self.height == 0 {
+            return Err(Error::invalid("height", "must be > 0 to create a session"));
+        }
+        let overrides: Vec<String> = self.settings.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        let config = TrackerConfig::named(&self.preset)?.with_overrides(overrides.iter().map(String::as_str))?;
+        Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)
+    }
+
+    /// The geometry rule of an attach: a request for an existing session
+    /// must name its frame size or leave it at 0 ("whatever it has").
+    pub fn check_attach(&self, id: &str, requested: &SessionSpec) -> Result<()> {
+        let (w, h) = (self.width, self.height);
+        if (requested.width != 0 && requested.width != w) || (requested.height != 0 && requested.height != h) {
+            return Err(Error::FailedPrecondition(format!(
+                "session {id:?} exists with a {w}x{h} frame; the request asks for {}x{}",
+                requested.width, requested.height
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Where a listed session is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SessionStatus {
+    /// In memory on this replica.
+    Active,
+    /// Persisted and not in memory here: the next attach resumes it from its
+    /// latest checkpoint (on this replica or the one whose lease holds it).
+    Stored,
+}
+
+impl SessionStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            SessionStatus::Active => "active",
+            SessionStatus::Stored => "stored",
+        }
+    }
+}
+
+/// A snapshot of a session for listings, from memory or from the store.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionInfo {
+    pub tenant: String,
+    pub session_id: String,
+    pub spec: SessionSpec,
+    pub status: SessionStatus,
+    /// The kind of frames the session was fed last (its declared kind before
+    /// any frame).
+    pub input: InputKind,
+    pub last_frame: Option<u64>,
+    pub frames: u64,
+    pub live_tracks: usize,
+    pub created_unix: f64,
+    pub idle_seconds: f64,
+    pub resumed_from_frame: Option<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(width: u32, height: u32) -> SessionSpec {
+        SessionSpec {
+            width,
+            height,
+            fps: 0.0,
+            preset: String::new(),
+            settings: BTreeMap::new(),
+            input: InputKind::Detections,
+        }
+        .with_defaults()
+    }
+
+    #[test]
+    fn an_attach_may_leave_the_geometry_out_but_not_change_it() {
+        let live = spec(2048, 480);
+        assert!(live.check_attach("a", &spec(0, 0)).is_ok());
+        assert!(live.check_attach("a", &spec(2048, 0)).is_ok());
+        let e = live.check_attach("a", &spec(1024, 480)).unwrap_err();
+        assert_eq!(e.code_name(), "FAILED_PRECONDITION");
+        assert!(e.to_string().contains("2048x480") && e.to_string().contains("1024x480"), "{e}");
+    }
+
+    #[test]
+    fn every_invalid_field_is_named_before_anything_is_built() {
+        assert!(spec(0, 480).tracker().unwrap_err().to_string().contains("width"));
+        assert!(spec(2048, 0).tracker().unwrap_err().to_string().contains("height"));
+        let mut s = spec(2048, 480);
+        s.preset = "nope".into();
+        assert_eq!(s.tracker().unwrap_err().code_name(), "INVALID_ARGUMENT");
+        let mut s = spec(2048, 480);
+        s.settings.insert("not_a_key".into(), "1".into());
+        assert_eq!(s.tracker().unwrap_err().code_name(), "INVALID_ARGUMENT");
+        assert!(spec(2048, 480).tracker().is_ok());
+    }
+}
