@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-accuracy bench-eval serve
+.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval serve
 
 all: build
 
@@ -50,6 +50,11 @@ bench-service: build
 # history = all against none on SQLite and PostgreSQL (loadgen against serve).
 bench-store: build
 	bash tools/bench_store.sh 16 3000 3
+
+# SQLite at ~1000 frames/s with history = all, sessions opened and closed
+# beside it, a 4 MB history bound: write errors, drops, database size.
+bench-sqlite-load: build
+	bash tools/sqlite_load.sh 16 62.5 20 4000000
 
 # Accuracy table, parameter sweeps, depth diagnostic and pictures (docs/).
 bench-accuracy: build

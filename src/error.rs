@@ -52,6 +52,14 @@ pub enum Error {
     #[error("{0}")]
     MethodNotAllowed(String),
 
+    /// No credential, or one that is malformed, unknown or revoked.
+    #[error("{0}")]
+    Unauthenticated(String),
+
+    /// A valid identity without the right for this call.
+    #[error("{0}")]
+    PermissionDenied(String),
+
     /// An unexpected failure inside the service.
     #[error("internal error: {0}")]
     Internal(String),
@@ -85,6 +93,8 @@ impl Error {
             Error::NotFound(_) => tonic::Code::NotFound,
             Error::ResourceExhausted(_) | Error::TooLarge(_) => tonic::Code::ResourceExhausted,
             Error::MethodNotAllowed(_) => tonic::Code::Unimplemented,
+            Error::Unauthenticated(_) => tonic::Code::Unauthenticated,
+            Error::PermissionDenied(_) => tonic::Code::PermissionDenied,
             Error::Unavailable(_) => tonic::Code::Unavailable,
             Error::LeaseLost(_) => tonic::Code::Aborted,
             Error::Internal(_) | Error::Io { .. } => tonic::Code::Internal,
@@ -97,6 +107,8 @@ impl Error {
             Error::UnsupportedMediaType(_) => 415,
             Error::TooLarge(_) => 413,
             Error::MethodNotAllowed(_) => 405,
+            Error::Unauthenticated(_) => 401,
+            Error::PermissionDenied(_) => 403,
             Error::NotFound(_) => 404,
             Error::FailedPrecondition(_) | Error::LeaseLost(_) => 409,
             Error::ResourceExhausted(_) => 429,

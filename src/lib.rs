@@ -13,6 +13,7 @@ pub mod eval;
 pub mod geometry;
 pub mod io;
 pub mod motion;
+pub mod progress;
 pub mod service;
 pub mod session;
 pub mod sim;

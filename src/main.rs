@@ -91,6 +91,8 @@ enum Command {
         /// Write the tracks here instead of stdout.
         #[arg(long)]
         out: Option<PathBuf>,
+        #[command(flatten)]
+        client: cylindtrack::client::ClientOptions,
     },
     /// Stream synthetic sessions at a server and report frames/s and latency.
     Loadgen {
@@ -118,6 +120,8 @@ enum Command {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        client: cylindtrack::client::ClientOptions,
     },
     /// Score tracker output against ground truth: HOTA, CLEAR, Identity, BCIC.
     Eval(eval::EvalArgs),
@@ -163,6 +167,14 @@ enum BenchCommand {
         /// Service-echo pairs per row, run back to back; medians are reported.
         #[arg(long, default_value_t = 5)]
         rounds: usize,
+        /// Measure the service with an API key against itself without one
+        /// (instead of against the echo).
+        #[arg(long, conflicts_with = "tls_dir")]
+        keys: bool,
+        /// Measure the service and the echo both with TLS; the folder holds
+        /// ca.pem, server.pem and server.key (tools/make_test_certs.sh).
+        #[arg(long)]
+        tls_dir: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -249,7 +261,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
         }
-        Command::Stream { target, detections, images, width, height, fps, preset, session, close, out } => {
+        Command::Stream { target, detections, images, width, height, fps, preset, session, close, out, client } => {
             let source = match (&detections, &images) {
                 (Some(d), _) => cylindtrack::client::stream::StreamSource::Detections(d),
                 (None, Some(i)) => cylindtrack::client::stream::StreamSource::Images(i),
@@ -267,6 +279,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 preset: &preset,
                 session_id: &session,
                 close,
+                client: &client,
             };
             let summary = runtime()?.block_on(cylindtrack::client::stream::stream_file(&options))?;
             match out {
@@ -275,7 +288,19 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             }
             eprintln!("{}", summary.line(&session));
         }
-        Command::Loadgen { target, sessions, frames, detections, rate, preset, images, width, height, json } => {
+        Command::Loadgen {
+            target,
+            sessions,
+            frames,
+            detections,
+            rate,
+            preset,
+            images,
+            width,
+            height,
+            json,
+            client,
+        } => {
             let images =
                 images.as_deref().map(cylindtrack::client::loadgen::load_images).transpose()?.map(std::sync::Arc::new);
             let options = cylindtrack::client::loadgen::LoadOptions {
@@ -289,6 +314,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 preset,
                 prefix: format!("loadgen-{}", std::process::id()),
                 images,
+                client,
             };
             let report = runtime()?.block_on(cylindtrack::client::loadgen::run(options))?;
             if json {
@@ -297,9 +323,16 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 print!("{}", report.to_text());
             }
         }
-        Command::Bench { command: BenchCommand::Service { sessions, frames, detections, rounds, json } } => {
+        Command::Bench {
+            command: BenchCommand::Service { sessions, frames, detections, rounds, keys, tls_dir, json },
+        } => {
             let sessions = bench::parse_list(&sessions)?;
-            let report = runtime()?.block_on(bench::service(&sessions, frames, detections, rounds))?;
+            let baseline = match (keys, tls_dir) {
+                (true, _) => bench::Baseline::Keyless,
+                (false, Some(dir)) => bench::Baseline::TlsEcho(dir),
+                (false, None) => bench::Baseline::Echo,
+            };
+            let report = runtime()?.block_on(bench::service(&sessions, frames, detections, rounds, &baseline))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report).expect("report serializes"));
             } else {

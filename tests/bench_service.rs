@@ -76,7 +76,7 @@ async fn the_echo_answers_with_the_services_shape_and_size() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_row_reports_its_rounds_and_their_median() {
-    let rows = bench::service(&[1, 3], 60, 20, 3).await.unwrap();
+    let rows = bench::service(&[1, 3], 60, 20, 3, &bench::Baseline::Echo).await.unwrap();
     assert_eq!(rows.iter().map(|r| r.sessions).collect::<Vec<_>>(), vec![1, 3]);
     for r in &rows {
         assert_eq!(r.round_ratios.len(), 3);
@@ -92,5 +92,31 @@ async fn every_row_reports_its_rounds_and_their_median() {
         let (server, round_trip) = (&r.service.server_us, &r.service.latency_us);
         assert!(server.server_mean > 0.0 && server.server_mean <= round_trip.mean, "{server:?} {round_trip:?}");
         assert!(server.tracker_mean <= server.server_mean, "{server:?}");
+    }
+}
+
+/// The security baselines run end to end: the keyed service against itself
+/// without keys, and the TLS service against the TLS echo, every frame
+/// answered on both sides.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_key_and_tls_comparisons_answer_every_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let made = std::process::Command::new("bash")
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/make_test_certs.sh"))
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    for baseline in [bench::Baseline::Keyless, bench::Baseline::TlsEcho(dir.path().to_path_buf())] {
+        let rows = bench::service(&[2], 40, 10, 1, &baseline).await.unwrap();
+        let r = &rows[0];
+        assert!(
+            r.service.errors.is_empty() && r.echo.errors.is_empty(),
+            "{baseline:?}: {:?} {:?}",
+            r.service.errors,
+            r.echo.errors
+        );
+        assert_eq!((r.service.frames_answered, r.echo.frames_answered), (r.service.frames_sent, r.echo.frames_sent));
+        assert!(r.service.frames_answered > 0, "{baseline:?}");
     }
 }

@@ -222,9 +222,18 @@ async fn http_post(server: &Server, path: &str, content_type: &str, body: &[u8])
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_clients_post_images_and_get_tracks() {
-    let server = service::start(config_with_detector()).await.unwrap();
+    let mut config = config_with_detector();
+    // The provider's default: one frame per call on CPU, so a lone frame
+    // never waits max_queue_delay_us for company.
+    config.detector.max_batch = 0;
+    let server = service::start(config).await.unwrap();
+    let (_, ready) = http_get(&server, "/readyz").await;
+    assert!(ready.contains("provider cpu, max_batch 1,"), "{ready}");
     let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
-    client.create_session(pb::CreateSessionRequest { open: Some(session_open("robot-4/cam-0")) }).await.unwrap();
+    // Declared for detections (the HTTP create's default), then fed images.
+    let create = br#"{"session_id":"robot-4/cam-0","width":2048,"height":480}"#;
+    let (status, made) = http_post(&server, "/v1/sessions", "application/json", create).await;
+    assert_eq!((status, made["input"].as_str()), (200, Some("detections")), "{made}");
     let frames = rendered(5);
     let mut last = serde_json::Value::Null;
     for (k, data) in frames.iter().enumerate() {
@@ -234,6 +243,18 @@ async fn http_clients_post_images_and_get_tracks() {
         last = body;
     }
     assert!(!last["tracks"].as_array().unwrap().is_empty(), "{last}");
+    // The detector's part, as the gRPC answer carries it.
+    let timings = &last["timings"];
+    assert!(timings["detector_us"].as_u64().unwrap() > 0 && timings["detections"].as_u64().unwrap() > 0, "{last}");
+    assert_eq!(timings["detector_batch"], 1, "{last}");
+    assert!(timings["server_us"].as_u64().unwrap() >= timings["detector_us"].as_u64().unwrap(), "{last}");
+    let got = client.get_session(pb::GetSessionRequest { session_id: "robot-4/cam-0".into() }).await.unwrap();
+    assert_eq!(got.into_inner().input, pb::InputKind::Images as i32, "the session says what it is fed");
+    let (_, listed) = http_post(&server, "/v1/sessions", "application/json", create).await;
+    assert_eq!(listed["input"], "images", "{listed}");
+    let images = br#"{"session_id":"robot-5/cam-0","width":2048,"height":480,"input":"images"}"#;
+    let (status, made) = http_post(&server, "/v1/sessions", "application/json", images).await;
+    assert_eq!((status, made["input"].as_str()), (200, Some("images")), "HTTP create takes input: {made}");
     let (status, body) =
         http_post(&server, "/v1/sessions/robot-4%2Fcam-0/images?frame_index=9", "text/plain", b"x").await;
     assert_eq!(status, 415);

@@ -177,10 +177,19 @@ def run(args) -> int:
         )
     )
 
-    channel = grpc.insecure_channel(
-        args.target,
-        options=[("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)],
-    )
+    options = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
+    if args.tls_ca or args.tls_cert:
+        read = lambda path: Path(path).read_bytes() if path else None
+        credentials = grpc.ssl_channel_credentials(
+            root_certificates=read(args.tls_ca),
+            private_key=read(args.tls_key),
+            certificate_chain=read(args.tls_cert),
+        )
+        channel = grpc.secure_channel(args.target, credentials, options=options)
+    else:
+        channel = grpc.insecure_channel(args.target, options=options)
+    # The API key travels as call metadata on every call, as on any door.
+    metadata = [("authorization", f"Bearer {args.api_key}")] if args.api_key else []
     try:
         grpc.channel_ready_future(channel).result(timeout=args.connect_timeout)
     except grpc.FutureTimeoutError as e:
@@ -200,7 +209,7 @@ def run(args) -> int:
     server_us: list[int] = []
     sent_at: collections.deque = collections.deque()  # (frame_index, send time), in order
 
-    call = stub.Track(requests(), timeout=args.timeout or None)
+    call = stub.Track(requests(), timeout=args.timeout or None, metadata=metadata)
     try:
         outbox.put(open_request)
 
@@ -243,7 +252,7 @@ def run(args) -> int:
 
     if not args.keep_session:
         try:
-            stub.CloseSession(pb2.CloseSessionRequest(session_id=args.session), timeout=10)
+            stub.CloseSession(pb2.CloseSessionRequest(session_id=args.session), timeout=10, metadata=metadata)
         except grpc.RpcError as e:
             print(f"warning: CloseSession: {e.code().name}: {e.details()}", file=sys.stderr)
     channel.close()
@@ -287,9 +296,15 @@ def main(argv=None) -> int:
     p.add_argument("--connect-timeout", type=float, default=10.0, help="seconds to wait for the server")
     p.add_argument("--keep-session", action="store_true", help="do not close the session at the end")
     p.add_argument("--proto-root", default=str(DEFAULT_PROTO_ROOT), help="directory holding cylindtrack/v1/")
+    p.add_argument("--api-key", default=os.environ.get("CYLINDTRACK_API_KEY"), help="API key (default: $CYLINDTRACK_API_KEY)")
+    p.add_argument("--tls-ca", help="CA certificate (PEM) to verify the server with; turns TLS on")
+    p.add_argument("--tls-cert", help="client certificate (PEM) for mutual TLS")
+    p.add_argument("--tls-key", help="the client certificate's private key (PEM)")
     args = p.parse_args(argv)
     if args.window < 1:
         p.error("--window must be at least 1")
+    if bool(args.tls_cert) != bool(args.tls_key):
+        p.error("--tls-cert and --tls-key go together")
     try:
         return run(args)
     except ClientError as e:

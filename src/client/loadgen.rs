@@ -6,7 +6,6 @@
 //! latency figures are round trips rather than queueing in the client.
 
 use crate::geometry::BBox;
-use crate::service::proto::tracking_service_client::TrackingServiceClient;
 use crate::service::proto::{self as pb, track_request};
 use crate::tracker::Detection;
 use crate::{Error, Result};
@@ -16,7 +15,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::Channel;
 
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
@@ -34,6 +33,8 @@ pub struct LoadOptions {
     /// Send these images (cycled) instead of synthetic detections, so the
     /// server's detector pool is under load.
     pub images: Option<std::sync::Arc<Vec<pb::Image>>>,
+    /// Credentials and TLS.
+    pub client: super::ClientOptions,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -151,16 +152,6 @@ pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: 
     }
 }
 
-async fn connect(target: &str) -> Result<Channel> {
-    let uri = if target.contains("://") { target.to_string() } else { format!("http://{target}") };
-    Endpoint::from_shared(uri.clone())
-        .map_err(|e| Error::invalid("--target", format!("{uri}: {e}")))?
-        .tcp_nodelay(true)
-        .connect()
-        .await
-        .map_err(|e| Error::Unavailable(format!("cannot connect to {uri}: {e}")))
-}
-
 struct SessionOutcome {
     latencies: Vec<u64>,
     /// `(server_us, tracker_us)` of each answered frame.
@@ -176,7 +167,10 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
         sent: 0,
         errors: BTreeMap::new(),
     };
-    let mut client = TrackingServiceClient::new(channel).max_decoding_message_size(64 << 20);
+    let Ok(mut client) = options.client.client(channel) else {
+        *outcome.errors.entry("INVALID_ARGUMENT".to_string()).or_default() += 1;
+        return outcome;
+    };
     let (tx, rx) = mpsc::channel(4);
     let session_id = format!("{}-{index}", options.prefix);
     let open = pb::SessionOpen {
@@ -282,7 +276,7 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
     let connections = options.sessions.clamp(1, 8);
     let mut channels = Vec::with_capacity(connections);
     for _ in 0..connections {
-        channels.push(connect(&options.target).await?);
+        channels.push(options.client.connect(&options.target).await?);
     }
     let start = Instant::now();
     let tasks: Vec<_> = (0..options.sessions)

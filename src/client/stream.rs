@@ -4,7 +4,6 @@
 //! offline `track` command.
 
 use crate::geometry::ErpFrame;
-use crate::service::proto::tracking_service_client::TrackingServiceClient;
 use crate::service::proto::{self as pb, track_request};
 use crate::{Error, Result};
 use std::path::Path;
@@ -31,6 +30,7 @@ pub struct StreamOptions<'a> {
     pub session_id: &'a str,
     /// Close the session once every frame is answered.
     pub close: bool,
+    pub client: &'a super::ClientOptions,
 }
 
 /// What a run streamed.
@@ -52,7 +52,7 @@ impl StreamSummary {
             "session {session_id:?}: {} frames, {} tracks, {} ({:.2} s)",
             self.frames,
             self.tracks,
-            crate::commands::progress::rate_text(rate),
+            crate::progress::rate_text(rate),
             self.seconds
         )
     }
@@ -64,25 +64,6 @@ pub fn fresh_session_id() -> String {
     format!("stream-{unix}-{}", std::process::id())
 }
 
-/// Connects to a running service, with a message that names the address
-/// and how to start one when nothing answers there.
-pub async fn connect(target: &str) -> Result<TrackingServiceClient<tonic::transport::Channel>> {
-    let uri = if target.contains("://") { target.to_string() } else { format!("http://{target}") };
-    let client = TrackingServiceClient::connect(uri.clone()).await.map_err(|e| {
-        let mut cause = e.to_string();
-        let mut source = std::error::Error::source(&e);
-        while let Some(s) = source {
-            cause = format!("{cause}: {s}");
-            source = s.source();
-        }
-        Error::Unavailable(format!(
-            "cannot connect to the service at {uri} ({cause}); is it running? Start one with `cylindtrack serve` \
-             or point --target at it"
-        ))
-    })?;
-    Ok(client.max_decoding_message_size(64 << 20))
-}
-
 /// Streams every frame from 1 to the last (empty ones included, as the
 /// offline command steps them) and returns the MOTChallenge text with a
 /// summary; a progress bar shows on a terminal.
@@ -92,9 +73,9 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<StreamSummary> {
         StreamSource::Images(dir) => image_frames(dir)?,
     };
     let total = frames.len() as u64;
-    let mut client = connect(o.target).await?;
+    let mut client = o.client.client(o.client.connect(o.target).await?)?;
     let started = std::time::Instant::now();
-    let bar = crate::commands::progress::bar(o.session_id, total);
+    let bar = crate::progress::bar(o.session_id, total);
     let (tx, rx) = mpsc::channel(64);
     let open = pb::SessionOpen {
         session_id: o.session_id.to_string(),
@@ -118,12 +99,12 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<StreamSummary> {
     let mut responses = client
         .track(super::routed(ReceiverStream::new(rx), o.session_id))
         .await
-        .map_err(|s| Error::Unavailable(s.message().to_string()))?
+        .map_err(|s| o.client.call_error(o.target, &s))?
         .into_inner();
     let mut out = String::new();
     let mut ids = std::collections::HashSet::new();
     let mut answered = 0u64;
-    while let Some(r) = responses.message().await.map_err(|s| Error::Unavailable(format!("stream ended: {s}")))? {
+    while let Some(r) = responses.message().await.map_err(|s| o.client.call_error(o.target, &s))? {
         if let Some(e) = r.error {
             bar.abandon();
             return Err(Error::InvalidInput {
@@ -147,7 +128,7 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<StreamSummary> {
     let seconds = started.elapsed().as_secs_f64();
     if o.close {
         let request = pb::CloseSessionRequest { session_id: o.session_id.to_string(), purge: false };
-        client.close_session(request).await.map_err(|s| Error::Unavailable(format!("close: {}", s.message())))?;
+        client.close_session(request).await.map_err(|s| o.client.call_error(o.target, &s))?;
     }
     Ok(StreamSummary { text: out, frames: answered, tracks: ids.len(), seconds })
 }

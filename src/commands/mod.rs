@@ -6,7 +6,7 @@ pub mod bench;
 pub mod bench_detector;
 pub mod eval;
 pub mod figure;
-pub mod progress;
+
 pub mod render;
 pub mod simulate;
 pub mod track;

@@ -68,7 +68,7 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
     let sequence = args.sequence()?;
     let dir = sequence.write_tree(out)?;
     if args.render {
-        let bar = super::progress::bar("rendering", sequence.frames.len() as u64);
+        let bar = crate::progress::bar("rendering", sequence.frames.len() as u64);
         sim::raster::write_frames_with_progress(&sequence, &dir, |_| bar.inc(1))?;
         bar.finish_and_clear();
     }

@@ -53,7 +53,7 @@ pub fn track_sequence(
 }
 
 fn progress_bar(label: String) -> ProgressBar {
-    super::progress::bar(label, 0)
+    crate::progress::bar(label, 0)
 }
 
 /// Single file: `detections` is a det.txt, `out` the tracks file.

@@ -35,11 +35,11 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
         let f = fields.integer(0, "frame", 0.0)?;
         let mut v = [0.0; 5];
         for (k, name) in ["x", "y", "w", "h", "score"].iter().enumerate() {
-            v[k] = fields.number(2 + k, name)?;
+            v[k] = fields.parsed(2 + k, name)?;
         }
         let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
         if fields.cols.len() == 11 {
-            det.depth = Some(fields.number(10, "depth")?);
+            det.depth = Some(fields.parsed(10, "depth")?);
         }
         let list = frames.entry(f).or_default();
         det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;

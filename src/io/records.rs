@@ -31,12 +31,17 @@ pub(crate) struct Fields<'a> {
 }
 
 impl Fields<'_> {
-    pub(crate) fn number(&self, k: usize, name: &str) -> Result<f64> {
+    /// The column as a number, finite or not (detections are checked
+    /// afterwards with their own field names).
+    pub(crate) fn parsed(&self, k: usize, name: &str) -> Result<f64> {
         let raw = self.cols[k];
-        let v: f64 =
-            raw.parse().map_err(|_| parse_error(self.path, self.line, format!("{name} {raw:?} is not a number")))?;
+        raw.parse().map_err(|_| parse_error(self.path, self.line, format!("{name} {raw:?} is not a number")))
+    }
+
+    pub(crate) fn number(&self, k: usize, name: &str) -> Result<f64> {
+        let v = self.parsed(k, name)?;
         if !v.is_finite() {
-            return Err(parse_error(self.path, self.line, format!("{name} {raw:?} is not finite")));
+            return Err(parse_error(self.path, self.line, format!("{name} {:?} is not finite", self.cols[k])));
         }
         Ok(v)
     }

@@ -31,6 +31,10 @@ pub struct ServiceConfig {
     pub store: StoreSettings,
     /// The ONNX detector for image frames (off without `detector.model`).
     pub detector: DetectorSettings,
+    /// Credentials, identities and roles.
+    pub auth: super::auth::AuthSettings,
+    /// TLS on both listeners.
+    pub tls: super::tls::TlsSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -55,7 +59,7 @@ pub struct SessionSettings {
     pub idle_timeout_secs: f64,
     /// How often the eviction sweep runs.
     pub sweep_interval_secs: f64,
-    /// The tenant of unauthenticated requests.
+    /// The tenant of every request while credentials are off.
     pub default_tenant: String,
 }
 
@@ -79,6 +83,8 @@ impl Default for ServiceConfig {
             log: LogSettings::default(),
             store: StoreSettings::default(),
             detector: DetectorSettings::default(),
+            auth: Default::default(),
+            tls: Default::default(),
         }
     }
 }
@@ -170,13 +176,62 @@ impl ServiceConfig {
             }
         }
         self.store.validate()?;
+        self.tls.validate()?;
         self.detector.validate()
     }
+
+    /// The safe default: an open service (no credential configured and
+    /// `auth.mode` not `none`) listens on loopback addresses only.
+    pub fn check_exposure(&self, credentials_required: bool) -> Result<()> {
+        if credentials_required || self.auth.mode == super::auth::AuthMode::None {
+            return Ok(());
+        }
+        for (name, addr) in [("grpc_addr", &self.grpc_addr), ("http_addr", &self.http_addr)] {
+            if !is_loopback(addr) {
+                return Err(Error::Config(format!(
+                    "refusing to serve {name} {addr} without credentials: configure auth.keys or auth.keys_file \
+                     (or auth.certs with tls), or set auth.mode = \"none\" to serve it open on purpose"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Whether a listen address is on the loopback interface (`localhost`,
+/// 127.0.0.0/8, ::1); anything else, a wildcard included, is not.
+pub fn is_loopback(addr: &str) -> bool {
+    let host = match addr.rsplit_once(':') {
+        Some((host, _)) => host.trim_start_matches('[').trim_end_matches(']'),
+        None => addr,
+    };
+    host.eq_ignore_ascii_case("localhost") || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_open_service_listens_on_loopback_only_unless_told_otherwise() {
+        for (addr, loopback) in [
+            ("127.0.0.1:80", true),
+            ("127.3.2.1:1", true),
+            ("[::1]:5", true),
+            ("localhost:9", true),
+            ("0.0.0.0:1", false),
+            ("[::]:1", false),
+            ("10.0.0.5:1", false),
+        ] {
+            assert_eq!(is_loopback(addr), loopback, "{addr}");
+        }
+        let mut c = ServiceConfig { grpc_addr: "0.0.0.0:50051".into(), ..Default::default() };
+        let e = c.check_exposure(false).unwrap_err().to_string();
+        assert!(e.contains("grpc_addr 0.0.0.0:50051") && e.contains("auth.mode = \"none\""), "{e}");
+        assert!(c.check_exposure(true).is_ok(), "with credentials");
+        c.auth.mode = super::super::auth::AuthMode::None;
+        assert!(c.check_exposure(false).is_ok(), "open on purpose");
+    }
 
     #[test]
     #[expect(clippy::result_large_err, reason = "figment's Jail API fixes the closure's error type")]

@@ -4,6 +4,7 @@
 //! store's history row and the checkpoint cadence. Both front doors hand
 //! their frames to [`SessionManager::answer`].
 
+use super::layers::Caller;
 use super::sessions::{Session, SessionManager, SessionState};
 use crate::detector::ImageInput;
 use crate::session::InputKind;
@@ -74,8 +75,14 @@ impl SessionManager {
     /// The one entry for a frame from either door: `frame` is the decoded
     /// request (or why it did not decode). Counts the frame or its error
     /// once, waits for durability where asked, and times the whole.
-    pub async fn answer(&self, session: &Session, frame: Result<FrameInput>, received: Instant) -> Result<FrameResult> {
-        let result = match frame {
+    pub async fn answer(
+        &self,
+        session: &Session,
+        caller: &Caller,
+        frame: Result<FrameInput>,
+        received: Instant,
+    ) -> Result<FrameResult> {
+        let result = match frame.and_then(|f| caller.identity.admit_frame().map(|()| f)) {
             Ok(frame) => self.track_frame(session, frame).await,
             Err(e) => Err(e),
         };

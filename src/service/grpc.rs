@@ -28,13 +28,16 @@ pub struct GrpcService {
     streams: TaskTracker,
 }
 
-/// The request's session key, under the tenant the request layer resolved.
-fn key<T>(request: &Request<T>, session_id: &str) -> Result<SessionKey, Status> {
-    let caller = request
-        .extensions()
-        .get::<Caller>()
-        .ok_or_else(|| Status::internal("the request layer did not resolve the caller"))?;
-    Ok(SessionKey::new(&caller.tenant, session_id)?)
+/// The caller the request layer resolved.
+fn caller<T>(request: &Request<T>) -> Result<Caller, Status> {
+    request.extensions().get::<Caller>().cloned().ok_or_else(|| Status::internal("the request layer did not run"))
+}
+
+/// The request's session key, under the caller's tenant.
+fn key<T>(request: &Request<T>, session_id: &str) -> Result<(Caller, SessionKey), Status> {
+    let caller = caller(request)?;
+    let key = SessionKey::new(&caller.tenant, session_id)?;
+    Ok((caller, key))
 }
 
 impl GrpcService {
@@ -43,9 +46,14 @@ impl GrpcService {
     }
 
     /// One frame through the session rules.
-    async fn frame(manager: &SessionManager, session: &Session, frame: pb::Frame) -> Result<pb::TrackResponse, Error> {
+    async fn frame(
+        manager: &SessionManager,
+        session: &Session,
+        caller: &Caller,
+        frame: pb::Frame,
+    ) -> Result<pb::TrackResponse, Error> {
         let received = Instant::now();
-        let r = manager.answer(session, wire::frame_from_proto(frame), received).await?;
+        let r = manager.answer(session, caller, wire::frame_from_proto(frame), received).await?;
         Ok(wire::response_from_result(&session.key.id, &r))
     }
 }
@@ -57,16 +65,15 @@ impl TrackingService for GrpcService {
     type TrackStream = TrackStream;
 
     async fn track(&self, request: Request<Streaming<pb::TrackRequest>>) -> Result<Response<TrackStream>, Status> {
-        let caller = request.extensions().get::<Caller>().cloned();
+        let caller = caller(&request)?;
         let mut inbound = request.into_inner();
         let open = match inbound.message().await? {
             Some(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }) => open,
             Some(_) => return Err(Status::invalid_argument("the first message of a Track stream must be `open`")),
             None => return Err(Status::invalid_argument("the stream ended before its `open` message")),
         };
-        let caller = caller.ok_or_else(|| Status::internal("the request layer did not resolve the caller"))?;
         let key = SessionKey::new(&caller.tenant, &open.session_id)?;
-        let (session, attached) = self.manager.attach(key, wire::spec_from_open(&open)).await?;
+        let (session, attached) = self.manager.attach_for(&caller, key, wire::spec_from_open(&open)).await?;
         let (tx, rx) = mpsc::channel(self.manager.config().limits.stream_buffer);
         let manager = self.manager.clone();
         let drain_expired = self.drain_expired.clone();
@@ -88,7 +95,7 @@ impl TrackingService for GrpcService {
                     let reply = match next {
                         Ok(Some(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) })) => {
                             let frame_index = frame.frame_index;
-                            let mut response = match Self::frame(&manager, &session, frame).await {
+                            let mut response = match Self::frame(&manager, &session, &caller, frame).await {
                                 Ok(response) => response,
                                 // In-band: this frame was rejected, the stream goes on.
                                 Err(e) => wire::response_from_error(&session.key.id, frame_index, &e),
@@ -143,10 +150,10 @@ impl TrackingService for GrpcService {
         &self,
         request: Request<pb::TrackFrameRequest>,
     ) -> Result<Response<pb::TrackResponse>, Status> {
-        let key = key(&request, &request.get_ref().session_id)?;
+        let (caller, key) = key(&request, &request.get_ref().session_id)?;
         let frame = request.into_inner().frame.ok_or_else(|| Status::invalid_argument("frame is required"))?;
         let session = self.manager.get(&key)?;
-        Ok(Response::new(Self::frame(&self.manager, &session, frame).await?))
+        Ok(Response::new(Self::frame(&self.manager, &session, &caller, frame).await?))
     }
 
     async fn create_session(
@@ -154,13 +161,13 @@ impl TrackingService for GrpcService {
         request: Request<pb::CreateSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
         let open = request.get_ref().open.as_ref().ok_or_else(|| Status::invalid_argument("open is required"))?;
-        let key = key(&request, &open.session_id)?;
-        let (session, _) = self.manager.attach(key, wire::spec_from_open(open)).await?;
+        let (caller, key) = key(&request, &open.session_id)?;
+        let (session, _) = self.manager.attach_for(&caller, key, wire::spec_from_open(open)).await?;
         Ok(Response::new(wire::session_to_proto(&session.info())))
     }
 
     async fn get_session(&self, request: Request<pb::GetSessionRequest>) -> Result<Response<pb::Session>, Status> {
-        let key = key(&request, &request.get_ref().session_id)?;
+        let (_, key) = key(&request, &request.get_ref().session_id)?;
         Ok(Response::new(wire::session_to_proto(&self.manager.info(&key).await?)))
     }
 
@@ -168,7 +175,7 @@ impl TrackingService for GrpcService {
         &self,
         request: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
-        let caller = request.extensions().get::<Caller>().ok_or_else(|| Status::internal("no caller"))?;
+        let caller = caller(&request)?;
         let sessions = self.manager.list(&caller.tenant).await?.iter().map(wire::session_to_proto).collect();
         Ok(Response::new(pb::ListSessionsResponse { sessions }))
     }
@@ -177,8 +184,8 @@ impl TrackingService for GrpcService {
         &self,
         request: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
-        let key = key(&request, &request.get_ref().session_id)?;
-        self.manager.close(&key, request.get_ref().purge).await?;
+        let (caller, key) = key(&request, &request.get_ref().session_id)?;
+        self.manager.close_for(&caller, &key, request.get_ref().purge).await?;
         Ok(Response::new(pb::CloseSessionResponse { closed: true }))
     }
 
@@ -186,7 +193,7 @@ impl TrackingService for GrpcService {
         &self,
         request: Request<pb::TrackHistoryRequest>,
     ) -> Result<Response<pb::TrackHistoryResponse>, Status> {
-        let key = key(&request, &request.get_ref().session_id)?;
+        let (_, key) = key(&request, &request.get_ref().session_id)?;
         let r = request.into_inner();
         let (frames, next) = self.manager.history(&key, r.from_frame, r.to_frame, r.limit).await?;
         Ok(Response::new(wire::history_to_proto(frames, next)))

@@ -31,6 +31,7 @@ pub struct HttpState {
     pub manager: Arc<SessionManager>,
     /// True once both listeners are bound and serving.
     pub ready: Arc<AtomicBool>,
+    pub auth: Arc<super::auth::Authenticator>,
 }
 
 pub struct ApiError(Error);
@@ -127,6 +128,7 @@ struct ApiDoc;
 /// The router with its request layer (the caller and the request metrics).
 pub fn router(state: HttpState) -> axum::Router {
     let manager = state.manager.clone();
+    let auth = state.auth.clone();
     // axum's 2 MB default would refuse raw RGB8 panoramas
     let body_limit = axum::extract::DefaultBodyLimit::max(manager.config().limits.max_message_bytes);
     let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
@@ -153,7 +155,7 @@ pub fn router(state: HttpState) -> axum::Router {
             ApiError(Error::MethodNotAllowed(format!("{} does not take {method}", uri.path())))
         })
         .layer(body_limit)
-        .layer(RequestLayer::new(Door::Http, manager.metrics().clone(), &manager.config().sessions.default_tenant))
+        .layer(RequestLayer::new(Door::Http, manager.metrics().clone(), auth))
 }
 
 fn key(caller: &Caller, id: &str) -> Result<SessionKey, ApiError> {
@@ -175,7 +177,10 @@ async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>)
     let draining = state.manager.is_draining();
     let mut components = BTreeMap::new();
     components.insert("grpc".into(), if ready { "serving" } else { "starting" }.into());
-    components.insert("sessions".into(), format!("{} held", state.manager.len()));
+    // Open to load balancers: with credentials on it says nothing of sessions.
+    if !state.auth.required() {
+        components.insert("sessions".into(), format!("{} held", state.manager.len()));
+    }
     let detector = match state.manager.detector() {
         DetectorState::Off => "not configured (detections only)".to_string(),
         DetectorState::Running(pool) => {
@@ -246,7 +251,7 @@ async fn create_session(
     Json(body): Json<CreateSessionJson>,
 ) -> Result<Json<SessionJson>, ApiError> {
     let key = key(&caller, &body.session_id)?;
-    let (session, _) = state.manager.attach(key, body.into()).await?;
+    let (session, _) = state.manager.attach_for(&caller, key, body.into()).await?;
     Ok(Json(session.info().into()))
 }
 
@@ -280,7 +285,7 @@ async fn delete_session(
     Path(id): Path<String>,
     Query(q): Query<CloseQuery>,
 ) -> Result<StatusCode, ApiError> {
-    state.manager.close(&key(&caller, &id)?, q.purge).await?;
+    state.manager.close_for(&caller, &key(&caller, &id)?, q.purge).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -293,7 +298,7 @@ async fn track(
     received: Instant,
 ) -> Result<Json<TrackResponseJson>, ApiError> {
     let session = state.manager.get(&key(caller, &id)?)?;
-    let r = state.manager.answer(&session, frame, received).await?;
+    let r = state.manager.answer(&session, caller, frame, received).await?;
     Ok(Json(json::response_from_result(id, &r, None)))
 }
 

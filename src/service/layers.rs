@@ -1,9 +1,14 @@
 //! What touches every request on both front doors, in one tower layer:
-//! who is calling (the tenant, handed to handlers in request extensions)
-//! and the request metrics (count by code, latency) per gRPC method and
-//! HTTP route. Access control resolves its identity here too.
+//! who is calling (the identity behind the credential, resolved once per
+//! request or stream and handed to handlers in request extensions), whether
+//! they may (the access table below), and the request metrics (count by
+//! code, latency) per gRPC method and HTTP route. A refusal is answered here,
+//! in the door's own form, through the one error table.
 
+use super::auth::{Authenticator, Exposure, Identity, Refusal, Role};
 use super::metrics::Metrics;
+use crate::Error;
+use bytes::Bytes;
 use http::{HeaderMap, Request, Response};
 use http_body::{Body, Frame, SizeHint};
 use std::future::Future;
@@ -12,12 +17,112 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::Instant;
 use tower::{Layer, Service};
+use tracing::warn;
 
-/// Who a request runs as. Handlers read it from the request's extensions
-/// and never from a request field or header.
-#[derive(Debug, Clone, PartialEq, Eq)]
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Who a request runs as, and in which tenant. Handlers read it from the
+/// request's extensions and never from a request field or header.
+#[derive(Debug, Clone)]
 pub struct Caller {
+    pub identity: Arc<Identity>,
+    /// The identity's tenant; an admin's may be another, by the
+    /// `x-cylindtrack-tenant` header.
     pub tenant: Arc<str>,
+}
+
+impl Caller {
+    /// A caller for code that runs without the layer (benchmarks, tests).
+    pub fn anonymous(tenant: &str) -> Self {
+        Self { identity: Arc::new(Identity::anonymous(tenant)), tenant: tenant.into() }
+    }
+}
+
+/// The header an admin names another tenant with.
+pub const TENANT_HEADER: &str = "x-cylindtrack-tenant";
+
+/// What a method or route asks of its caller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Health and readiness (load balancers), the API's description.
+    Open,
+    /// Metrics or reflection: `auth.metrics` / `auth.reflection` decide.
+    Exposed(Exposure),
+    /// Any identity (a route that does not exist is answered after this).
+    Authenticated,
+    /// Get, list, history: a reader.
+    Read,
+    /// Open, attach, stream, frames, close: a writer.
+    Write,
+}
+
+/// The access table of the gRPC methods, by path.
+pub fn grpc_access(path: &str, auth: &Authenticator) -> Access {
+    match path.rsplit('/').next().unwrap_or("") {
+        _ if path.starts_with("/grpc.health.v1.Health/") => Access::Open,
+        _ if path.starts_with("/grpc.reflection.") => Access::Exposed(auth.settings().reflection),
+        _ if !path.starts_with("/cylindtrack.v1.TrackingService/") => Access::Authenticated,
+        "Track" | "TrackFrame" | "CreateSession" | "CloseSession" => Access::Write,
+        "GetSession" | "ListSessions" | "GetTrackHistory" => Access::Read,
+        _ => Access::Authenticated,
+    }
+}
+
+/// The access table of the HTTP routes, by method and matched route.
+pub fn http_access(method: &http::Method, route: Option<&str>, auth: &Authenticator) -> Access {
+    use http::Method;
+    match (method, route) {
+        (&Method::GET, Some("/healthz" | "/readyz" | "/openapi.json")) => Access::Open,
+        (&Method::GET, Some("/metrics")) => Access::Exposed(auth.settings().metrics),
+        (&Method::GET, Some("/v1/sessions" | "/v1/sessions/{id}" | "/v1/sessions/{id}/tracks")) => Access::Read,
+        (&Method::POST, Some("/v1/sessions" | "/v1/sessions/{id}/frames" | "/v1/sessions/{id}/images")) => {
+            Access::Write
+        }
+        (&Method::DELETE, Some("/v1/sessions/{id}")) => Access::Write,
+        _ => Access::Authenticated,
+    }
+}
+
+/// Resolves the caller of a request and checks it against `access`.
+pub fn authorize(
+    auth: &Authenticator,
+    access: Access,
+    headers: &HeaderMap,
+    peer_subjects: Option<&[String]>,
+) -> Result<Caller, Refusal> {
+    let open = matches!(access, Access::Open | Access::Exposed(Exposure::Open));
+    let identity = match auth.resolve(headers, peer_subjects) {
+        Ok(identity) => identity,
+        Err(_) if open => Arc::new(Identity::anonymous("")),
+        Err(refusal) => return Err(refusal),
+    };
+    let needed = match access {
+        Access::Read => Some(Role::Reader),
+        Access::Write => Some(Role::Writer),
+        _ => None,
+    };
+    if let Some(needed) = needed
+        && identity.role < needed
+    {
+        return Err(Refusal::Forbidden(format!(
+            "identity {:?} is a {}; this needs a {} or an admin",
+            identity.name,
+            identity.role.name(),
+            needed.name()
+        )));
+    }
+    let tenant: Arc<str> = match headers.get(TENANT_HEADER).map(|v| v.to_str()) {
+        None => identity.tenant.as_str().into(),
+        Some(Ok(t)) if t == identity.tenant => identity.tenant.as_str().into(),
+        Some(Ok(t)) if identity.role == Role::Admin && !t.is_empty() => t.into(),
+        Some(_) => {
+            return Err(Refusal::Forbidden(format!(
+                "only an admin may name a tenant ({TENANT_HEADER}); identity {:?} is in tenant {:?}",
+                identity.name, identity.tenant
+            )));
+        }
+    };
+    Ok(Caller { identity, tenant })
 }
 
 /// Which front door a layer serves; it decides how a response's outcome is
@@ -41,16 +146,54 @@ impl Door {
 pub struct RequestLayer {
     door: Door,
     metrics: Arc<Metrics>,
-    caller: Caller,
+    auth: Arc<Authenticator>,
     /// The gRPC methods the service serves: anything else is labelled
     /// `other`, so that a scanner cannot grow the metrics without bound.
     grpc_methods: Arc<[&'static str]>,
 }
 
 impl RequestLayer {
-    pub fn new(door: Door, metrics: Arc<Metrics>, default_tenant: &str) -> Self {
-        Self { door, metrics, caller: Caller { tenant: default_tenant.into() }, grpc_methods: Arc::from(GRPC_METHODS) }
+    pub fn new(door: Door, metrics: Arc<Metrics>, auth: Arc<Authenticator>) -> Self {
+        Self { door, metrics, auth, grpc_methods: Arc::from(GRPC_METHODS) }
     }
+}
+
+/// The client certificate's subjects, wherever the door put them.
+fn peer_subjects<B>(request: &Request<B>) -> Option<Vec<String>> {
+    use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
+    if let Some(info) = request.extensions().get::<axum::extract::ConnectInfo<super::tls::PeerSubjects>>() {
+        return Some(info.0.0.as_ref().clone());
+    }
+    let tls = request.extensions().get::<TlsConnectInfo<TcpConnectInfo>>()?;
+    let certs = tls.peer_certs()?;
+    Some(certs.first().map(super::tls::certificate_subjects).unwrap_or_default())
+}
+
+/// A refusal in the door's own form: a trailers-only gRPC status, or the
+/// JSON error body with `WWW-Authenticate` on a 401.
+fn refusal_response(door: Door, error: &Error) -> Response<Option<Bytes>> {
+    let mut response = match door {
+        Door::Grpc => {
+            let status = tonic::Status::new(error.grpc_code(), error.to_string());
+            let mut r = Response::new(None);
+            r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/grpc"));
+            let _ = status.add_header(r.headers_mut());
+            r
+        }
+        Door::Http => {
+            let body = serde_json::to_vec(&super::wire::json::ErrorBody::from(error)).expect("error body serializes");
+            let mut r = Response::new(Some(Bytes::from(body)));
+            *r.status_mut() = http::StatusCode::from_u16(error.http_status()).unwrap_or(http::StatusCode::FORBIDDEN);
+            r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/json"));
+            r
+        }
+    };
+    if matches!(error, Error::Unauthenticated(_)) {
+        response
+            .headers_mut()
+            .insert(http::header::WWW_AUTHENTICATE, http::HeaderValue::from_static("Bearer realm=\"cylindtrack\""));
+    }
+    response
 }
 
 const GRPC_METHODS: &[&str] = &[
@@ -108,7 +251,8 @@ impl<S, B, RB> Service<Request<B>> for RequestService<S>
 where
     S: Service<Request<B>, Response = Response<RB>>,
     S::Future: Send + 'static,
-    RB: Body,
+    RB: Body<Data = Bytes>,
+    RB::Error: Into<BoxError>,
 {
     type Response = Response<Recorded<RB>>;
     type Error = S::Error;
@@ -120,19 +264,47 @@ where
 
     fn call(&mut self, mut request: Request<B>) -> Self::Future {
         let door = self.layer.door;
-        let method = match door {
+        let auth = &self.layer.auth;
+        let (method, access) = match door {
             Door::Grpc => {
                 let path = request.uri().path();
-                self.layer.grpc_methods.iter().find(|m| **m == path).map_or("other", |m| *m).to_string()
+                let method = self.layer.grpc_methods.iter().find(|m| **m == path).map_or("other", |m| *m).to_string();
+                (method, grpc_access(path, auth))
             }
             Door::Http => {
-                let route = request.extensions().get::<axum::extract::MatchedPath>();
-                let route = route.map_or("unmatched", |p| p.as_str());
-                format!("{} {route}", request.method())
+                let route = request.extensions().get::<axum::extract::MatchedPath>().map(|p| p.as_str());
+                let access = http_access(request.method(), route, auth);
+                (format!("{} {}", request.method(), route.unwrap_or("unmatched")), access)
             }
         };
-        request.extensions_mut().insert(self.layer.caller.clone());
         let outcome = Outcome { metrics: self.layer.metrics.clone(), door: door.name(), method, start: Instant::now() };
+        let subjects = peer_subjects(&request);
+        match authorize(auth, access, request.headers(), subjects.as_deref()) {
+            Ok(caller) => {
+                request.extensions_mut().insert(caller);
+            }
+            Err(refusal) => {
+                // The audit trail: who was refused where, never the key.
+                let presented = if request.headers().contains_key(http::header::AUTHORIZATION) {
+                    "authorization"
+                } else if request.headers().contains_key("x-api-key") {
+                    "x-api-key"
+                } else if subjects.as_ref().is_some_and(|s| !s.is_empty()) {
+                    "client certificate"
+                } else {
+                    "none"
+                };
+                let error = refusal.into_error();
+                warn!(target: "audit", event = "auth_failure", door = door.name(), method = %outcome.method,
+                    credential = presented, code = error.code_name(), reason = %error, "request refused");
+                let response = refusal_response(door, &error);
+                match door {
+                    Door::Http => outcome.record(response.status().as_str()),
+                    Door::Grpc => outcome.record(error.code_name()),
+                }
+                return Box::pin(async move { Ok(response.map(|body| Recorded::refused(body))) });
+            }
+        }
         let response = self.inner.call(request);
         Box::pin(async move {
             let response = response.await?;
@@ -152,17 +324,19 @@ where
                     None => Some(outcome),
                 },
             };
-            Ok(response.map(|body| Recorded { body, pending }))
+            Ok(response.map(|body| Recorded { body: Some(body), refused: None, pending }))
         })
     }
 }
 
 pin_project_lite::pin_project! {
     /// A response body that records its request's outcome from the trailers
-    /// (gRPC), or as cancelled when it is dropped before them.
+    /// (gRPC), or as cancelled when it is dropped before them; or the body
+    /// of a refusal the layer answered itself.
     pub struct Recorded<B> {
         #[pin]
-        body: B,
+        body: Option<B>,
+        refused: Option<Bytes>,
         pending: Option<Outcome>,
     }
 
@@ -175,13 +349,26 @@ pin_project_lite::pin_project! {
     }
 }
 
-impl<B: Body> Body for Recorded<B> {
-    type Data = B::Data;
-    type Error = B::Error;
+impl<B> Recorded<B> {
+    fn refused(body: Option<Bytes>) -> Self {
+        Recorded { body: None, refused: Some(body.unwrap_or_default()), pending: None }
+    }
+}
+
+impl<B> Body for Recorded<B>
+where
+    B: Body<Data = Bytes>,
+    B::Error: Into<BoxError>,
+{
+    type Data = Bytes;
+    type Error = BoxError;
 
     fn poll_frame(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Result<Frame<Self::Data>, Self::Error>>> {
         let this = self.project();
-        let polled = this.body.poll_frame(cx);
+        let Some(body) = this.body.as_pin_mut() else {
+            return Poll::Ready(this.refused.take().filter(|b| !b.is_empty()).map(|b| Ok(Frame::data(b))));
+        };
+        let polled = body.poll_frame(cx).map_err(Into::into);
         match &polled {
             Poll::Ready(Some(Ok(frame))) => {
                 if let Some(trailers) = frame.trailers_ref()
@@ -206,10 +393,16 @@ impl<B: Body> Body for Recorded<B> {
     }
 
     fn is_end_stream(&self) -> bool {
-        self.body.is_end_stream()
+        match &self.body {
+            Some(body) => body.is_end_stream(),
+            None => self.refused.as_ref().is_none_or(Bytes::is_empty),
+        }
     }
 
     fn size_hint(&self) -> SizeHint {
-        self.body.size_hint()
+        match &self.body {
+            Some(body) => body.size_hint(),
+            None => SizeHint::with_exact(self.refused.as_ref().map_or(0, |b| b.len() as u64)),
+        }
     }
 }

@@ -2,6 +2,7 @@
 //! session manager. The service owns all concurrency; the tracker below it is
 //! plain synchronous code.
 
+pub mod auth;
 pub mod config;
 pub mod frames;
 pub mod grpc;
@@ -10,6 +11,7 @@ pub mod layers;
 pub mod metrics;
 pub mod proto;
 pub mod sessions;
+pub mod tls;
 pub mod wire;
 
 use crate::detector::DetectorSettings;
@@ -41,6 +43,7 @@ pub struct Server {
     grpc_task: JoinHandle<std::result::Result<(), tonic::transport::Error>>,
     http_task: JoinHandle<std::io::Result<()>>,
     sweeper: JoinHandle<()>,
+    reloader: JoinHandle<()>,
     store_tasks: Vec<JoinHandle<()>>,
 }
 
@@ -51,6 +54,9 @@ async fn bind(addr: &str, what: &str) -> Result<TcpListener> {
 /// Binds both listeners and starts serving.
 pub async fn start(config: ServiceConfig) -> Result<Server> {
     config.validate()?;
+    let auth = Arc::new(auth::Authenticator::new(&config.auth, &config.sessions.default_tenant)?);
+    config.check_exposure(auth.required())?;
+    let tls = tls::Tls::load(&config.tls)?;
     let grpc_listener = bind(&config.grpc_addr, "gRPC").await?;
     let http_listener = bind(&config.http_addr, "HTTP").await?;
     let grpc_addr = grpc_listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
@@ -84,25 +90,40 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit);
 
-    let grpc_task = tokio::spawn(
-        tonic::transport::Server::builder()
-            .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), &config.sessions.default_tenant))
-            .add_service(health_service)
-            .add_service(reflection_v1)
-            .add_service(reflection_v1alpha)
-            .add_service(tracking)
+    let router = tonic::transport::Server::builder()
+        .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), auth.clone()))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(tracking);
+    let ready = Arc::new(AtomicBool::new(false));
+    let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone(), auth: auth.clone() })
+        .into_make_service_with_connect_info::<tls::PeerSubjects>();
+    let stop = || stop_listeners.clone().cancelled_owned();
+    let (grpc_task, http_task) = match &tls {
+        None => (
             // Frames are small messages answered one by one: without
             // TCP_NODELAY, Nagle and delayed ACKs add milliseconds to a round trip.
-            .serve_with_incoming_shutdown(
+            tokio::spawn(router.serve_with_incoming_shutdown(
                 tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
-                stop_listeners.clone().cancelled_owned(),
-            ),
-    );
-    let ready = Arc::new(AtomicBool::new(false));
-    let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone() });
-    let http_task = tokio::spawn(
-        axum::serve(http_listener, app).with_graceful_shutdown(stop_listeners.clone().cancelled_owned()).into_future(),
-    );
+                stop(),
+            )),
+            tokio::spawn(axum::serve(http_listener, app).with_graceful_shutdown(stop()).into_future()),
+        ),
+        Some(tls) => {
+            use tokio_stream::StreamExt;
+            let grpc_incoming =
+                tokio_stream::wrappers::ReceiverStream::new(tls.incoming(grpc_listener, stop_listeners.clone()))
+                    .map(|(stream, _)| Ok::<_, std::io::Error>(stream));
+            let http_incoming =
+                tls::TlsListener { incoming: tls.incoming(http_listener, stop_listeners.clone()), local: http_addr };
+            (
+                tokio::spawn(router.serve_with_incoming_shutdown(grpc_incoming, stop())),
+                tokio::spawn(axum::serve(http_incoming, app).with_graceful_shutdown(stop()).into_future()),
+            )
+        }
+    };
+    let reloader = tls::spawn_reloader(tls.clone(), auth.clone());
     let sweeper = {
         let manager = manager.clone();
         let every = Duration::from_secs_f64(config.sessions.sweep_interval_secs);
@@ -118,7 +139,7 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         })
     };
     ready.store(true, Ordering::SeqCst);
-    info!(%grpc_addr, %http_addr, "cylindtrack serving");
+    info!(%grpc_addr, %http_addr, tls = tls.is_some(), credentials = auth.required(), "cylindtrack serving");
     Ok(Server {
         grpc_addr,
         http_addr,
@@ -130,6 +151,7 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         grpc_task,
         http_task,
         sweeper,
+        reloader,
         store_tasks,
     })
 }
@@ -192,6 +214,8 @@ impl Server {
             let _ = t.await;
         }
         let _ = self.sweeper.await;
+        self.reloader.abort();
+        let _ = self.reloader.await;
         let grpc = self.grpc_task.await.map_err(|e| Error::Internal(e.to_string()))?;
         grpc.map_err(|e| Error::Internal(format!("gRPC server: {e}")))?;
         let http = self.http_task.await.map_err(|e| Error::Internal(e.to_string()))?;

@@ -3,6 +3,7 @@
 //! to a session is in `frames`.
 
 use super::config::ServiceConfig;
+use super::layers::Caller;
 use super::metrics::Metrics;
 use crate::detector::DetectorPool;
 use crate::session::{InputKind, SessionInfo, SessionKey, SessionSpec, SessionStatus};
@@ -19,6 +20,17 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 struct SessionCounters {
     frames: u64,
     last_tracker_us: u64,
+}
+
+/// Where a session being inserted comes from.
+#[derive(Default)]
+struct Origin {
+    /// This replica's claim, with persistence.
+    lease: Option<Arc<Lease>>,
+    /// The checkpoint it was restored from, and the counters it carried.
+    resumed_from: Option<u64>,
+    counters: SessionCounters,
+    opened_by: Option<Arc<str>>,
 }
 
 pub(super) struct SessionState {
@@ -48,6 +60,8 @@ pub struct Session {
     pub(super) lease: Option<Arc<Lease>>,
     /// The checkpoint frame this session was restored from.
     pub resumed_from: Option<u64>,
+    /// The identity that opened it here, for `max_sessions`.
+    opened_by: Option<Arc<str>>,
     /// Held by an image frame from its order check through detection to
     /// its tracker step, so that a session's frames reach the tracker in
     /// order while other sessions' frames share the detector.
@@ -221,7 +235,7 @@ impl SessionManager {
             return Ok((live, true));
         }
         let tracker = spec.tracker()?;
-        self.insert(key, spec, tracker, None, None, SessionCounters::default())
+        self.insert(key, spec, tracker, Origin::default())
     }
 
     /// Like `open`, and with persistence on: a session not in memory is
@@ -230,16 +244,71 @@ impl SessionManager {
     /// written; it may still attach to a stored session (width 0: "whatever
     /// it has").
     pub async fn attach(&self, key: SessionKey, spec: SessionSpec) -> Result<(Arc<Session>, bool)> {
+        self.attach_by(None, key, spec).await.map(|(s, attached, _)| (s, attached))
+    }
+
+    /// [`Self::attach`] on behalf of a caller: its `max_sessions` holds, and
+    /// the audit trail gets a line with its identity and tenant.
+    pub async fn attach_for(
+        &self,
+        caller: &Caller,
+        key: SessionKey,
+        spec: SessionSpec,
+    ) -> Result<(Arc<Session>, bool)> {
+        let identity = &caller.identity;
+        if let Some(max) = identity.limits.max_sessions {
+            let sessions = self.sessions.read().expect("sessions lock");
+            let held = sessions.values().filter(|s| s.opened_by.as_deref() == Some(identity.name.as_str())).count();
+            if held >= max && !sessions.contains_key(&key) {
+                return Err(Error::ResourceExhausted(format!(
+                    "identity {:?} holds {held} sessions; its max_sessions is {max}",
+                    identity.name
+                )));
+            }
+        }
+        let (session, attached, taken_from) = self.attach_by(Some(identity.name.as_str().into()), key, spec).await?;
+        tracing::info!(target: "audit", event = "session_open", identity = %identity.name, tenant = %session.key.tenant,
+            session = %session.key.id, attached, resumed_from = ?session.resumed_from,
+            taken_over_from = taken_from.as_deref(), "session opened");
+        if let Some(previous) = &taken_from {
+            tracing::warn!(target: "audit", event = "session_takeover", identity = %identity.name,
+                tenant = %session.key.tenant, session = %session.key.id, from = %previous,
+                "session taken over from a replica whose lease had expired");
+        }
+        Ok((session, attached))
+    }
+
+    /// Closes a session on behalf of a caller, with its audit line.
+    pub async fn close_for(&self, caller: &Caller, key: &SessionKey, purge: bool) -> Result<()> {
+        self.close(key, purge).await?;
+        tracing::info!(target: "audit", event = "session_close", identity = %caller.identity.name,
+            tenant = %key.tenant, session = %key.id, purge, "session closed");
+        Ok(())
+    }
+
+    /// Attach, with who opens it; also returns the replica a claim took the
+    /// session over from.
+    async fn attach_by(
+        &self,
+        opened_by: Option<Arc<str>>,
+        key: SessionKey,
+        spec: SessionSpec,
+    ) -> Result<(Arc<Session>, bool, Option<String>)> {
         let Some(store) = self.store.clone() else {
-            return self.open(key, spec);
+            if let Some(live) = self.live(&key, &spec)? {
+                return Ok((live, true, None));
+            }
+            let tracker = spec.tracker()?;
+            let (s, attached) = self.insert(key, spec, tracker, Origin { opened_by, ..Default::default() })?;
+            return Ok((s, attached, None));
         };
         if let Some(live) = self.live(&key, &spec)? {
-            return Ok((live, true));
+            return Ok((live, true, None));
         }
         let fresh = spec.tracker();
         let _one_claim_at_a_time = self.attach_lock.lock().await;
         if let Some(live) = self.live(&key, &spec)? {
-            return Ok((live, true));
+            return Ok((live, true, None));
         }
         self.check_capacity(self.len())?;
         let claim = match store.claim(&key, &spec, fresh.is_ok()).await {
@@ -256,7 +325,13 @@ impl SessionManager {
             None if claim.spec == spec => (fresh?, None, SessionCounters::default()),
             None => (claim.spec.tracker()?, None, SessionCounters::default()),
         };
-        self.insert(key, claim.spec, tracker, Some(claim.lease), resumed, counters)
+        let (s, attached) = self.insert(
+            key,
+            claim.spec,
+            tracker,
+            Origin { lease: Some(claim.lease), resumed_from: resumed, counters, opened_by },
+        )?;
+        Ok((s, attached, claim.taken_from))
     }
 
     /// The capacity rule, for a registry holding `held` sessions.
@@ -285,10 +360,9 @@ impl SessionManager {
         key: SessionKey,
         spec: SessionSpec,
         tracker: Tracker,
-        lease: Option<Arc<Lease>>,
-        resumed_from: Option<u64>,
-        counters: SessionCounters,
+        origin: Origin,
     ) -> Result<(Arc<Session>, bool)> {
+        let Origin { lease, resumed_from, counters, opened_by } = origin;
         let mut sessions = self.sessions.write().expect("sessions lock");
         if let Some(existing) = sessions.get(&key) {
             return Ok((existing.clone(), true));
@@ -310,6 +384,7 @@ impl SessionManager {
             last_input: AtomicU8::new(0),
             lease,
             resumed_from,
+            opened_by,
             frame_gate: tokio::sync::Mutex::new(()),
         });
         sessions.insert(key, session.clone());

@@ -34,6 +34,9 @@ pub struct Claim {
     pub restored: Option<(u64, Checkpoint)>,
     /// The spec stored with the session (the request's, for a new session).
     pub spec: SessionSpec,
+    /// The replica that held the session before (its lease had run out, or
+    /// with SQLite its process was gone), when the claim took it over.
+    pub taken_from: Option<String>,
 }
 
 impl Store {
@@ -83,6 +86,17 @@ impl Store {
                 return Err(Error::NotFound(format!("no session {:?}", key.id)));
             }
         }
+        let previous: Option<String> =
+            sqlx::query("SELECT owner FROM sessions WHERE tenant = $1 AND session_id = $2 AND closed_ms IS NULL")
+                .bind(&key.tenant)
+                .bind(&key.id)
+                .fetch_optional(&mut *tx)
+                .await
+                .map_err(db_err("claim"))?
+                .map(|r| r.try_get("owner"))
+                .transpose()
+                .map_err(db_err("claim"))?;
+        let taken_from = previous.filter(|owner| !owner.is_empty() && *owner != self.replica);
         let row: Option<AnyRow> = sqlx::query(
             "UPDATE sessions SET owner = $3, epoch = epoch + 1, lease_until_ms = $4
              WHERE tenant = $1 AND session_id = $2
@@ -164,7 +178,7 @@ impl Store {
         if restored.is_some() {
             self.metrics.sessions_restored.inc();
         }
-        Ok(Claim { lease, restored, spec })
+        Ok(Claim { lease, restored, spec, taken_from })
     }
 
     /// Closes a session that is not in memory here: marks its row closed (its

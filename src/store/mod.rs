@@ -198,6 +198,11 @@ impl Store {
                 Box::pin(async move {
                     // WAL: readers (the history API) never block the writer;
                     // NORMAL: a power cut may lose the last commits, never corrupt.
+                    // Pages freed by the history retention go back to the
+                    // file system (`writer::apply_retention`); SQLite takes
+                    // this only before the first table exists, so a file made
+                    // by an older build keeps reusing its free pages instead.
+                    sqlx::query("PRAGMA auto_vacuum = INCREMENTAL").execute(&mut *conn).await?;
                     sqlx::query("PRAGMA journal_mode = WAL").execute(&mut *conn).await?;
                     sqlx::query("PRAGMA synchronous = NORMAL").execute(&mut *conn).await?;
                     // A second writer (a claim, the lease renewer) waits for

@@ -394,6 +394,15 @@ impl Store {
             Ok(deleted) => {
                 self.metrics.retention_deleted.inc_by(deleted);
                 info!(deleted, "history retention deleted the oldest rows");
+                if self.backend == Backend::Sqlite {
+                    // Hand the freed pages back and truncate the WAL, so that
+                    // the files shrink rather than only stop growing.
+                    for pragma in ["PRAGMA incremental_vacuum", "PRAGMA wal_checkpoint(TRUNCATE)"] {
+                        if let Err(e) = sqlx::query(pragma).execute(&self.pool).await {
+                            warn!(error = %e, pragma, "SQLite space not reclaimed");
+                        }
+                    }
+                }
             }
             Err(e) => warn!(error = %e, "history retention failed; retried later"),
         }

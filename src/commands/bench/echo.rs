@@ -176,3 +176,25 @@ pub async fn spawn(addr: &str) -> Result<(SocketAddr, tokio::task::JoinHandle<()
     });
     Ok((local, task))
 }
+
+/// The echo with TLS: `dir` holds `server.pem` and `server.key`.
+pub async fn spawn_tls(addr: &str, dir: &std::path::Path) -> Result<(SocketAddr, tokio::task::JoinHandle<()>)> {
+    let read = |name: &str| {
+        let path = dir.join(name);
+        std::fs::read(&path).map_err(|e| Error::io(path, e))
+    };
+    let identity = tonic::transport::Identity::from_pem(read("server.pem")?, read("server.key")?);
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| Error::Unavailable(format!("{addr}: {e}")))?;
+    let local = listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
+    let server = tonic::transport::Server::builder()
+        .tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))
+        .map_err(|e| Error::Config(format!("echo TLS: {e}")))?;
+    let task = tokio::spawn(async move {
+        let mut server = server;
+        let _ = server
+            .add_service(TrackingServiceServer::new(EchoService))
+            .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)))
+            .await;
+    });
+    Ok((local, task))
+}

@@ -104,16 +104,64 @@ fn median(values: &[i64]) -> i64 {
 /// back to back, in alternating order, so that a machine whose speed drifts
 /// (these are shared) affects both alike; the medians over rounds are
 /// reported.
+/// What `bench service` measures the service against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Baseline {
+    /// The echo, both in plaintext.
+    Echo,
+    /// The same service without credentials, against the service with an
+    /// API key that every stream presents.
+    Keyless,
+    /// The echo with TLS, against the service with TLS; the folder holds
+    /// `ca.pem`, `server.pem` and `server.key` (tools/make_test_certs.sh).
+    TlsEcho(std::path::PathBuf),
+}
+
+/// The key `Baseline::Keyless`'s measured service requires.
+const BENCH_KEY: &str = "bench-key-0123456789abcdef";
+
 pub async fn service(
     sessions: &[usize],
     frames: u64,
     detections: usize,
     rounds: usize,
+    baseline: &Baseline,
 ) -> Result<Vec<ServiceBenchRow>> {
-    let config =
+    let plain =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    let mut config = plain.clone();
+    let mut client = crate::client::ClientOptions::default();
+    let mut baseline_client = crate::client::ClientOptions::default();
+    match baseline {
+        Baseline::Echo => {}
+        Baseline::Keyless => {
+            config.auth.keys = vec![crate::service::auth::KeyEntry {
+                name: "bench".into(),
+                sha256: crate::service::auth::hash_key(BENCH_KEY),
+                tenant: "default".into(),
+                role: crate::service::auth::Role::Writer,
+                limits: Default::default(),
+            }];
+            client.api_key = Some(BENCH_KEY.into());
+        }
+        Baseline::TlsEcho(dir) => {
+            config.tls.cert = Some(dir.join("server.pem"));
+            config.tls.key = Some(dir.join("server.key"));
+            client.tls_ca = Some(dir.join("ca.pem"));
+            client.tls_domain = Some("localhost".into());
+            baseline_client = client.clone();
+        }
+    }
     let server = crate::service::start(config).await?;
-    let (echo_addr, echo_task) = echo::spawn("127.0.0.1:0").await?;
+    let (keyless, (echo_addr, echo_task)) = match baseline {
+        Baseline::Echo => (None, echo::spawn("127.0.0.1:0").await?),
+        Baseline::TlsEcho(dir) => (None, echo::spawn_tls("127.0.0.1:0", dir).await?),
+        Baseline::Keyless => {
+            let other = crate::service::start(plain).await?;
+            let addr = other.grpc_addr;
+            (Some(other), (addr, tokio::spawn(async {})))
+        }
+    };
     let mut rows = Vec::new();
     let mut run_index = 0usize;
     for &n in sessions {
@@ -123,6 +171,8 @@ pub async fn service(
         for round in 0..rounds.max(1) {
             let mut options = |target: String| {
                 run_index += 1;
+                let client =
+                    if target == server.grpc_addr.to_string() { client.clone() } else { baseline_client.clone() };
                 LoadOptions {
                     target,
                     sessions: n,
@@ -134,6 +184,7 @@ pub async fn service(
                     preset: "cylindtrack".into(),
                     prefix: format!("bench-{run_index}"),
                     images: None,
+                    client,
                 }
             };
             let (echo, service) = if round % 2 == 0 {
@@ -146,8 +197,13 @@ pub async fn service(
             // Sessions of a finished round are closed so that later rows
             // measure a server holding only their own.
             for i in 0..n {
-                let key = crate::session::SessionKey::new("default", &format!("bench-{run_index}-{i}"))?;
-                let _ = server.manager.close(&key, false).await;
+                for index in [run_index - 1, run_index] {
+                    let key = crate::session::SessionKey::new("default", &format!("bench-{index}-{i}"))?;
+                    let _ = server.manager.close(&key, false).await;
+                    if let Some(other) = &keyless {
+                        let _ = other.manager.close(&key, false).await;
+                    }
+                }
             }
             pairs.push((service, echo));
         }
@@ -173,6 +229,9 @@ pub async fn service(
     }
     echo_task.abort();
     server.shutdown().await?;
+    if let Some(other) = keyless {
+        other.shutdown().await?;
+    }
     Ok(rows)
 }
 

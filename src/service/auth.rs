@@ -1,0 +1,500 @@
+//! Who is calling, and what they may do. A caller presents an API key
+//! (`authorization: Bearer <key>` or `x-api-key`, the same headers on gRPC
+//! metadata and HTTP) or a TLS client certificate; either maps to an
+//! identity with a tenant and a role. Keys are kept only as SHA-256 hashes:
+//! a key is a high-entropy random string, so a fast unsalted hash is as hard
+//! to invert as the key is to guess, and a leaked config or keys file gives
+//! nothing to log in with. The request layer (`layers`) resolves the identity
+//! once per request or stream; no handler reads a credential.
+
+use crate::{Error, Result};
+use arc_swap::ArcSwap;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::Mutex;
+use std::time::{Instant, SystemTime};
+use subtle::ConstantTimeEq;
+
+/// What an identity may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Get, list and read the history of its tenant's sessions.
+    Reader,
+    /// And open, attach, stream to and close them.
+    Writer,
+    /// Every tenant (`x-cylindtrack-tenant` picks one), and what a writer may.
+    Admin,
+}
+
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Reader => "reader",
+            Role::Writer => "writer",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// Whether the service asks for credentials.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum AuthMode {
+    /// Credentials are required when any key or certificate identity is
+    /// configured; with none, the service is open and listens on loopback
+    /// addresses only.
+    #[default]
+    Auto,
+    /// Open, on any address: the operator said so.
+    None,
+    /// Credentials are required (a service with no identity configured then
+    /// refuses every call but health).
+    Required,
+}
+
+/// Who may read an endpoint that shows no session data but tells about the
+/// service (Prometheus metrics, gRPC reflection).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Exposure {
+    /// Any caller with a valid credential (the default when auth is on).
+    #[default]
+    Authenticated,
+    /// Anyone who reaches the port (e.g. a scraper inside the cluster).
+    Open,
+}
+
+/// Per-identity limits; absent means only the service's own.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IdentityLimits {
+    /// Sessions this identity holds open in memory here at once.
+    pub max_sessions: Option<usize>,
+    /// Frames per second across its sessions (a token bucket of one
+    /// second's worth).
+    pub max_fps: Option<f64>,
+}
+
+/// An API key: its name (logged, never the key), the SHA-256 of the key as
+/// 64 hex digits, its tenant and role.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeyEntry {
+    pub name: String,
+    pub sha256: String,
+    pub tenant: String,
+    pub role: Role,
+    #[serde(default, flatten)]
+    pub limits: IdentityLimits,
+}
+
+/// A client-certificate identity: a certificate whose subject common name
+/// or one of whose DNS/URI subject alternative names equals `subject` is
+/// this identity (the certificate itself is checked against `tls.client_ca`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CertIdentity {
+    pub subject: String,
+    pub name: String,
+    pub tenant: String,
+    pub role: Role,
+    #[serde(default, flatten)]
+    pub limits: IdentityLimits,
+}
+
+/// `[auth]` in the service configuration.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuthSettings {
+    pub mode: AuthMode,
+    /// Keys in the configuration itself.
+    pub keys: Vec<KeyEntry>,
+    /// A TOML file of `[[keys]]` (and `[[certs]]`), read at start and again
+    /// on SIGHUP and whenever it changes; a file that fails to parse keeps
+    /// the keys in force and logs why.
+    pub keys_file: Option<PathBuf>,
+    pub certs: Vec<CertIdentity>,
+    /// `/metrics` (on the HTTP port).
+    pub metrics: Exposure,
+    /// gRPC server reflection.
+    pub reflection: Exposure,
+}
+
+/// The keys file's shape.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct KeysFile {
+    keys: Vec<KeyEntry>,
+    certs: Vec<CertIdentity>,
+}
+
+/// The SHA-256 of a key as 64 lowercase hex digits, as the config stores it.
+pub fn hash_key(key: &str) -> String {
+    hex::encode(Sha256::digest(key.as_bytes()))
+}
+
+/// A resolved caller: who, in which tenant, with what role and limits.
+#[derive(Debug)]
+pub struct Identity {
+    pub name: String,
+    pub tenant: String,
+    pub role: Role,
+    pub limits: IdentityLimits,
+    /// The frame budget of `limits.max_fps`, shared by the identity's requests.
+    bucket: Option<Mutex<Bucket>>,
+}
+
+#[derive(Debug)]
+struct Bucket {
+    tokens: f64,
+    at: Instant,
+}
+
+impl Identity {
+    fn new(name: &str, tenant: &str, role: Role, limits: &IdentityLimits) -> Self {
+        let bucket = limits.max_fps.map(|fps| Mutex::new(Bucket { tokens: fps, at: Instant::now() }));
+        Self { name: name.into(), tenant: tenant.into(), role, limits: limits.clone(), bucket }
+    }
+
+    /// The identity of every caller when credentials are off.
+    pub fn anonymous(tenant: &str) -> Self {
+        Self::new("anonymous", tenant, Role::Writer, &IdentityLimits::default())
+    }
+
+    /// Takes one frame from the identity's budget.
+    pub fn admit_frame(&self) -> Result<()> {
+        let (Some(bucket), Some(fps)) = (&self.bucket, self.limits.max_fps) else { return Ok(()) };
+        let mut b = bucket.lock().expect("frame budget");
+        let now = Instant::now();
+        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * fps).min(fps.max(1.0));
+        b.at = now;
+        if b.tokens < 1.0 {
+            return Err(Error::ResourceExhausted(format!(
+                "identity {:?} is limited to {fps} frames per second (max_fps)",
+                self.name
+            )));
+        }
+        b.tokens -= 1.0;
+        Ok(())
+    }
+}
+
+/// Hashed keys and certificate subjects, swapped whole on a reload.
+#[derive(Default)]
+struct Credentials {
+    keys: Vec<([u8; 32], Arc<Identity>)>,
+    certs: Vec<(String, Arc<Identity>)>,
+}
+
+impl Credentials {
+    fn build(keys: &[KeyEntry], certs: &[CertIdentity]) -> Result<Self> {
+        let mut out = Credentials::default();
+        for k in keys {
+            let digest = hex::decode(k.sha256.trim())
+                .ok()
+                .and_then(|d| <[u8; 32]>::try_from(d).ok())
+                .ok_or_else(|| Error::Config(format!("auth key {:?}: sha256 must be 64 hex digits", k.name)))?;
+            if k.tenant.is_empty() {
+                return Err(Error::Config(format!("auth key {:?}: tenant must not be empty", k.name)));
+            }
+            validate_limits(&k.name, &k.limits)?;
+            out.keys.push((digest, Arc::new(Identity::new(&k.name, &k.tenant, k.role, &k.limits))));
+        }
+        for c in certs {
+            if c.subject.is_empty() || c.tenant.is_empty() {
+                return Err(Error::Config(format!("auth cert {:?}: subject and tenant must not be empty", c.name)));
+            }
+            validate_limits(&c.name, &c.limits)?;
+            out.certs.push((c.subject.clone(), Arc::new(Identity::new(&c.name, &c.tenant, c.role, &c.limits))));
+        }
+        Ok(out)
+    }
+}
+
+fn validate_limits(name: &str, limits: &IdentityLimits) -> Result<()> {
+    if limits.max_sessions == Some(0) {
+        return Err(Error::Config(format!("auth identity {name:?}: max_sessions must be at least 1")));
+    }
+    if let Some(fps) = limits.max_fps
+        && !(fps.is_finite() && fps > 0.0)
+    {
+        return Err(Error::Config(format!("auth identity {name:?}: max_fps must be a positive number, got {fps}")));
+    }
+    Ok(())
+}
+
+/// Why a request got no identity.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Refusal {
+    /// No credential, or one that is malformed, unknown or revoked.
+    Unauthenticated(&'static str),
+    /// A valid identity without the right.
+    Forbidden(String),
+}
+
+impl Refusal {
+    pub fn into_error(self) -> Error {
+        match self {
+            Refusal::Unauthenticated(why) => Error::Unauthenticated(why.to_string()),
+            Refusal::Forbidden(why) => Error::PermissionDenied(why),
+        }
+    }
+}
+
+/// The configured credentials, reloadable.
+pub struct Authenticator {
+    settings: AuthSettings,
+    required: bool,
+    credentials: ArcSwap<Credentials>,
+    anonymous: Arc<Identity>,
+    /// The keys file's modification time at the last load.
+    loaded: Mutex<Option<SystemTime>>,
+}
+
+impl Authenticator {
+    pub fn new(settings: &AuthSettings, default_tenant: &str) -> Result<Self> {
+        let auth = Self {
+            settings: settings.clone(),
+            required: false,
+            credentials: ArcSwap::from_pointee(Credentials::default()),
+            anonymous: Arc::new(Identity::anonymous(default_tenant)),
+            loaded: Mutex::new(None),
+        };
+        let credentials = auth.read_credentials()?;
+        let configured = !credentials.keys.is_empty() || !credentials.certs.is_empty();
+        let required = match settings.mode {
+            AuthMode::None => false,
+            AuthMode::Required => true,
+            AuthMode::Auto => configured || settings.keys_file.is_some(),
+        };
+        auth.credentials.store(Arc::new(credentials));
+        Ok(Self { required, ..auth })
+    }
+
+    /// Whether calls need a credential.
+    pub fn required(&self) -> bool {
+        self.required
+    }
+
+    pub fn settings(&self) -> &AuthSettings {
+        &self.settings
+    }
+
+    fn read_credentials(&self) -> Result<Credentials> {
+        let mut keys = self.settings.keys.clone();
+        let mut certs = self.settings.certs.clone();
+        if let Some(path) = &self.settings.keys_file {
+            let (file, modified) = read_keys_file(path)?;
+            keys.extend(file.keys);
+            certs.extend(file.certs);
+            *self.loaded.lock().expect("keys file time") = modified;
+        }
+        Credentials::build(&keys, &certs)
+    }
+
+    /// Reads the keys file again (SIGHUP, or it changed). On an error the
+    /// keys in force stay and the error is returned for the log.
+    pub fn reload(&self) -> Result<usize> {
+        let credentials = self.read_credentials()?;
+        let n = credentials.keys.len() + credentials.certs.len();
+        self.credentials.store(Arc::new(credentials));
+        Ok(n)
+    }
+
+    /// Whether the keys file's modification time moved since the last load.
+    pub fn keys_file_changed(&self) -> bool {
+        let Some(path) = &self.settings.keys_file else { return false };
+        let now = std::fs::metadata(path).and_then(|m| m.modified()).ok();
+        now != *self.loaded.lock().expect("keys file time")
+    }
+
+    /// The identity behind a request's headers (and TLS client certificate
+    /// subjects, when the connection presented one).
+    pub fn resolve(
+        &self,
+        headers: &http::HeaderMap,
+        peer_subjects: Option<&[String]>,
+    ) -> Result<Arc<Identity>, Refusal> {
+        if !self.required {
+            return Ok(self.anonymous.clone());
+        }
+        let credentials = self.credentials.load();
+        match presented_key(headers)? {
+            Some(key) => {
+                let digest: [u8; 32] = Sha256::digest(key.as_bytes()).into();
+                // Every stored hash is compared, in constant time, so that
+                // the time taken says nothing of which key came close.
+                let mut found: Option<&Arc<Identity>> = None;
+                for (stored, identity) in &credentials.keys {
+                    if bool::from(stored.ct_eq(&digest)) {
+                        found = Some(identity);
+                    }
+                }
+                found.cloned().ok_or(Refusal::Unauthenticated("the API key is not valid"))
+            }
+            None => {
+                let subjects = peer_subjects.unwrap_or_default();
+                credentials
+                    .certs
+                    .iter()
+                    .find(|(subject, _)| subjects.iter().any(|s| s == subject))
+                    .map(|(_, identity)| identity.clone())
+                    .ok_or(if subjects.is_empty() {
+                        Refusal::Unauthenticated("no credential: send `authorization: Bearer <key>` or `x-api-key`")
+                    } else {
+                        Refusal::Unauthenticated("the client certificate names no configured identity")
+                    })
+            }
+        }
+    }
+}
+
+/// The key a request carries, if any; a malformed header is refused.
+fn presented_key(headers: &http::HeaderMap) -> Result<Option<&str>, Refusal> {
+    let malformed = Refusal::Unauthenticated("malformed credential: expected `authorization: Bearer <key>`");
+    if let Some(value) = headers.get(http::header::AUTHORIZATION) {
+        let value = value.to_str().map_err(|_| malformed.clone())?;
+        let (scheme, key) = value.split_once(' ').ok_or(malformed.clone())?;
+        if !scheme.eq_ignore_ascii_case("bearer") || key.trim().is_empty() {
+            return Err(malformed);
+        }
+        return Ok(Some(key.trim()));
+    }
+    if let Some(value) = headers.get("x-api-key") {
+        let key = value.to_str().map_err(|_| malformed.clone())?.trim();
+        if key.is_empty() {
+            return Err(malformed);
+        }
+        return Ok(Some(key));
+    }
+    Ok(None)
+}
+
+fn read_keys_file(path: &Path) -> Result<(KeysFile, Option<SystemTime>)> {
+    let modified = std::fs::metadata(path).and_then(|m| m.modified()).ok();
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let file: KeysFile =
+        toml_edit_free_parse(&text).map_err(|e| Error::Config(format!("auth.keys_file {}: {e}", path.display())))?;
+    Ok((file, modified))
+}
+
+/// TOML through figment's parser, which the configuration already uses.
+fn toml_edit_free_parse(text: &str) -> std::result::Result<KeysFile, String> {
+    use figment::providers::{Format, Toml};
+    figment::Figment::from(Toml::string(text)).extract().map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(pairs: &[(&str, &str)]) -> http::HeaderMap {
+        let mut h = http::HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(http::HeaderName::from_bytes(k.as_bytes()).unwrap(), v.parse().unwrap());
+        }
+        h
+    }
+
+    fn settings() -> AuthSettings {
+        AuthSettings {
+            keys: vec![KeyEntry {
+                name: "fleet-a".into(),
+                sha256: hash_key("secret-a"),
+                tenant: "a".into(),
+                role: Role::Writer,
+                limits: IdentityLimits::default(),
+            }],
+            certs: vec![CertIdentity {
+                subject: "robot-17.fleet".into(),
+                name: "robot-17".into(),
+                tenant: "a".into(),
+                role: Role::Reader,
+                limits: IdentityLimits::default(),
+            }],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_hash_is_sha256_of_the_key() {
+        // The SHA-256 test vector of "abc" (FIPS 180-2).
+        assert_eq!(hash_key("abc"), "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad");
+    }
+
+    #[test]
+    fn keys_resolve_by_either_header_and_bad_ones_are_refused() {
+        let auth = Authenticator::new(&settings(), "default").unwrap();
+        assert!(auth.required());
+        let id = auth.resolve(&headers(&[("authorization", "Bearer secret-a")]), None).unwrap();
+        assert_eq!((id.name.as_str(), id.tenant.as_str(), id.role), ("fleet-a", "a", Role::Writer));
+        assert_eq!(auth.resolve(&headers(&[("x-api-key", "secret-a")]), None).unwrap().name, "fleet-a");
+        for bad in [
+            vec![("authorization", "Bearer nope")],
+            vec![("authorization", "Basic c2VjcmV0LWE=")],
+            vec![("authorization", "Bearer")],
+            vec![("x-api-key", "")],
+            vec![],
+        ] {
+            assert!(matches!(auth.resolve(&headers(&bad), None), Err(Refusal::Unauthenticated(_))), "{bad:?}");
+        }
+        let subjects = vec!["robot-17.fleet".to_string()];
+        assert_eq!(auth.resolve(&headers(&[]), Some(&subjects)).unwrap().role, Role::Reader);
+        let strangers = vec!["robot-99".to_string()];
+        assert!(auth.resolve(&headers(&[]), Some(&strangers)).is_err());
+    }
+
+    #[test]
+    fn without_identities_the_caller_is_anonymous_in_the_default_tenant() {
+        let auth = Authenticator::new(&AuthSettings::default(), "default").unwrap();
+        assert!(!auth.required());
+        let id = auth.resolve(&headers(&[("authorization", "garbage")]), None).unwrap();
+        assert_eq!((id.name.as_str(), id.tenant.as_str()), ("anonymous", "default"));
+        let required = AuthSettings { mode: AuthMode::Required, ..Default::default() };
+        assert!(Authenticator::new(&required, "default").unwrap().required());
+    }
+
+    #[test]
+    fn a_bad_hash_or_limit_is_a_config_error_naming_the_key() {
+        let mut s = settings();
+        s.keys[0].sha256 = "abc".into();
+        assert!(Authenticator::new(&s, "d").err().unwrap().to_string().contains("fleet-a"));
+        let mut s = settings();
+        s.keys[0].limits.max_fps = Some(0.0);
+        assert!(Authenticator::new(&s, "d").err().unwrap().to_string().contains("max_fps"));
+    }
+
+    #[test]
+    fn the_frame_budget_refuses_past_its_rate() {
+        let id = Identity::new("n", "t", Role::Writer, &IdentityLimits { max_sessions: None, max_fps: Some(5.0) });
+        let admitted = (0..20).filter(|_| id.admit_frame().is_ok()).count();
+        assert_eq!(admitted, 5, "a burst gets one second's worth");
+        let e = id.admit_frame().unwrap_err();
+        assert_eq!(e.code_name(), "RESOURCE_EXHAUSTED");
+        assert!(e.to_string().contains("max_fps"));
+    }
+
+    #[test]
+    fn a_keys_file_reloads_and_a_broken_one_keeps_the_keys_in_force() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keys.toml");
+        let entry = |name: &str, key: &str| {
+            format!("[[keys]]\nname = \"{name}\"\nsha256 = \"{}\"\ntenant = \"b\"\nrole = \"reader\"\n", hash_key(key))
+        };
+        std::fs::write(&path, entry("one", "k1")).unwrap();
+        let auth =
+            Authenticator::new(&AuthSettings { keys_file: Some(path.clone()), ..Default::default() }, "d").unwrap();
+        assert!(auth.required());
+        assert!(auth.resolve(&headers(&[("x-api-key", "k1")]), None).is_ok());
+        std::fs::write(&path, entry("two", "k2")).unwrap();
+        assert_eq!(auth.reload().unwrap(), 1);
+        assert!(auth.resolve(&headers(&[("x-api-key", "k1")]), None).is_err(), "revoked");
+        assert!(auth.resolve(&headers(&[("x-api-key", "k2")]), None).is_ok(), "added");
+        std::fs::write(&path, "[[keys]]\nname = ").unwrap();
+        assert!(auth.reload().is_err());
+        assert!(auth.resolve(&headers(&[("x-api-key", "k2")]), None).is_ok(), "still in force");
+    }
+}
