@@ -123,6 +123,18 @@ enum Command {
         #[command(flatten)]
         client: cylindtrack::client::ClientOptions,
     },
+    /// Make a new API key: prints its `[[keys]]` entry (with the key's
+    /// SHA-256 only) for the keys file on stdout, and the key itself once on stderr.
+    Keygen {
+        /// The identity's name, as the audit log shows it.
+        #[arg(long)]
+        name: String,
+        #[arg(long)]
+        tenant: String,
+        /// reader, writer or admin.
+        #[arg(long, default_value = "writer")]
+        role: String,
+    },
     /// Score tracker output against ground truth: HOTA, CLEAR, Identity, BCIC.
     Eval(eval::EvalArgs),
     /// Benchmark helpers.
@@ -390,6 +402,11 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             for path in track::run(&detections, ego.as_deref(), &out, &options)? {
                 eprintln!("wrote {}", path.display());
             }
+        }
+        Command::Keygen { name, tenant, role } => {
+            let (key, entry) = cylindtrack::service::auth::new_key(&name, &tenant, &role)?;
+            print!("{entry}");
+            eprintln!("API key for {name:?} (shown once; only its hash is stored): {key}");
         }
         Command::Eval(args) => {
             print!("{}", eval::run(&args)?);

@@ -136,6 +136,29 @@ pub fn hash_key(key: &str) -> String {
     hex::encode(Sha256::digest(key.as_bytes()))
 }
 
+/// A fresh key (32 random bytes from the operating system's generator, as
+/// hex behind a `ct_` prefix) and its `[[keys]]` entry for a keys file.
+pub fn new_key(name: &str, tenant: &str, role: &str) -> Result<(String, String)> {
+    let role: Role = serde_json::from_value(serde_json::Value::String(role.into()))
+        .map_err(|_| Error::invalid("--role", format!("{role:?} is not one of reader, writer, admin")))?;
+    if name.is_empty() || tenant.is_empty() {
+        return Err(Error::invalid("--name/--tenant", "must not be empty"));
+    }
+    let mut bytes = [0u8; 32];
+    getrandom::fill(&mut bytes).map_err(|e| Error::Internal(format!("no randomness from the system: {e}")))?;
+    let key = format!("ct_{}", hex::encode(bytes));
+    let entry =
+        KeyEntry { name: name.into(), sha256: hash_key(&key), tenant: tenant.into(), role, limits: Default::default() };
+    let text = format!(
+        "[[keys]]\nname = {:?}\nsha256 = {:?}\ntenant = {:?}\nrole = {:?}\n",
+        entry.name,
+        entry.sha256,
+        entry.tenant,
+        entry.role.name()
+    );
+    Ok((key, text))
+}
+
 /// A resolved caller: who, in which tenant, with what role and limits.
 #[derive(Debug)]
 pub struct Identity {
@@ -377,12 +400,12 @@ fn read_keys_file(path: &Path) -> Result<(KeysFile, Option<SystemTime>)> {
     let modified = std::fs::metadata(path).and_then(|m| m.modified()).ok();
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let file: KeysFile =
-        toml_edit_free_parse(&text).map_err(|e| Error::Config(format!("auth.keys_file {}: {e}", path.display())))?;
+        parse_keys_file(&text).map_err(|e| Error::Config(format!("auth.keys_file {}: {e}", path.display())))?;
     Ok((file, modified))
 }
 
 /// TOML through figment's parser, which the configuration already uses.
-fn toml_edit_free_parse(text: &str) -> std::result::Result<KeysFile, String> {
+fn parse_keys_file(text: &str) -> std::result::Result<KeysFile, String> {
     use figment::providers::{Format, Toml};
     figment::Figment::from(Toml::string(text)).extract().map_err(|e| e.to_string())
 }
@@ -417,6 +440,21 @@ mod tests {
             }],
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_new_key_resolves_through_its_own_entry() {
+        let (key, entry) = new_key("robot-9", "fleet", "reader").unwrap();
+        assert!(key.starts_with("ct_") && key.len() == 67, "{key}");
+        assert!(!entry.contains(&key), "the entry holds only the hash");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keys.toml");
+        std::fs::write(&path, &entry).unwrap();
+        let auth = Authenticator::new(&AuthSettings { keys_file: Some(path), ..Default::default() }, "d").unwrap();
+        let id = auth.resolve(&headers(&[("x-api-key", &key)]), None).unwrap();
+        assert_eq!((id.name.as_str(), id.tenant.as_str(), id.role), ("robot-9", "fleet", Role::Reader));
+        assert_ne!(new_key("a", "b", "writer").unwrap().0, new_key("a", "b", "writer").unwrap().0);
+        assert!(new_key("a", "b", "root").is_err());
     }
 
     #[test]
