@@ -1,8 +1,15 @@
 # Two replicas sharing one PostgreSQL, behind Envoy, which routes every
 # request of a session to the same replica (ring hash on the session header).
 # Clients send the session id as gRPC metadata / HTTP header `x-session-id`.
-# From the repository root:  docker compose -f docker/compose.yaml up --build
+# The replicas require API keys: make the compose secret first, e.g.
+#   cargo run --release -- keygen --name fleet --tenant fleet --role writer >> docker/keys.toml
+# (the key is printed once on stderr). Then, from the repository root:
+#   docker compose -f docker/compose.yaml up --build
 name: cylindtrack
+
+secrets:
+  keys:
+    file: ./keys.toml
 
 x-replica: &replica
   build:
@@ -12,7 +19,10 @@ x-replica: &replica
     postgres:
       condition: service_healthy
   restart: unless-stopped
+  secrets: [keys]
   environment: &replica-env
+    # Reloaded on change: edit docker/keys.toml to add or revoke a key.
+    CYLINDTRACK__AUTH__KEYS_FILE: /run/secrets/keys
     CYLINDTRACK__STORE__URL: postgres://postgres@postgres:5432/cylindtrack
     CYLINDTRACK__STORE__LEASE_SECS: "10"
     CYLINDTRACK__STORE__HISTORY: all

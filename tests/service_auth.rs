@@ -516,3 +516,55 @@ async fn per_identity_limits_answer_resource_exhausted() {
     assert_eq!(answered, 3, "one second's worth of frames at once");
     server.shutdown().await.unwrap();
 }
+
+/// The audit trail of a real `serve` process: one JSON line per refusal and
+/// per session open and close, with identity and tenant, and never the key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_audit_trail_names_identities_and_never_keys() {
+    use std::io::{BufRead, BufReader, Read};
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("keys.toml"), keys_file(false)).unwrap();
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--store-url", "none"])
+        .env("CYLINDTRACK__AUTH__KEYS_FILE", dir.path().join("keys.toml"))
+        .env("CYLINDTRACK__LOG__JSON", "true")
+        .env("CYLINDTRACK__DETECTOR__MODEL", "")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    let mut c = TrackingServiceClient::connect(format!("http://{grpc}")).await.unwrap();
+    let mut bad = tonic::Request::new(pb::ListSessionsRequest {});
+    bad.metadata_mut().insert("authorization", "Bearer super-secret-guess-4711".parse().unwrap());
+    assert_eq!(c.list_sessions(bad).await.unwrap_err().code(), tonic::Code::Unauthenticated);
+    c.create_session(request(pb::CreateSessionRequest { open: Some(open_msg("audited")) }, Cred::Writer))
+        .await
+        .unwrap();
+    c.close_session(request(pb::CloseSessionRequest { session_id: "audited".into(), purge: false }, Cred::Writer))
+        .await
+        .unwrap();
+    let _ = std::process::Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();
+    let mut log = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut log).unwrap();
+    assert!(child.wait().unwrap().success());
+    assert!(!log.contains("super-secret-guess-4711") && !log.contains("key-writer-a"), "a key in the log:\n{log}");
+    let audit: Vec<serde_json::Value> = log
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["target"] == "audit")
+        .collect();
+    let event = |name: &str| audit.iter().find(|v| v["fields"]["event"] == name).cloned();
+    let refused = event("auth_failure").unwrap_or_else(|| panic!("no auth_failure line:\n{log}"));
+    assert_eq!(refused["fields"]["code"], "UNAUTHENTICATED");
+    assert_eq!(refused["fields"]["credential"], "authorization");
+    let opened = event("session_open").unwrap_or_else(|| panic!("no session_open line:\n{log}"));
+    assert_eq!(
+        (opened["fields"]["identity"].as_str(), opened["fields"]["tenant"].as_str()),
+        (Some("writer-a"), Some("a"))
+    );
+    let closed = event("session_close").unwrap_or_else(|| panic!("no session_close line:\n{log}"));
+    assert_eq!(closed["fields"]["session"], "audited");
+}

@@ -70,7 +70,14 @@ fn compose_runs_two_replicas_on_postgres_behind_a_ring_hash_envoy() {
         let url = services[replica]["environment"]["CYLINDTRACK__STORE__URL"].as_str();
         assert!(url.is_some_and(|u| u.starts_with("postgres://")), "{replica}: {url:?}");
         assert_eq!(services[replica]["environment"]["CYLINDTRACK__STORE__REPLICA_ID"].as_str(), Some(replica));
+        // Listening on 0.0.0.0 in a container, so with keys: from the secret.
+        assert_eq!(
+            services[replica]["environment"]["CYLINDTRACK__AUTH__KEYS_FILE"].as_str(),
+            Some("/run/secrets/keys")
+        );
+        assert_eq!(services[replica]["secrets"][0].as_str(), Some("keys"), "{replica} mounts the keys secret");
     }
+    assert_eq!(compose["secrets"]["keys"]["file"].as_str(), Some("./keys.toml"));
     let envoy = &docs(&root().join("docker/envoy.yaml"))[0];
     let clusters = envoy["static_resources"]["clusters"].as_vec().unwrap();
     assert!(clusters.iter().all(|c| c["lb_policy"].as_str() == Some("RING_HASH")));
@@ -95,6 +102,12 @@ fn kubernetes_manifests_have_the_four_kinds_and_a_valid_config() {
                 std::fs::write(&path, toml).unwrap();
                 let config = cylindtrack::service::config::ServiceConfig::load(Some(&path)).unwrap();
                 assert!(config.store.url.starts_with("postgres://"));
+                // On 0.0.0.0 with keys from the mounted Secret and TLS from the
+                // mounted certificates: the safe-default check lets it start.
+                let keys = config.auth.keys_file.as_ref().expect("a keys file");
+                assert!(keys.starts_with("/etc/cylindtrack/keys"), "{keys:?}");
+                assert!(config.tls.cert.is_some() && config.tls.key.is_some() && config.tls.validate().is_ok());
+                assert!(config.check_exposure(false).is_err() && config.check_exposure(true).is_ok());
             }
         }
     }

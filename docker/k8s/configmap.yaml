@@ -19,5 +19,20 @@ data:
     checkpoint_every = 30
     lease_secs = 10.0
 
+    # Keys from the Secret cylindtrack-keys (key keys.toml), mounted by the
+    # Deployment; edit the Secret to add, rotate or revoke a key without a
+    # restart (the file is re-read when the volume updates):
+    #   cylindtrack keygen --name fleet-a --tenant fleet-a --role writer >> keys.toml
+    #   kubectl create secret generic cylindtrack-keys --from-file=keys.toml
+    [auth]
+    keys_file = "/etc/cylindtrack/keys/keys.toml"
+
+    # Certificates from the TLS Secret cylindtrack-tls (kubectl create secret
+    # tls cylindtrack-tls --cert=... --key=...; add ca.crt to it for mTLS),
+    # reloaded when cert-manager or an operator renews them.
+    [tls]
+    cert = "/etc/cylindtrack/tls/tls.crt"
+    key = "/etc/cylindtrack/tls/tls.key"
+
     [log]
     json = true

@@ -32,17 +32,26 @@ spec:
           ports:
             - { name: grpc, containerPort: 50051 }
             - { name: http, containerPort: 8080 }
+          # Open without a credential, over the TLS the listeners speak.
           readinessProbe:
-            httpGet: { path: /readyz, port: http }
+            httpGet: { path: /readyz, port: http, scheme: HTTPS }
             periodSeconds: 5
           livenessProbe:
-            httpGet: { path: /healthz, port: http }
+            httpGet: { path: /healthz, port: http, scheme: HTTPS }
             periodSeconds: 10
           resources:
             requests: { cpu: "1", memory: 512Mi }
             limits: { memory: 2Gi }
           volumeMounts:
-            - { name: config, mountPath: /etc/cylindtrack, readOnly: true }
+            - { name: config, mountPath: /etc/cylindtrack/cylindtrack.toml, subPath: cylindtrack.toml, readOnly: true }
+            - { name: keys, mountPath: /etc/cylindtrack/keys, readOnly: true }
+            - { name: tls, mountPath: /etc/cylindtrack/tls, readOnly: true }
       volumes:
         - name: config
           configMap: { name: cylindtrack }
+        # Mounted as directories, not subPath: Kubernetes updates them in
+        # place when the Secrets change, and the service reloads them.
+        - name: keys
+          secret: { secretName: cylindtrack-keys }
+        - name: tls
+          secret: { secretName: cylindtrack-tls }

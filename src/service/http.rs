@@ -142,7 +142,7 @@ pub fn router(state: HttpState) -> axum::Router {
         .routes(routes!(get_tracks))
         .with_state(state)
         .split_for_parts();
-    let spec = api.to_pretty_json().expect("openapi serializes");
+    let spec = with_security(api).to_pretty_json().expect("openapi serializes");
     router
         .route(
             "/openapi.json",
@@ -156,6 +156,34 @@ pub fn router(state: HttpState) -> axum::Router {
         })
         .layer(body_limit)
         .layer(RequestLayer::new(Door::Http, manager.metrics().clone(), auth))
+}
+
+/// The credentials the API takes (`authorization: Bearer`, `x-api-key`),
+/// required everywhere but the routes that stay open.
+fn with_security(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
+    use utoipa::openapi::security::{
+        ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme,
+    };
+    let components = api.components.get_or_insert_with(Default::default);
+    components.add_security_scheme(
+        "bearer",
+        SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).description(Some("An API key")).build()),
+    );
+    components.add_security_scheme("api_key", SecurityScheme::ApiKey(ApiKey::Header(ApiKeyValue::new("x-api-key"))));
+    let required = vec![
+        SecurityRequirement::new("bearer", Vec::<String>::new()),
+        SecurityRequirement::new("api_key", Vec::<String>::new()),
+    ];
+    api.security = Some(required);
+    for open in ["/healthz", "/readyz"] {
+        if let Some(item) = api.paths.paths.get_mut(open)
+            && let Some(get) = item.get.as_mut()
+        {
+            // An empty list: no credential needed.
+            get.security = Some(Vec::new());
+        }
+    }
+    api
 }
 
 fn key(caller: &Caller, id: &str) -> Result<SessionKey, ApiError> {

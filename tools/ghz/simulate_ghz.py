@@ -28,6 +28,7 @@ calls as OK). Exit status 0 only when every call passes.
 from __future__ import annotations
 
 import argparse
+import os
 import collections
 import itertools
 import json
@@ -147,7 +148,8 @@ def one_call(grpc, pb2, json_format, stub, data_text, request_number, worker_id,
 
     responses = []
     t0 = time.perf_counter()
-    call = stub.Track(requests(), timeout=args.timeout or None)
+    metadata = [("authorization", f"Bearer {args.api_key}")] if args.api_key else []
+    call = stub.Track(requests(), timeout=args.timeout or None, metadata=metadata)
     try:
         for r in call:
             responses.append(r)
@@ -206,6 +208,7 @@ def main(argv=None) -> int:
     p.add_argument("--stream-interval", help="pause between sends, e.g. 10ms (config)")
     p.add_argument("--timeout", help="per-call deadline, e.g. 20s; 0 for none (config: timeout; ghz default 20s)")
     p.add_argument("--fixed-session", metavar="ID", help="override the open's session id in every call")
+    p.add_argument("--api-key", default=os.environ.get("CYLINDTRACK_API_KEY"), help="API key (ghz: --metadata)")
     p.add_argument("--allow-inband-errors", action="store_true", help="do not fail on TrackResponse.error")
     args = p.parse_args(argv)
 
