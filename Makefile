@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval serve
+.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline serve
 
 all: build
 
@@ -62,6 +62,11 @@ bench-accuracy: build
 	./target/release/cylindtrack bench accuracy --sweep --out docs/results
 	./target/release/cylindtrack bench accuracy --depth-diagnostic --out docs/results
 	./target/release/cylindtrack render --scenario seam --seed 1 --out docs/img
+
+# `track` as a whole process against its tracker's steps, and official
+# ByteTrack as a whole process, on the benchmark scene (N = 20, 100, 500).
+bench-offline: build python-env
+	.venv/bin/python tools/bench_offline.py --objects 20,100,500
 
 # cylindtrack eval against TrackEval on the same files.
 bench-eval: build python-env

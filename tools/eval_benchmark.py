@@ -91,15 +91,33 @@ def make_tree(root, frames, objects, seed=1):
 
 
 def time_ours(binary, gt, tracks, repeats):
-    cmd = [binary, "eval", "--gt", gt, "--tracks", tracks, "--json"]
+    """Best whole-process time, the metric computation's own time in that
+    run (``--timings``), and the report."""
+    cmd = [binary, "eval", "--gt", gt, "--tracks", tracks, "--json", "--timings"]
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0"] + cmd
-    best, out = float("inf"), None
+    best, out, metrics = float("inf"), None, None
     for _ in range(repeats):
         start = time.perf_counter()
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+        done = subprocess.run(cmd, check=True, capture_output=True, text=True)
+        took = time.perf_counter() - start
+        if took < best:
+            best, out = took, done.stdout
+            metrics = json.loads(done.stderr.strip().splitlines()[-1])["metrics_seconds"]
+    return best, metrics, json.loads(out)
+
+
+def time_trackeval_process(gt, tracks, repeats):
+    """TrackEval as a whole process: interpreter, imports, reading, metrics."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    code = (f"import sys; sys.path.insert(0, {here!r}); import trackeval_parity; "
+            f"trackeval_parity.evaluate({gt!r}, {tracks!r}, None)")
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
         best = min(best, time.perf_counter() - start)
-    return best, json.loads(out)
+    return best
 
 
 def main():
@@ -113,7 +131,8 @@ def main():
 
     with tempfile.TemporaryDirectory() as root:
         gt, tracks, n_gt, n_tr = make_tree(root, args.frames, args.objects)
-        ours_s, ours = time_ours(args.bin, gt, tracks, args.repeats)
+        ours_s, ours_metrics_s, ours = time_ours(args.bin, gt, tracks, args.repeats)
+        trackeval_process_s = time_trackeval_process(gt, tracks, max(1, min(args.repeats, 3)))
         ref_s, ref = float("inf"), None
         for _ in range(max(1, min(args.repeats, 3))):
             ref = trackeval_parity.evaluate(gt, tracks, None)
@@ -137,6 +156,9 @@ def main():
                     "gt_rows": n_gt,
                     "tracker_rows": n_tr,
                     "cylindtrack_eval_seconds": round(ours_s, 4),
+                    "cylindtrack_metrics_seconds": round(ours_metrics_s, 4),
+                    "process_over_metrics": round(ours_s / ours_metrics_s, 2),
+                    "trackeval_process_seconds": round(trackeval_process_s, 4),
                     "trackeval_evaluate_seconds": round(ref_s, 4),
                     "trackeval_over_cylindtrack": round(ref_s / ours_s, 1),
                     "headline": {k: v[0] for k, v in checks.items()},

@@ -64,6 +64,10 @@ pub struct EvalArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Also print, on stderr, how long reading the files and computing the
+    /// metrics took (JSON: read_seconds, metrics_seconds).
+    #[arg(long)]
+    pub timings: bool,
 }
 
 impl EvalArgs {
@@ -79,6 +83,7 @@ impl EvalArgs {
             wrap_aware: false,
             preproc: None,
             json: false,
+            timings: false,
         }
     }
 
@@ -130,8 +135,20 @@ fn sequence_name(tracks: &Path) -> String {
 /// Evaluates everything `args` names.
 pub fn evaluate(args: &EvalArgs) -> Result<Report> {
     let options = args.options();
-    let sequences =
-        read_inputs(args)?.iter().map(|raw| eval::evaluate_raw(raw, &options)).collect::<Result<Vec<_>>>()?;
+    let started = std::time::Instant::now();
+    let inputs = read_inputs(args)?;
+    let read = started.elapsed();
+    // Sequences are scored independently, one worker per core; the results
+    // come back in sequence order, so the report never depends on the cores.
+    let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let sequences = super::parallel(inputs, workers, |raw| eval::evaluate_raw(raw, &options))?;
+    if args.timings {
+        let metrics = started.elapsed() - read;
+        eprintln!(
+            "{}",
+            serde_json::json!({"read_seconds": read.as_secs_f64(), "metrics_seconds": metrics.as_secs_f64()})
+        );
+    }
     let combined = eval::combine(COMBINED, &sequences);
     Ok(Report { sequences, combined })
 }

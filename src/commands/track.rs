@@ -41,7 +41,7 @@ pub fn track_sequence(
     let first = detections.keys().next().copied().unwrap_or(1).min(1);
     let last = detections.keys().next_back().copied().unwrap_or(0).max(length.unwrap_or(0));
     progress.set_length(last.saturating_sub(first) + 1);
-    let mut out = String::new();
+    let mut out = String::with_capacity(io::tracks_text_capacity(detections.values().map(Vec::len).sum()));
     let empty = Vec::new();
     for f in first..=last {
         let dets = detections.get(&f).unwrap_or(&empty);
@@ -86,20 +86,25 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig) -> Result<Vec<P
     if sequences.is_empty() {
         return Err(Error::invalid("--detections", format!("{} holds no <seq>/det/det.txt", root.display())));
     }
-    // Track everything first so that a bad sequence leaves no output at all.
-    let mut results = Vec::new();
-    for seq in &sequences {
+    // Sequences are independent: one worker per core takes the next one.
+    // Everything is tracked first so that a bad sequence leaves no output at
+    // all, and the first error in sequence order is the one reported, as a
+    // run on one core would.
+    let bars = indicatif::MultiProgress::new();
+    let track_one = |seq: &PathBuf| -> Result<(PathBuf, String)> {
         let info = io::read_seqinfo(&seq.join("seqinfo.ini"))?;
         let frame = ErpFrame::new(info.width, info.height)?;
         let dets = io::read_detections(&seq.join("det").join("det.txt"), &frame)?;
         let ego_path = seq.join("ego.txt");
         let ego = if ego_path.is_file() { io::read_ego(&ego_path)? } else { BTreeMap::new() };
         let name = seq.file_name().expect("read_dir entries have names").to_string_lossy().into_owned();
-        let bar = progress_bar(name.clone());
+        let bar = bars.add(progress_bar(name.clone()));
         let text = track_sequence(config.clone(), frame, info.fps, &dets, &ego, info.length, &bar)?;
         bar.finish_and_clear();
-        results.push((out_dir.join(format!("{name}.txt")), text));
-    }
+        Ok((out_dir.join(format!("{name}.txt")), text))
+    };
+    let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(sequences.len());
+    let results = super::parallel(sequences, workers, track_one)?;
     for (path, text) in &results {
         io::write_atomically(path, text)?;
     }

@@ -65,7 +65,7 @@ pub struct RawSequence {
     pub tracks: Vec<TrackRow>,
 }
 
-use crate::io::records::{Fields, parse_error, records};
+use crate::io::records::{Fields, each_record, parse_error};
 
 fn read_rows<T>(
     path: &Path,
@@ -77,7 +77,7 @@ fn read_rows<T>(
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut rows = Vec::new();
     let mut keys: Vec<(u64, u64, usize)> = Vec::new();
-    for (line, cols) in records(&text) {
+    each_record(&text, |line, cols| {
         if !columns.contains(&cols.len()) {
             return Err(parse_error(
                 path,
@@ -95,7 +95,8 @@ fn read_rows<T>(
         let (frame, id) = key(&r);
         keys.push((frame, id, line));
         rows.push(r);
-    }
+        Ok(())
+    })?;
     // Sorting finds duplicates without hashing every row; the one reported
     // is the repeat that comes first in the file.
     keys.sort_unstable();

@@ -5,7 +5,6 @@ use crate::geometry::{BBox, ErpFrame};
 use crate::tracker::{Detection, StepOutput};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// Detections grouped by frame index.
@@ -15,15 +14,16 @@ fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
 }
 
+pub mod fixed;
 pub(crate) mod records;
 
-use records::{Fields, parse_error, records};
+use records::{Fields, each_record, parse_error};
 
 /// Reads `frame,id,x,y,w,h,score` with 7, 10 or 11 columns (11: depth last).
 pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections> {
     let text = read_text(path)?;
     let mut frames = FrameDetections::new();
-    for (line, cols) in records(&text) {
+    each_record(&text, |line, cols| {
         if !matches!(cols.len(), 7 | 10 | 11) {
             return Err(parse_error(
                 path,
@@ -44,7 +44,8 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
         let list = frames.entry(f).or_default();
         det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
         list.push(det);
-    }
+        Ok(())
+    })?;
     Ok(frames)
 }
 
@@ -52,7 +53,7 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
 pub fn read_ego(path: &Path) -> Result<BTreeMap<u64, f64>> {
     let text = read_text(path)?;
     let mut yaw = BTreeMap::new();
-    for (line, cols) in records(&text) {
+    each_record(&text, |line, cols| {
         if cols.len() != 2 {
             return Err(parse_error(
                 path,
@@ -66,7 +67,8 @@ pub fn read_ego(path: &Path) -> Result<BTreeMap<u64, f64>> {
         if yaw.insert(f, v).is_some() {
             return Err(parse_error(path, line, format!("frame {f} appears twice")));
         }
-    }
+        Ok(())
+    })?;
     Ok(yaw)
 }
 
@@ -103,16 +105,30 @@ pub fn read_seqinfo(path: &Path) -> Result<SeqInfo> {
     })
 }
 
-/// Appends one frame's tracks as MOTChallenge 10-column rows.
+/// Appends one frame's tracks as MOTChallenge 10-column rows, the bytes of
+/// `"{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1"` ([`fixed`] says why not
+/// through `format!`).
 pub fn format_tracks(out: &mut String, step: &StepOutput) {
+    let mut integers = itoa::Buffer::new();
     for t in &step.tracks {
         let b = &t.bbox;
-        let _ = writeln!(
-            out,
-            "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1",
-            step.frame, t.id, b.x, b.y, b.w, b.h, t.score
-        );
+        out.push_str(integers.format(step.frame));
+        out.push(',');
+        out.push_str(integers.format(t.id));
+        for v in [b.x, b.y, b.w, b.h] {
+            out.push(',');
+            fixed::push_fixed(out, v, 2);
+        }
+        out.push(',');
+        fixed::push_fixed(out, t.score, 4);
+        out.push_str(",-1,-1,-1\n");
     }
+}
+
+/// Room for the rows of `tracks` output tracks, so that the text is not
+/// copied as it grows.
+pub fn tracks_text_capacity(tracks: usize) -> usize {
+    tracks * 56
 }
 
 /// Writes a file whole or not at all: a reader never sees a partial file
@@ -135,6 +151,63 @@ mod tests {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
         p
+    }
+
+    #[test]
+    fn track_rows_are_the_bytes_format_wrote() {
+        use crate::tracker::{TrackOutput, TrackState};
+        use rand::{RngExt, SeedableRng};
+        use std::fmt::Write as _;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let track = |rng: &mut rand_chacha::ChaCha8Rng, id: u64| {
+            // Coarse values hit the second decimal's halfway points often.
+            let mut v = || {
+                if rng.random_bool(0.5) {
+                    rng.random_range(-8000..8000) as f64 / 8.0
+                } else {
+                    rng.random_range(-100.0..4000.0)
+                }
+            };
+            TrackOutput {
+                id,
+                bbox: BBox::new(v(), v(), v().abs(), v().abs()),
+                theta: 0.0,
+                theta_velocity: 0.0,
+                y: 0.0,
+                a: 0.0,
+                h: 0.0,
+                y_velocity: 0.0,
+                a_velocity: 0.0,
+                h_velocity: 0.0,
+                depth: None,
+                depth_velocity: None,
+                observed_depth: None,
+                score: rng.random_range(0..=16) as f64 / 16.0,
+                class: None,
+                state: TrackState::Tracked,
+                age: 1,
+                hits: 1,
+            }
+        };
+        for frame in 1..2000u64 {
+            let step = StepOutput {
+                frame,
+                tracks: (0..5).map(|i| track(&mut rng, frame * 10 + i)).collect(),
+                removed: vec![],
+            };
+            let mut fast = String::new();
+            format_tracks(&mut fast, &step);
+            let mut reference = String::new();
+            for t in &step.tracks {
+                let b = &t.bbox;
+                let _ = writeln!(
+                    reference,
+                    "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1",
+                    step.frame, t.id, b.x, b.y, b.w, b.h, t.score
+                );
+            }
+            assert_eq!(fast, reference);
+        }
     }
 
     #[test]

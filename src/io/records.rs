@@ -11,23 +11,54 @@ pub(crate) fn parse_error(path: &Path, line: usize, reason: impl Into<String>) -
     Error::Parse { path: path.to_path_buf(), line, reason: reason.into() }
 }
 
-/// Numbered, trimmed, non-empty, non-comment lines split on commas.
-pub(crate) fn records(text: &str) -> impl Iterator<Item = (usize, Vec<&str>)> {
-    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#')).map(
-        |(n, l)| {
-            let mut cols: Vec<&str> = l.split(',').map(str::trim).collect();
-            if cols.len() > 1 && cols.last() == Some(&"") {
-                cols.pop();
+/// Calls `f` with each numbered, trimmed, non-empty, non-comment line
+/// split on commas (a trailing comma adds no column). One column buffer
+/// serves every line, and the split looks at bytes: a benchmark file has
+/// a hundred thousand short lines, where a vector and a `char` searcher per
+/// line cost more than the numbers' parsing.
+pub(crate) fn each_record<'t>(text: &'t str, mut f: impl FnMut(usize, &[&'t str]) -> Result<()>) -> Result<()> {
+    let mut cols: Vec<&'t str> = Vec::with_capacity(16);
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        cols.clear();
+        let mut start = 0;
+        for (at, byte) in line.bytes().enumerate() {
+            if byte == b',' {
+                // ',' is ASCII, so both sides of it are whole characters.
+                cols.push(line[start..at].trim());
+                start = at + 1;
             }
-            (n, cols)
-        },
-    )
+        }
+        let last = line[start..].trim();
+        if cols.is_empty() || !last.is_empty() {
+            cols.push(last);
+        }
+        f(i + 1, &cols)?;
+    }
+    Ok(())
+}
+
+/// A decimal number as `str::parse::<f64>` reads it (the same values and the
+/// same refusals), through fast-float2: std's parser spends about twice the
+/// instructions on the short fixed-point numbers MOTChallenge files hold.
+pub(crate) fn parse_f64(raw: &str) -> Option<f64> {
+    // Plain spellings (digits, sign, point, exponent) go to fast-float2;
+    // the rest (inf, NaN, anything odd) to std, so that both readers agree
+    // on every input (the test below holds them to it).
+    if raw.bytes().all(|b| b.is_ascii_digit() || matches!(b, b'-' | b'+' | b'.' | b'e' | b'E')) {
+        fast_float2::parse(raw).ok()
+    } else {
+        raw.parse().ok()
+    }
 }
 
 pub(crate) struct Fields<'a> {
     pub path: &'a Path,
     pub line: usize,
-    pub cols: Vec<&'a str>,
+    pub cols: &'a [&'a str],
 }
 
 impl Fields<'_> {
@@ -35,7 +66,7 @@ impl Fields<'_> {
     /// afterwards with their own field names).
     pub(crate) fn parsed(&self, k: usize, name: &str) -> Result<f64> {
         let raw = self.cols[k];
-        raw.parse().map_err(|_| parse_error(self.path, self.line, format!("{name} {raw:?} is not a number")))
+        parse_f64(raw).ok_or_else(|| parse_error(self.path, self.line, format!("{name} {raw:?} is not a number")))
     }
 
     pub(crate) fn number(&self, k: usize, name: &str) -> Result<f64> {
@@ -65,5 +96,70 @@ impl Fields<'_> {
             return Err(parse_error(self.path, self.line, format!("negative box size {} x {}", b.w, b.h)));
         }
         Ok(b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    #[test]
+    fn numbers_parse_as_std_parses_them() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut texts: Vec<String> = [
+            "0",
+            "-0",
+            "+1",
+            "1.",
+            ".5",
+            "-.5",
+            "1e5",
+            "1E-5",
+            "1e400",
+            "-1e-400",
+            "12.345678901234567890",
+            "inf",
+            "-inf",
+            "NaN",
+            "infinity",
+            "",
+            "-",
+            ".",
+            "e5",
+            "1e",
+            "1.2.3",
+            "1,5",
+            " 1",
+            "0x10",
+            "1_000",
+            "--1",
+            "1e+",
+            "9007199254740993",
+            "4.9406564584124654e-324",
+            "2.2250738585072011e-308",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        for _ in 0..100_000 {
+            let v: f64 = match rng.random_range(0..3) {
+                0 => rng.random_range(-5000.0..5000.0),
+                1 => f64::from_bits(rng.random::<u64>()),
+                _ => rng.random_range(-1e6..1e6_f64).round() / 100.0,
+            };
+            texts.push(format!("{v}"));
+            texts.push(format!("{v:.2}"));
+            texts.push(format!("{v:e}"));
+        }
+        for t in &texts {
+            let std = t.parse::<f64>().ok();
+            let ours = parse_f64(t);
+            assert!(
+                std.map(f64::to_bits) == ours.map(f64::to_bits)
+                    || (std.is_some_and(f64::is_nan) && ours.is_some_and(f64::is_nan)),
+                "{t:?}: std {std:?}, ours {ours:?}"
+            );
+        }
     }
 }

@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""Time ``cylindtrack track`` as a whole process against its tracker's own steps.
+
+For each scene size N (the synthetic benchmark scene, ``cylindtrack bench scene``,
+1000 frames on a 3840x1920 panorama): the whole ``track`` process (reading the
+detections, every step, writing the tracks; best of ``--repeats`` runs), the
+tracker's steps alone on the same scene (``cylindtrack bench speed``, best of
+three passes in one process), and the official ByteTrack (``tools/bytetrack_parity.py``,
+the PyPI package patched to the official semantics) as a whole process on the same
+file. The goal: ``track`` within 1.5x of its steps.
+
+Usage (after ``make build`` and ``tools/setup_venv.sh``):
+
+    .venv/bin/python tools/bench_offline.py [--objects 20,100,500] [--repeats 5]
+
+Prints one JSON object per scene size.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def best_process_seconds(cmd, repeats):
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--bin", default=os.path.join(HERE, "..", "target", "release", "cylindtrack"))
+    p.add_argument("--objects", default="20,100,500")
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--no-bytetrack", action="store_true", help="skip the official ByteTrack process")
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as work:
+        for n in [int(x) for x in args.objects.split(",")]:
+            scene = os.path.join(work, f"scene{n}.txt")
+            out = os.path.join(work, f"tracks{n}.txt")
+            subprocess.run([args.bin, "bench", "scene", "--objects", str(n), "--frames", str(args.frames), "--out", scene],
+                           check=True, capture_output=True)
+            track_s = best_process_seconds(
+                [args.bin, "track", "--detections", scene, "--width", "3840", "--height", "1920", "--out", out],
+                args.repeats)
+            speed = json.loads(subprocess.run(
+                [args.bin, "bench", "speed", "--objects", str(n), "--frames", str(args.frames), "--repeats", "3"],
+                check=True, capture_output=True, text=True).stdout)
+            steps_s = speed["us_per_frame"] * args.frames / 1e6
+            row = {
+                "objects": n,
+                "detections_per_frame": speed["detections_per_frame"],
+                "track_process_seconds": round(track_s, 4),
+                "tracker_steps_seconds": round(steps_s, 4),
+                "process_over_steps": round(track_s / steps_s, 2),
+            }
+            if not args.no_bytetrack:
+                ref_out = os.path.join(work, f"ref{n}.txt")
+                row["bytetrack_process_seconds"] = round(best_process_seconds(
+                    [sys.executable, os.path.join(HERE, "bytetrack_parity.py"), "--detections", scene, "--out", ref_out],
+                    1), 3)
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
