@@ -41,6 +41,10 @@ enum Command {
         /// Per-frame camera yaw change: lines frame,yaw_change_radians.
         #[arg(long)]
         ego: Option<PathBuf>,
+        /// Sequences tracked at once in directory mode (default: the cores);
+        /// the output is the same for any number.
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// Run the tracking service (gRPC + HTTP). With no flags: loopback, defaults.
     Serve {
@@ -397,8 +401,8 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 Ok::<(), cylindtrack::Error>(())
             })?;
         }
-        Command::Track { detections, out, width, height, fps, preset, overrides, ego } => {
-            let options = track::TrackOptions { preset, overrides, width, height, fps };
+        Command::Track { detections, out, width, height, fps, preset, overrides, ego, threads } => {
+            let options = track::TrackOptions { preset, overrides, width, height, fps, threads };
             for path in track::run(&detections, ego.as_deref(), &out, &options)? {
                 eprintln!("wrote {}", path.display());
             }

@@ -131,3 +131,37 @@ fn unknown_scenarios_are_refused_by_name() {
     assert!(err.contains("beach") && err.contains("seam, crowd, turning, mixed"), "{err}");
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "nothing written");
 }
+
+/// Directory mode on several cores writes what one core writes: `track`'s
+/// files byte for byte, `eval`'s report line for line.
+#[test]
+fn directory_mode_answers_the_same_on_any_number_of_cores() {
+    let dir = tempfile::tempdir().unwrap();
+    let tree = dir.path().join("tree");
+    for (scenario, seed) in [("seam", 1), ("crowd", 2), ("turning", 3)] {
+        simulate(&tree, scenario, seed, &["--frames", "60"]);
+    }
+    let mut written = Vec::new();
+    for threads in ["1", "3"] {
+        let out = dir.path().join(format!("tracks-{threads}"));
+        let status = cylindtrack()
+            .args(["track", "--threads", threads, "--detections"])
+            .arg(&tree)
+            .arg("--out")
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let report = cylindtrack()
+            .args(["eval", "--json", "--threads", threads, "--gt"])
+            .arg(&tree)
+            .arg("--tracks")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(report.status.success(), "{}", String::from_utf8_lossy(&report.stderr));
+        written.push((files(&out), report.stdout));
+    }
+    assert_eq!(written[0].0.len(), 3, "one file per sequence");
+    assert_eq!(written[0], written[1]);
+}

@@ -68,6 +68,10 @@ pub struct EvalArgs {
     /// metrics took (JSON: read_seconds, metrics_seconds).
     #[arg(long)]
     pub timings: bool,
+    /// Sequences scored at once in directory mode (default: the cores); the
+    /// report is the same for any number.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 impl EvalArgs {
@@ -84,6 +88,7 @@ impl EvalArgs {
             preproc: None,
             json: false,
             timings: false,
+            threads: None,
         }
     }
 
@@ -140,7 +145,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Report> {
     let read = started.elapsed();
     // Sequences are scored independently, one worker per core; the results
     // come back in sequence order, so the report never depends on the cores.
-    let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let workers = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let sequences = super::parallel(inputs, workers, |raw| eval::evaluate_raw(raw, &options))?;
     if args.timings {
         let metrics = started.elapsed() - read;

@@ -17,6 +17,8 @@ pub struct TrackOptions {
     pub width: Option<f64>,
     pub height: Option<f64>,
     pub fps: f64,
+    /// Directory mode: sequences tracked at once (default: the cores).
+    pub threads: Option<usize>,
 }
 
 impl TrackOptions {
@@ -61,7 +63,7 @@ fn progress_bar(label: String) -> ProgressBar {
 pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOptions) -> Result<Vec<PathBuf>> {
     let config = options.config()?;
     if detections.is_dir() {
-        return run_tree(detections, out, &config);
+        return run_tree(detections, out, &config, options.threads);
     }
     let (Some(w), Some(h)) = (options.width, options.height) else {
         return Err(Error::invalid("--width/--height", "required when --detections is a file"));
@@ -76,7 +78,7 @@ pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOpt
     Ok(vec![out.to_path_buf()])
 }
 
-fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig) -> Result<Vec<PathBuf>> {
+fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option<usize>) -> Result<Vec<PathBuf>> {
     let mut sequences: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| Error::io(root, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -103,7 +105,9 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig) -> Result<Vec<P
         bar.finish_and_clear();
         Ok((out_dir.join(format!("{name}.txt")), text))
     };
-    let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(sequences.len());
+    let workers = threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .min(sequences.len());
     let results = super::parallel(sequences, workers, track_one)?;
     for (path, text) in &results {
         io::write_atomically(path, text)?;

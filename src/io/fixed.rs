@@ -16,32 +16,102 @@ use std::fmt::Write as _;
 /// Appends `v` with `decimals` digits after the point (at most 9), exactly
 /// as `write!(out, "{:.decimals$}", v)` would.
 pub fn push_fixed(out: &mut String, v: f64, decimals: usize) {
-    debug_assert!(decimals <= 9);
-    let scale = POWERS[decimals];
-    let scaled = v * scale as f64;
-    // |scaled| < 2^31: the product's error is below 2^-22 absolute, far
-    // inside the margin kept from the halfway point.
-    let magnitude = scaled.abs();
-    let fraction = magnitude - magnitude.floor();
-    // NaN and infinities fail the range check and take the std path too.
-    let in_range = magnitude < 2_147_483_648.0;
-    if !in_range || (fraction - 0.5).abs() < 1e-4 {
+    let mut row = Row::new();
+    if row.fixed(v, decimals) {
+        out.push_str(row.as_str());
+    } else {
         let _ = write!(out, "{v:.decimals$}");
-        return;
     }
-    let rounded = magnitude.round() as u64;
-    if v.is_sign_negative() {
-        out.push('-');
+}
+
+/// A line of text built on the stack and appended to its output in one
+/// copy: the track rows are a hundred thousand short lines, where growing
+/// the output a few bytes at a time costs more than their digits.
+pub struct Row {
+    bytes: [u8; 128],
+    len: usize,
+}
+
+impl Default for Row {
+    fn default() -> Self {
+        Self::new()
     }
-    let mut digits = itoa::Buffer::new();
-    out.push_str(digits.format(rounded / scale));
-    if decimals > 0 {
-        out.push('.');
-        let fraction = digits.format(rounded % scale);
-        for _ in fraction.len()..decimals {
-            out.push('0');
+}
+
+impl Row {
+    pub fn new() -> Self {
+        Self { bytes: [0; 128], len: 0 }
+    }
+
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Appends `text`; false (and nothing appended) when it does not fit.
+    /// Byte by byte: the texts are a few bytes, where a `memcpy` call costs
+    /// more than the copy.
+    pub fn text(&mut self, text: &str) -> bool {
+        let end = self.len + text.len();
+        if end > self.bytes.len() {
+            return false;
         }
-        out.push_str(fraction);
+        for (slot, &b) in self.bytes[self.len..end].iter_mut().zip(text.as_bytes()) {
+            *slot = b;
+        }
+        self.len = end;
+        true
+    }
+
+    /// Appends `v` in decimal with at least `min_digits` digits (zeros in
+    /// front), written in place from its last digit.
+    pub fn digits(&mut self, mut v: u64, min_digits: usize) -> bool {
+        let count = v.checked_ilog10().map_or(1, |l| l as usize + 1).max(min_digits);
+        let end = self.len + count;
+        if end > self.bytes.len() {
+            return false;
+        }
+        for slot in self.bytes[self.len..end].iter_mut().rev() {
+            *slot = b'0' + (v % 10) as u8;
+            v /= 10;
+        }
+        self.len = end;
+        true
+    }
+
+    pub fn integer(&mut self, v: u64) -> bool {
+        self.digits(v, 1)
+    }
+
+    /// Appends `v` as `{:.decimals$}` would; false when `v` needs std's
+    /// exact algorithm (near a rounding boundary, too large, not finite) or
+    /// does not fit, and then the row is left as it was.
+    pub fn fixed(&mut self, v: f64, decimals: usize) -> bool {
+        debug_assert!(decimals <= 9);
+        let scale = POWERS[decimals];
+        let scaled = v * scale as f64;
+        // |scaled| < 2^31: the product's error is below 2^-22 absolute, far
+        // inside the margin kept from the halfway point. NaN and the
+        // infinities fail the range check.
+        let magnitude = scaled.abs();
+        let fraction = magnitude - magnitude.floor();
+        let in_range = magnitude < 2_147_483_648.0;
+        if !in_range || (fraction - 0.5).abs() < 1e-4 {
+            return false;
+        }
+        let start = self.len;
+        let rounded = magnitude.round() as u64;
+        let mut ok = (!v.is_sign_negative() || self.text("-")) && self.digits(rounded / scale, 1);
+        if ok && decimals > 0 {
+            ok = self.text(".") && self.digits(rounded % scale, decimals);
+        }
+        if !ok {
+            self.len = start;
+        }
+        ok
+    }
+
+    pub fn as_str(&self) -> &str {
+        std::str::from_utf8(&self.bytes[..self.len]).expect("a row holds ASCII")
     }
 }
 

@@ -5,6 +5,7 @@ use crate::geometry::{BBox, ErpFrame};
 use crate::tracker::{Detection, StepOutput};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// Detections grouped by frame index.
@@ -23,6 +24,10 @@ use records::{Fields, each_record, parse_error};
 pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections> {
     let text = read_text(path)?;
     let mut frames = FrameDetections::new();
+    // The rows of one frame come together in a MOTChallenge file: they are
+    // gathered here and go into the map when the frame changes, sized like
+    // the frame before (a frame that comes back later is continued).
+    let mut current: Option<(u64, Vec<Detection>)> = None;
     each_record(&text, |line, cols| {
         if !matches!(cols.len(), 7 | 10 | 11) {
             return Err(parse_error(
@@ -41,11 +46,22 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
         if fields.cols.len() == 11 {
             det.depth = Some(fields.parsed(10, "depth")?);
         }
-        let list = frames.entry(f).or_default();
+        if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
+            let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
+            if let Some((cf, list)) = current.take() {
+                frames.insert(cf, list);
+            }
+            let list = frames.remove(&f).unwrap_or_else(|| Vec::with_capacity(capacity));
+            current = Some((f, list));
+        }
+        let (_, list) = current.as_mut().expect("set above");
         det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
         list.push(det);
         Ok(())
     })?;
+    if let Some((f, list)) = current {
+        frames.insert(f, list);
+    }
     Ok(frames)
 }
 
@@ -109,19 +125,26 @@ pub fn read_seqinfo(path: &Path) -> Result<SeqInfo> {
 /// `"{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1"` ([`fixed`] says why not
 /// through `format!`).
 pub fn format_tracks(out: &mut String, step: &StepOutput) {
-    let mut integers = itoa::Buffer::new();
+    let mut row = fixed::Row::new();
     for t in &step.tracks {
         let b = &t.bbox;
-        out.push_str(integers.format(step.frame));
-        out.push(',');
-        out.push_str(integers.format(t.id));
-        for v in [b.x, b.y, b.w, b.h] {
-            out.push(',');
-            fixed::push_fixed(out, v, 2);
+        row.clear();
+        let fast = row.integer(step.frame)
+            && row.text(",")
+            && row.integer(t.id)
+            && [b.x, b.y, b.w, b.h].iter().all(|&v| row.text(",") && row.fixed(v, 2))
+            && row.text(",")
+            && row.fixed(t.score, 4)
+            && row.text(",-1,-1,-1\n");
+        if fast {
+            out.push_str(row.as_str());
+        } else {
+            let _ = writeln!(
+                out,
+                "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1",
+                step.frame, t.id, b.x, b.y, b.w, b.h, t.score
+            );
         }
-        out.push(',');
-        fixed::push_fixed(out, t.score, 4);
-        out.push_str(",-1,-1,-1\n");
     }
 }
 

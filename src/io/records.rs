@@ -19,7 +19,7 @@ pub(crate) fn parse_error(path: &Path, line: usize, reason: impl Into<String>) -
 pub(crate) fn each_record<'t>(text: &'t str, mut f: impl FnMut(usize, &[&'t str]) -> Result<()>) -> Result<()> {
     let mut cols: Vec<&'t str> = Vec::with_capacity(16);
     for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
+        let line = trim(line);
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
@@ -28,11 +28,11 @@ pub(crate) fn each_record<'t>(text: &'t str, mut f: impl FnMut(usize, &[&'t str]
         for (at, byte) in line.bytes().enumerate() {
             if byte == b',' {
                 // ',' is ASCII, so both sides of it are whole characters.
-                cols.push(line[start..at].trim());
+                cols.push(trim(&line[start..at]));
                 start = at + 1;
             }
         }
-        let last = line[start..].trim();
+        let last = trim(&line[start..]);
         if cols.is_empty() || !last.is_empty() {
             cols.push(last);
         }
@@ -45,14 +45,21 @@ pub(crate) fn each_record<'t>(text: &'t str, mut f: impl FnMut(usize, &[&'t str]
 /// same refusals), through fast-float2: std's parser spends about twice the
 /// instructions on the short fixed-point numbers MOTChallenge files hold.
 pub(crate) fn parse_f64(raw: &str) -> Option<f64> {
-    // Plain spellings (digits, sign, point, exponent) go to fast-float2;
-    // the rest (inf, NaN, anything odd) to std, so that both readers agree
-    // on every input (the test below holds them to it).
-    if raw.bytes().all(|b| b.is_ascii_digit() || matches!(b, b'-' | b'+' | b'.' | b'e' | b'E')) {
-        fast_float2::parse(raw).ok()
-    } else {
-        raw.parse().ok()
+    // A finite number fast-float2 reads is what std reads; anything else
+    // (inf, NaN, out of range, malformed) is std's to decide, so both
+    // readers agree on every input (the test below holds them to it).
+    match fast_float2::parse::<f64, _>(raw) {
+        Ok(v) if v.is_finite() => Some(v),
+        _ => raw.parse().ok(),
     }
+}
+
+/// `str::trim`, with its Unicode search skipped when both ends are
+/// printable ASCII (every whitespace character is a control or space byte,
+/// or not ASCII), as nearly every field is.
+fn trim(s: &str) -> &str {
+    let printable = |b: Option<&u8>| b.is_some_and(|&b| b > b' ' && b < 0x7f);
+    if printable(s.as_bytes().first()) && printable(s.as_bytes().last()) { s } else { s.trim() }
 }
 
 pub(crate) struct Fields<'a> {
