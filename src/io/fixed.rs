@@ -93,13 +93,20 @@ impl Row {
         // inside the margin kept from the halfway point. NaN and the
         // infinities fail the range check.
         let magnitude = scaled.abs();
-        let fraction = magnitude - magnitude.floor();
         let in_range = magnitude < 2_147_483_648.0;
-        if !in_range || (fraction - 0.5).abs() < 1e-4 {
+        if !in_range {
+            return false;
+        }
+        // In range, truncation is the floor, and with the halfway band
+        // excluded, rounding is one comparison: no libm `floor`/`round` call
+        // (the baseline x86-64 target has no rounding instruction).
+        let whole = magnitude as u64;
+        let fraction = magnitude - whole as f64;
+        if (fraction - 0.5).abs() < 1e-4 {
             return false;
         }
         let start = self.len;
-        let rounded = magnitude.round() as u64;
+        let rounded = whole + u64::from(fraction > 0.5);
         let mut ok = (!v.is_sign_negative() || self.text("-")) && self.digits(rounded / scale, 1);
         if ok && decimals > 0 {
             ok = self.text(".") && self.digits(rounded % scale, decimals);
