@@ -489,7 +489,7 @@ async fn per_identity_limits_answer_resource_exhausted() {
     let dir = tempfile::tempdir().unwrap();
     let limited = "[[keys]]\nname = \"small\"\nsha256 = \"".to_string()
         + &hash_key("key-small")
-        + "\"\ntenant = \"a\"\nrole = \"writer\"\nmax_sessions = 1\nmax_fps = 3\n";
+        + "\"\ntenant = \"a\"\nrole = \"writer\"\nmax_sessions = 1\nmax_fps = 0.25\n";
     std::fs::write(dir.path().join("keys.toml"), limited).unwrap();
     let server = service::start(config(dir.path())).await.unwrap();
     let mut c = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
@@ -513,7 +513,8 @@ async fn per_identity_limits_answer_resource_exhausted() {
             }
         }
     }
-    assert_eq!(answered, 3, "one second's worth of frames at once");
+    // A full bucket holds one frame at 0.25 frames/s; the next comes in 4 s.
+    assert_eq!(answered, 1, "the bucket's one frame, then refusals");
     server.shutdown().await.unwrap();
 }
 

@@ -111,7 +111,8 @@ async fn retention_by_size_deletes_the_oldest_rows_and_no_more() {
         store.record_frame(&lease, step.clone());
     }
     store.flush_and_stop(Duration::from_secs(10)).await;
-    let deleted = store.enforce_retention().await.unwrap();
+    // The writer's own pass (every 5 s) may have come first on a slow machine.
+    let deleted = store.enforce_retention().await.unwrap() + metrics.store_retention_deleted.get();
     let kept = store.history(&key, 0, u64::MAX, 1000).await.unwrap();
     let frames: Vec<u64> = kept.iter().map(|f| f.frame_index).collect();
     // The largest suffix of frames that fits under the bound.
@@ -119,13 +120,12 @@ async fn retention_by_size_deletes_the_oldest_rows_and_no_more() {
     assert_eq!(deleted, 80);
     assert!(frames.len() * row <= max && (frames.len() + 1) * row > max);
     assert_eq!(store.enforce_retention().await.unwrap(), 0, "a second pass has nothing to do");
-    let _ = metrics;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn retention_by_age_deletes_rows_written_before_the_cutoff() {
     let dir = tempfile::tempdir().unwrap();
-    let (store, _metrics) = open(dir.path(), |s| s.history_max_age_secs = 0.4).await;
+    let (store, metrics) = open(dir.path(), |s| s.history_max_age_secs = 0.4).await;
     let key = SessionKey::new("default", "aged").unwrap();
     let lease = store.claim(&key, &spec(), true).await.unwrap().lease;
     let all = steps(60);
@@ -138,7 +138,8 @@ async fn retention_by_age_deletes_rows_written_before_the_cutoff() {
         store.record_frame(&lease, step.clone());
     }
     store.flush_and_stop(Duration::from_secs(10)).await;
-    assert_eq!(store.enforce_retention().await.unwrap(), 30);
+    let deleted = store.enforce_retention().await.unwrap() + metrics.store_retention_deleted.get();
+    assert_eq!(deleted, 30);
     let kept = store.history(&key, 0, u64::MAX, 1000).await.unwrap();
     assert_eq!(kept.iter().map(|f| f.frame_index).collect::<Vec<_>>(), (31..=60).collect::<Vec<_>>());
 }

@@ -132,7 +132,11 @@ impl ClientOptions {
             tonic::Code::PermissionDenied => {
                 Error::Unavailable(format!("the service at {uri} refused this identity ({said})"))
             }
-            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal if !self.tls() => {
+            // A plaintext client at a TLS port sees the connection closed, as
+            // one of these depending on when the server hung up.
+            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled
+                if !self.tls() =>
+            {
                 Error::Unavailable(format!(
                     "cannot talk to the service at {uri} ({said}); if it serves TLS, pass --tls-ca with the CA that signed its certificate"
                 ))

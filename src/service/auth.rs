@@ -178,7 +178,8 @@ struct Bucket {
 
 impl Identity {
     fn new(name: &str, tenant: &str, role: Role, limits: &IdentityLimits) -> Self {
-        let bucket = limits.max_fps.map(|fps| Mutex::new(Bucket { tokens: fps, at: Instant::now() }));
+        // Full at the start: one second's worth, and at least one frame.
+        let bucket = limits.max_fps.map(|fps| Mutex::new(Bucket { tokens: fps.max(1.0), at: Instant::now() }));
         Self { name: name.into(), tenant: tenant.into(), role, limits: limits.clone(), bucket }
     }
 
