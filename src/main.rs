@@ -137,7 +137,7 @@ enum Command {
         tenant: String,
         /// reader, writer or admin.
         #[arg(long, default_value = "writer")]
-        role: String,
+        role: cylindtrack::service::auth::Role,
     },
     /// Score tracker output against ground truth: HOTA, CLEAR, Identity, BCIC.
     Eval(eval::EvalArgs),
@@ -408,7 +408,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             }
         }
         Command::Keygen { name, tenant, role } => {
-            let (key, entry) = cylindtrack::service::auth::new_key(&name, &tenant, &role)?;
+            let (key, entry) = cylindtrack::service::auth::new_key(&name, &tenant, role)?;
             print!("{entry}");
             eprintln!("API key for {name:?} (shown once; only its hash is stored): {key}");
         }

@@ -89,14 +89,17 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
         .into_inner();
     assert_eq!(made.tenant, "fleet");
 
-    // Without a client certificate the handshake is refused.
+    // Without a client certificate the handshake is refused, even for a
+    // caller whose API key the service takes (so only TLS can refuse it).
+    let keyed = |channel: Channel| {
+        TrackingServiceClient::with_interceptor(channel, |mut r: tonic::Request<()>| {
+            r.metadata_mut().insert("authorization", "Bearer ops-secret".parse().unwrap());
+            Ok(r)
+        })
+    };
     let refused = match tls_channel(&server, dir.path(), None).await {
         Err(e) => Some(e.to_string()),
-        Ok(channel) => TrackingServiceClient::new(channel)
-            .list_sessions(pb::ListSessionsRequest {})
-            .await
-            .err()
-            .map(|s| s.to_string()),
+        Ok(channel) => keyed(channel).list_sessions(pb::ListSessionsRequest {}).await.err().map(|s| s.to_string()),
     };
     assert!(refused.is_some(), "a client without a certificate got through");
 
@@ -168,7 +171,9 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
     let cert = dir.path().join("client.pem").display().to_string();
     let key = dir.path().join("client.key").display().to_string();
     assert_eq!(curl(&["--cert", &cert, "--key", &key]), "200");
-    assert_ne!(curl(&[]), "200", "no client certificate, no answer");
+    // With a valid key and no certificate: no HTTP answer at all (curl
+    // prints 000), where a missing mTLS check would answer 200.
+    assert_eq!(curl(&["-H", "authorization: Bearer ops-secret"]), "000", "no client certificate, no answer");
     server.shutdown().await.unwrap();
 }
 

@@ -7,22 +7,9 @@
 //! scaled by `10^N` in double precision and rounded to an integer, which
 //! gives the same digits unless the scaled value lies near a rounding
 //! boundary, where the scaling's own rounding error could decide it; those
-//! values, and any too large for the error bound, take `{:.N}` itself. No
+//! values, and any too large for the error bound, are left to `{:.N}`. No
 //! crate writes this exact format: `ryu` and friends give the shortest
 //! round-trip text, not a fixed number of decimals.
-
-use std::fmt::Write as _;
-
-/// Appends `v` with `decimals` digits after the point (at most 9), exactly
-/// as `write!(out, "{:.decimals$}", v)` would.
-pub fn push_fixed(out: &mut String, v: f64, decimals: usize) {
-    let mut row = Row::new();
-    if row.fixed(v, decimals) {
-        out.push_str(row.as_str());
-    } else {
-        let _ = write!(out, "{v:.decimals$}");
-    }
-}
 
 /// A line of text built on the stack and appended to its output in one
 /// copy: the track rows are a hundred thousand short lines, where growing
@@ -129,10 +116,21 @@ mod tests {
     use super::*;
     use rand::{RngExt, SeedableRng};
 
+    /// The row's digits, or `{:.N}`'s where the row declines (as
+    /// `io::format_tracks` falls back), are std's.
     fn check(v: f64, decimals: usize) {
-        let mut fast = String::new();
-        push_fixed(&mut fast, v, decimals);
+        let mut row = Row::new();
+        let fast = if row.fixed(v, decimals) { row.as_str().to_string() } else { format!("{v:.decimals$}") };
         assert_eq!(fast, format!("{v:.decimals$}"), "{v:e} with {decimals} decimals");
+    }
+
+    #[test]
+    fn the_fast_path_takes_nearly_every_value() {
+        // A test that the fallback is rare, so the equality tests above
+        // exercise the row's own digits and not std against itself.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let taken = (0..10_000).filter(|_| Row::new().fixed(rng.random_range(-4000.0..4000.0), 2)).count();
+        assert!(taken > 9_900, "{taken}");
     }
 
     #[test]

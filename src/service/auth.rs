@@ -29,6 +29,19 @@ pub enum Role {
     Admin,
 }
 
+impl std::str::FromStr for Role {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "reader" => Ok(Role::Reader),
+            "writer" => Ok(Role::Writer),
+            "admin" => Ok(Role::Admin),
+            other => Err(Error::invalid("role", format!("{other:?} is not one of reader, writer, admin"))),
+        }
+    }
+}
+
 impl Role {
     pub fn name(self) -> &'static str {
         match self {
@@ -138,23 +151,22 @@ pub fn hash_key(key: &str) -> String {
 
 /// A fresh key (32 random bytes from the operating system's generator, as
 /// hex behind a `ct_` prefix) and its `[[keys]]` entry for a keys file.
-pub fn new_key(name: &str, tenant: &str, role: &str) -> Result<(String, String)> {
-    let role: Role = serde_json::from_value(serde_json::Value::String(role.into()))
-        .map_err(|_| Error::invalid("--role", format!("{role:?} is not one of reader, writer, admin")))?;
+pub fn new_key(name: &str, tenant: &str, role: Role) -> Result<(String, String)> {
     if name.is_empty() || tenant.is_empty() {
         return Err(Error::invalid("--name/--tenant", "must not be empty"));
     }
     let mut bytes = [0u8; 32];
     getrandom::fill(&mut bytes).map_err(|e| Error::Internal(format!("no randomness from the system: {e}")))?;
     let key = format!("ct_{}", hex::encode(bytes));
-    let entry =
-        KeyEntry { name: name.into(), sha256: hash_key(&key), tenant: tenant.into(), role, limits: Default::default() };
     let text = format!(
-        "[[keys]]\nname = {:?}\nsha256 = {:?}\ntenant = {:?}\nrole = {:?}\n",
-        entry.name,
-        entry.sha256,
-        entry.tenant,
-        entry.role.name()
+        "[[keys]]
+name = {name:?}
+sha256 = {:?}
+tenant = {tenant:?}
+role = {:?}
+",
+        hash_key(&key),
+        role.name()
     );
     Ok((key, text))
 }
@@ -250,24 +262,6 @@ fn validate_limits(name: &str, limits: &IdentityLimits) -> Result<()> {
     Ok(())
 }
 
-/// Why a request got no identity.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Refusal {
-    /// No credential, or one that is malformed, unknown or revoked.
-    Unauthenticated(&'static str),
-    /// A valid identity without the right.
-    Forbidden(String),
-}
-
-impl Refusal {
-    pub fn into_error(self) -> Error {
-        match self {
-            Refusal::Unauthenticated(why) => Error::Unauthenticated(why.to_string()),
-            Refusal::Forbidden(why) => Error::PermissionDenied(why),
-        }
-    }
-}
-
 /// The configured credentials, reloadable.
 pub struct Authenticator {
     settings: AuthSettings,
@@ -337,11 +331,9 @@ impl Authenticator {
 
     /// The identity behind a request's headers (and TLS client certificate
     /// subjects, when the connection presented one).
-    pub fn resolve(
-        &self,
-        headers: &http::HeaderMap,
-        peer_subjects: Option<&[String]>,
-    ) -> Result<Arc<Identity>, Refusal> {
+    /// No, a malformed, an unknown or a revoked credential is
+    /// `Error::Unauthenticated`.
+    pub fn resolve(&self, headers: &http::HeaderMap, peer_subjects: Option<&[String]>) -> Result<Arc<Identity>> {
         if !self.required {
             return Ok(self.anonymous.clone());
         }
@@ -357,7 +349,7 @@ impl Authenticator {
                         found = Some(identity);
                     }
                 }
-                found.cloned().ok_or(Refusal::Unauthenticated("the API key is not valid"))
+                found.cloned().ok_or_else(|| unauthenticated("the API key is not valid"))
             }
             None => {
                 let subjects = peer_subjects.unwrap_or_default();
@@ -366,10 +358,12 @@ impl Authenticator {
                     .iter()
                     .find(|(subject, _)| subjects.iter().any(|s| s == subject))
                     .map(|(_, identity)| identity.clone())
-                    .ok_or(if subjects.is_empty() {
-                        Refusal::Unauthenticated("no credential: send `authorization: Bearer <key>` or `x-api-key`")
-                    } else {
-                        Refusal::Unauthenticated("the client certificate names no configured identity")
+                    .ok_or_else(|| {
+                        unauthenticated(if subjects.is_empty() {
+                            "no credential: send `authorization: Bearer <key>` or `x-api-key`"
+                        } else {
+                            "the client certificate names no configured identity"
+                        })
                     })
             }
         }
@@ -377,20 +371,24 @@ impl Authenticator {
 }
 
 /// The key a request carries, if any; a malformed header is refused.
-fn presented_key(headers: &http::HeaderMap) -> Result<Option<&str>, Refusal> {
-    let malformed = Refusal::Unauthenticated("malformed credential: expected `authorization: Bearer <key>`");
+fn unauthenticated(why: &str) -> Error {
+    Error::Unauthenticated(why.to_string())
+}
+
+fn presented_key(headers: &http::HeaderMap) -> Result<Option<&str>> {
+    let malformed = || unauthenticated("malformed credential: expected `authorization: Bearer <key>`");
     if let Some(value) = headers.get(http::header::AUTHORIZATION) {
-        let value = value.to_str().map_err(|_| malformed.clone())?;
-        let (scheme, key) = value.split_once(' ').ok_or(malformed.clone())?;
+        let value = value.to_str().map_err(|_| malformed())?;
+        let (scheme, key) = value.split_once(' ').ok_or_else(malformed)?;
         if !scheme.eq_ignore_ascii_case("bearer") || key.trim().is_empty() {
-            return Err(malformed);
+            return Err(malformed());
         }
         return Ok(Some(key.trim()));
     }
     if let Some(value) = headers.get("x-api-key") {
-        let key = value.to_str().map_err(|_| malformed.clone())?.trim();
+        let key = value.to_str().map_err(|_| malformed())?.trim();
         if key.is_empty() {
-            return Err(malformed);
+            return Err(malformed());
         }
         return Ok(Some(key));
     }
@@ -445,7 +443,7 @@ mod tests {
 
     #[test]
     fn a_new_key_resolves_through_its_own_entry() {
-        let (key, entry) = new_key("robot-9", "fleet", "reader").unwrap();
+        let (key, entry) = new_key("robot-9", "fleet", Role::Reader).unwrap();
         assert!(key.starts_with("ct_") && key.len() == 67, "{key}");
         assert!(!entry.contains(&key), "the entry holds only the hash");
         let dir = tempfile::tempdir().unwrap();
@@ -454,8 +452,9 @@ mod tests {
         let auth = Authenticator::new(&AuthSettings { keys_file: Some(path), ..Default::default() }, "d").unwrap();
         let id = auth.resolve(&headers(&[("x-api-key", &key)]), None).unwrap();
         assert_eq!((id.name.as_str(), id.tenant.as_str(), id.role), ("robot-9", "fleet", Role::Reader));
-        assert_ne!(new_key("a", "b", "writer").unwrap().0, new_key("a", "b", "writer").unwrap().0);
-        assert!(new_key("a", "b", "root").is_err());
+        assert_ne!(new_key("a", "b", Role::Writer).unwrap().0, new_key("a", "b", Role::Writer).unwrap().0);
+        assert!("root".parse::<Role>().is_err() && "admin".parse::<Role>().unwrap() == Role::Admin);
+        assert!(new_key("", "b", Role::Writer).is_err());
     }
 
     #[test]
@@ -478,7 +477,7 @@ mod tests {
             vec![("x-api-key", "")],
             vec![],
         ] {
-            assert!(matches!(auth.resolve(&headers(&bad), None), Err(Refusal::Unauthenticated(_))), "{bad:?}");
+            assert!(matches!(auth.resolve(&headers(&bad), None), Err(Error::Unauthenticated(_))), "{bad:?}");
         }
         let subjects = vec!["robot-17.fleet".to_string()];
         assert_eq!(auth.resolve(&headers(&[]), Some(&subjects)).unwrap().role, Role::Reader);

@@ -40,6 +40,19 @@ pub struct DetectorTiming {
     pub detections: usize,
 }
 
+/// Where a frame's time went, microseconds: the `Timings` of both wire
+/// formats (the detector's part is 0 for a frame of detections).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct Timings {
+    pub tracker_us: u64,
+    pub server_us: u64,
+    pub preprocess_us: u64,
+    pub detector_queue_us: u64,
+    pub detector_us: u64,
+    pub detector_batch: u32,
+    pub detections: u32,
+}
+
 #[derive(Debug, Clone)]
 pub struct FrameResult {
     pub step: Arc<StepOutput>,
@@ -53,6 +66,21 @@ pub struct FrameResult {
     pub sync_seq: Option<u64>,
     /// Image frames: the detector's part.
     pub detector: Option<DetectorTiming>,
+}
+
+impl FrameResult {
+    pub fn timings(&self) -> Timings {
+        let d = self.detector.as_ref();
+        Timings {
+            tracker_us: self.tracker_us,
+            server_us: self.server_us,
+            preprocess_us: d.map_or(0, |d| d.preprocess_us),
+            detector_queue_us: d.map_or(0, |d| d.queue_us),
+            detector_us: d.map_or(0, |d| d.inference_us),
+            detector_batch: d.map_or(0, |d| d.batch_size as u32),
+            detections: d.map_or(0, |d| d.detections as u32),
+        }
+    }
 }
 
 /// What the detector stage made of an image frame.
@@ -82,21 +110,22 @@ impl SessionManager {
         frame: Result<FrameInput>,
         received: Instant,
     ) -> Result<FrameResult> {
-        let result = match frame.and_then(|f| caller.identity.admit_frame().map(|()| f)) {
-            Ok(frame) => self.track_frame(session, frame).await,
-            Err(e) => Err(e),
-        };
-        let result = match result {
-            Ok(r) => self.wait_durable(&r).await.map(|()| r),
-            Err(e) => Err(e),
-        };
+        let result: Result<FrameResult> = async {
+            let frame = frame?;
+            caller.identity.admit_frame()?;
+            let r = self.track_frame(session, frame).await?;
+            self.wait_durable(&r).await?;
+            Ok(r)
+        }
+        .await;
         match result {
             Ok(mut r) => {
                 if !r.replayed {
                     self.metrics.frames.inc();
                 }
-                self.metrics.frame_seconds.observe(received.elapsed().as_secs_f64());
-                r.server_us = received.elapsed().as_micros() as u64;
+                let took = received.elapsed();
+                self.metrics.frame_seconds.observe(took.as_secs_f64());
+                r.server_us = took.as_micros() as u64;
                 Ok(r)
             }
             Err(e) => {

@@ -5,7 +5,7 @@
 //! code, latency) per gRPC method and HTTP route. A refusal is answered here,
 //! in the door's own form, through the one error table.
 
-use super::auth::{Authenticator, Exposure, Identity, Refusal, Role};
+use super::auth::{Authenticator, Exposure, Identity, Role};
 use super::metrics::Metrics;
 use crate::Error;
 use bytes::Bytes;
@@ -31,13 +31,6 @@ pub struct Caller {
     pub tenant: Arc<str>,
 }
 
-impl Caller {
-    /// A caller for code that runs without the layer (benchmarks, tests).
-    pub fn anonymous(tenant: &str) -> Self {
-        Self { identity: Arc::new(Identity::anonymous(tenant)), tenant: tenant.into() }
-    }
-}
-
 /// The header an admin names another tenant with.
 pub const TENANT_HEADER: &str = "x-cylindtrack-tenant";
 
@@ -58,12 +51,15 @@ pub enum Access {
 
 /// The access table of the gRPC methods, by path.
 pub fn grpc_access(path: &str, auth: &Authenticator) -> Access {
-    match path.rsplit('/').next().unwrap_or("") {
-        _ if path.starts_with("/grpc.health.v1.Health/") => Access::Open,
-        _ if path.starts_with("/grpc.reflection.") => Access::Exposed(auth.settings().reflection),
-        _ if !path.starts_with("/cylindtrack.v1.TrackingService/") => Access::Authenticated,
-        "Track" | "TrackFrame" | "CreateSession" | "CloseSession" => Access::Write,
-        "GetSession" | "ListSessions" | "GetTrackHistory" => Access::Read,
+    if path.starts_with("/grpc.health.v1.Health/") {
+        return Access::Open;
+    }
+    if path.starts_with("/grpc.reflection.") {
+        return Access::Exposed(auth.settings().reflection);
+    }
+    match path.strip_prefix("/cylindtrack.v1.TrackingService/") {
+        Some("Track" | "TrackFrame" | "CreateSession" | "CloseSession") => Access::Write,
+        Some("GetSession" | "ListSessions" | "GetTrackHistory") => Access::Read,
         _ => Access::Authenticated,
     }
 }
@@ -83,18 +79,19 @@ pub fn http_access(method: &http::Method, route: Option<&str>, auth: &Authentica
     }
 }
 
-/// Resolves the caller of a request and checks it against `access`.
+/// Resolves the caller of a request and checks it against `access`:
+/// `Error::Unauthenticated` or `Error::PermissionDenied` when it may not.
 pub fn authorize(
     auth: &Authenticator,
     access: Access,
     headers: &HeaderMap,
     peer_subjects: Option<&[String]>,
-) -> Result<Caller, Refusal> {
+) -> Result<Caller, Error> {
     let open = matches!(access, Access::Open | Access::Exposed(Exposure::Open));
     let identity = match auth.resolve(headers, peer_subjects) {
         Ok(identity) => identity,
         Err(_) if open => Arc::new(Identity::anonymous("")),
-        Err(refusal) => return Err(refusal),
+        Err(refused) => return Err(refused),
     };
     let needed = match access {
         Access::Read => Some(Role::Reader),
@@ -104,7 +101,7 @@ pub fn authorize(
     if let Some(needed) = needed
         && identity.role < needed
     {
-        return Err(Refusal::Forbidden(format!(
+        return Err(Error::PermissionDenied(format!(
             "identity {:?} is a {}; this needs a {} or an admin",
             identity.name,
             identity.role.name(),
@@ -116,7 +113,7 @@ pub fn authorize(
         Some(Ok(t)) if t == identity.tenant => identity.tenant.as_str().into(),
         Some(Ok(t)) if identity.role == Role::Admin && !t.is_empty() => t.into(),
         Some(_) => {
-            return Err(Refusal::Forbidden(format!(
+            return Err(Error::PermissionDenied(format!(
                 "only an admin may name a tenant ({TENANT_HEADER}); identity {:?} is in tenant {:?}",
                 identity.name, identity.tenant
             )));
@@ -147,14 +144,11 @@ pub struct RequestLayer {
     door: Door,
     metrics: Arc<Metrics>,
     auth: Arc<Authenticator>,
-    /// The gRPC methods the service serves: anything else is labelled
-    /// `other`, so that a scanner cannot grow the metrics without bound.
-    grpc_methods: Arc<[&'static str]>,
 }
 
 impl RequestLayer {
     pub fn new(door: Door, metrics: Arc<Metrics>, auth: Arc<Authenticator>) -> Self {
-        Self { door, metrics, auth, grpc_methods: Arc::from(GRPC_METHODS) }
+        Self { door, metrics, auth }
     }
 }
 
@@ -171,18 +165,18 @@ fn peer_subjects<B>(request: &Request<B>) -> Option<Vec<String>> {
 
 /// A refusal in the door's own form: a trailers-only gRPC status, or the
 /// JSON error body with `WWW-Authenticate` on a 401.
-fn refusal_response(door: Door, error: &Error) -> Response<Option<Bytes>> {
+fn refusal_response(door: Door, error: &Error) -> Response<Bytes> {
     let mut response = match door {
         Door::Grpc => {
             let status = tonic::Status::new(error.grpc_code(), error.to_string());
-            let mut r = Response::new(None);
+            let mut r = Response::new(Bytes::new());
             r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/grpc"));
             let _ = status.add_header(r.headers_mut());
             r
         }
         Door::Http => {
             let body = serde_json::to_vec(&super::wire::json::ErrorBody::from(error)).expect("error body serializes");
-            let mut r = Response::new(Some(Bytes::from(body)));
+            let mut r = Response::new(Bytes::from(body));
             *r.status_mut() = http::StatusCode::from_u16(error.http_status()).unwrap_or(http::StatusCode::FORBIDDEN);
             r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/json"));
             r
@@ -196,6 +190,8 @@ fn refusal_response(door: Door, error: &Error) -> Response<Option<Bytes>> {
     response
 }
 
+/// The gRPC methods the service serves: anything else is labelled `other`,
+/// so that a scanner cannot grow the metrics without bound.
 const GRPC_METHODS: &[&str] = &[
     "/cylindtrack.v1.TrackingService/Track",
     "/cylindtrack.v1.TrackingService/TrackFrame",
@@ -268,7 +264,7 @@ where
         let (method, access) = match door {
             Door::Grpc => {
                 let path = request.uri().path();
-                let method = self.layer.grpc_methods.iter().find(|m| **m == path).map_or("other", |m| *m).to_string();
+                let method = GRPC_METHODS.iter().find(|m| **m == path).map_or("other", |m| *m).to_string();
                 (method, grpc_access(path, auth))
             }
             Door::Http => {
@@ -278,12 +274,13 @@ where
             }
         };
         let outcome = Outcome { metrics: self.layer.metrics.clone(), door: door.name(), method, start: Instant::now() };
-        let subjects = peer_subjects(&request);
+        // Without credentials there is no identity to find in a certificate.
+        let subjects = if auth.required() { peer_subjects(&request) } else { None };
         match authorize(auth, access, request.headers(), subjects.as_deref()) {
             Ok(caller) => {
                 request.extensions_mut().insert(caller);
             }
-            Err(refusal) => {
+            Err(error) => {
                 // The audit trail: who was refused where, never the key.
                 let presented = if request.headers().contains_key(http::header::AUTHORIZATION) {
                     "authorization"
@@ -294,7 +291,6 @@ where
                 } else {
                     "none"
                 };
-                let error = refusal.into_error();
                 warn!(target: "audit", event = "auth_failure", door = door.name(), method = %outcome.method,
                     credential = presented, code = error.code_name(), reason = %error, "request refused");
                 let response = refusal_response(door, &error);
@@ -350,8 +346,8 @@ pin_project_lite::pin_project! {
 }
 
 impl<B> Recorded<B> {
-    fn refused(body: Option<Bytes>) -> Self {
-        Recorded { body: None, refused: Some(body.unwrap_or_default()), pending: None }
+    fn refused(body: Bytes) -> Self {
+        Recorded { body: None, refused: Some(body), pending: None }
     }
 }
 

@@ -231,11 +231,16 @@ impl SessionManager {
     /// spec that names a different geometry than the live session's is
     /// refused; zeros mean "whatever the session has".
     pub fn open(&self, key: SessionKey, spec: SessionSpec) -> Result<(Arc<Session>, bool)> {
+        self.open_by(None, key, spec)
+    }
+
+    /// `open`, recording who opened it.
+    fn open_by(&self, opened_by: Option<Arc<str>>, key: SessionKey, spec: SessionSpec) -> Result<(Arc<Session>, bool)> {
         if let Some(live) = self.live(&key, &spec)? {
             return Ok((live, true));
         }
         let tracker = spec.tracker()?;
-        self.insert(key, spec, tracker, Origin::default())
+        self.insert(key, spec, tracker, Origin { opened_by, ..Default::default() })
     }
 
     /// Like `open`, and with persistence on: a session not in memory is
@@ -295,12 +300,7 @@ impl SessionManager {
         spec: SessionSpec,
     ) -> Result<(Arc<Session>, bool, Option<String>)> {
         let Some(store) = self.store.clone() else {
-            if let Some(live) = self.live(&key, &spec)? {
-                return Ok((live, true, None));
-            }
-            let tracker = spec.tracker()?;
-            let (s, attached) = self.insert(key, spec, tracker, Origin { opened_by, ..Default::default() })?;
-            return Ok((s, attached, None));
+            return self.open_by(opened_by, key, spec).map(|(s, attached)| (s, attached, None));
         };
         if let Some(live) = self.live(&key, &spec)? {
             return Ok((live, true, None));

@@ -20,6 +20,16 @@ pub struct StoredSession {
     pub held_by: Option<String>,
 }
 
+/// The columns `stored_session` reads, before a literal `WHERE` clause.
+macro_rules! select_open_sessions {
+    ($filter:literal) => {
+        concat!(
+            "SELECT tenant, session_id, spec, created_ms, last_frame, owner, lease_until_ms FROM sessions ",
+            $filter
+        )
+    };
+}
+
 impl Store {
     /// Stored history of a session, frames `from..=to`, at most `limit` frames.
     pub async fn history(
@@ -65,29 +75,23 @@ impl Store {
 
     /// The tenant's open (not closed) sessions, by id.
     pub async fn list_sessions(&self, tenant: &str) -> Result<Vec<StoredSession>> {
-        let rows = sqlx::query(
-            "SELECT tenant, session_id, spec, created_ms, last_frame, owner, lease_until_ms FROM sessions
-             WHERE tenant = $1 AND closed_ms IS NULL ORDER BY session_id",
-        )
-        .bind(tenant)
-        .fetch_all(&self.pool)
-        .await
-        .map_err(db_err("session list"))?;
+        let rows = sqlx::query(select_open_sessions!("WHERE tenant = $1 AND closed_ms IS NULL ORDER BY session_id"))
+            .bind(tenant)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(db_err("session list"))?;
         let now = now_ms();
         rows.iter().map(|r| stored_session(r, now)).collect()
     }
 
     /// One open session's row.
     pub async fn stored_session(&self, key: &SessionKey) -> Result<Option<StoredSession>> {
-        let row = sqlx::query(
-            "SELECT tenant, session_id, spec, created_ms, last_frame, owner, lease_until_ms FROM sessions
-             WHERE tenant = $1 AND session_id = $2 AND closed_ms IS NULL",
-        )
-        .bind(&key.tenant)
-        .bind(&key.id)
-        .fetch_optional(&self.pool)
-        .await
-        .map_err(db_err("session read"))?;
+        let row = sqlx::query(select_open_sessions!("WHERE tenant = $1 AND session_id = $2 AND closed_ms IS NULL"))
+            .bind(&key.tenant)
+            .bind(&key.id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(db_err("session read"))?;
         row.map(|r| stored_session(&r, now_ms())).transpose()
     }
 }

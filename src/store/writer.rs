@@ -205,6 +205,10 @@ impl Store {
         let mut backoff = Duration::from_millis(50);
         let mut last_retention = Instant::now();
         loop {
+            if last_retention.elapsed() >= RETENTION_EVERY {
+                last_retention = Instant::now();
+                self.apply_retention().await;
+            }
             let (history, checkpoints) = {
                 let mut q = self.queue.lock().expect("store queue");
                 let n = q.history.len().min(self.settings.batch_size);
@@ -216,10 +220,6 @@ impl Store {
             };
             if history.is_empty() && checkpoints.is_empty() {
                 self.batch_done.notify_waiters();
-                if last_retention.elapsed() >= RETENTION_EVERY {
-                    last_retention = Instant::now();
-                    self.apply_retention().await;
-                }
                 // Batches form while the writer waits; a short wait bounds the
                 // delay of a quiet session's rows.
                 let _ = tokio::time::timeout(Duration::from_millis(20), self.wake.notified()).await;
@@ -250,10 +250,6 @@ impl Store {
                             *c = (*c).max(top);
                             newer
                         });
-                    }
-                    if last_retention.elapsed() >= RETENTION_EVERY {
-                        last_retention = Instant::now();
-                        self.apply_retention().await;
                     }
                 }
                 Err(e) => {
@@ -414,10 +410,7 @@ impl Store {
         if self.settings.history_max_age_secs > 0.0 {
             let cutoff = now_ms() - (self.settings.history_max_age_secs * 1000.0) as i64;
             loop {
-                let n = self
-                    .delete_oldest_history(RETENTION_CHUNK, Some(cutoff))
-                    .await
-                    .map_err(db_err("history retention"))?;
+                let n = self.delete_oldest_history(RETENTION_CHUNK, Some(cutoff)).await?;
                 deleted += n;
                 if n < RETENTION_CHUNK as u64 {
                     break;
@@ -443,10 +436,7 @@ impl Store {
                 // excess and measure again rather than trust the average.
                 let average = (bytes / rows).max(1);
                 let excess_rows = ((bytes - max) + average - 1) / average;
-                let n = self
-                    .delete_oldest_history(excess_rows.clamp(1, RETENTION_CHUNK), None)
-                    .await
-                    .map_err(db_err("history retention"))?;
+                let n = self.delete_oldest_history(excess_rows.clamp(1, RETENTION_CHUNK), None).await?;
                 deleted += n;
                 if n == 0 {
                     break;
@@ -456,22 +446,19 @@ impl Store {
         Ok(deleted)
     }
 
-    async fn delete_oldest_history(&self, limit: i64, older_than_ms: Option<i64>) -> sqlx::Result<u64> {
+    async fn delete_oldest_history(&self, limit: i64, older_than_ms: Option<i64>) -> Result<u64> {
         let filter = if older_than_ms.is_some() { "WHERE written_ms < $2" } else { "" };
         let sql = format!(
             "DELETE FROM track_history WHERE (tenant, session_id, frame) IN (
                SELECT tenant, session_id, frame FROM track_history {filter} ORDER BY written_ms, frame LIMIT $1)"
         );
-        let mut tx = match self.backend {
-            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
-            Backend::Postgres => self.pool.begin().await?,
-        };
+        let mut tx = self.begin_write("history retention").await?;
         let mut query = sqlx::query(AssertSqlSafe(sql)).bind(limit);
         if let Some(cutoff) = older_than_ms {
             query = query.bind(cutoff);
         }
-        let done = query.execute(&mut *tx).await?;
-        tx.commit().await?;
+        let done = query.execute(&mut *tx).await.map_err(db_err("history retention"))?;
+        tx.commit().await.map_err(db_err("history retention"))?;
         Ok(done.rows_affected())
     }
 }

@@ -169,12 +169,10 @@ pub async fn service(
         let per_session = (frames / n.max(1) as u64).max(20);
         let mut pairs = Vec::new();
         for round in 0..rounds.max(1) {
-            let mut options = |target: String| {
+            let mut options = |target: std::net::SocketAddr, client: &crate::client::ClientOptions| {
                 run_index += 1;
-                let client =
-                    if target == server.grpc_addr.to_string() { client.clone() } else { baseline_client.clone() };
                 LoadOptions {
-                    target,
+                    target: target.to_string(),
                     sessions: n,
                     frames: per_session,
                     detections,
@@ -184,15 +182,15 @@ pub async fn service(
                     preset: "cylindtrack".into(),
                     prefix: format!("bench-{run_index}"),
                     images: None,
-                    client,
+                    client: client.clone(),
                 }
             };
             let (echo, service) = if round % 2 == 0 {
-                let echo = crate::client::loadgen::run(options(echo_addr.to_string())).await?;
-                (echo, crate::client::loadgen::run(options(server.grpc_addr.to_string())).await?)
+                let echo = crate::client::loadgen::run(options(echo_addr, &baseline_client)).await?;
+                (echo, crate::client::loadgen::run(options(server.grpc_addr, &client)).await?)
             } else {
-                let service = crate::client::loadgen::run(options(server.grpc_addr.to_string())).await?;
-                (crate::client::loadgen::run(options(echo_addr.to_string())).await?, service)
+                let service = crate::client::loadgen::run(options(server.grpc_addr, &client)).await?;
+                (crate::client::loadgen::run(options(echo_addr, &baseline_client)).await?, service)
             };
             // Sessions of a finished round are closed so that later rows
             // measure a server holding only their own.

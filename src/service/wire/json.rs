@@ -216,16 +216,7 @@ impl From<&TrackOutput> for TrackJson {
 }
 
 /// The gRPC `Timings`, microseconds.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct TimingsJson {
-    pub tracker_us: u64,
-    pub server_us: u64,
-    pub preprocess_us: u64,
-    pub detector_queue_us: u64,
-    pub detector_us: u64,
-    pub detector_batch: u32,
-    pub detections: u32,
-}
+pub use crate::service::frames::Timings as TimingsJson;
 
 /// The gRPC `TrackResponse` (errors are the HTTP status with an [`ErrorBody`]).
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -240,21 +231,12 @@ pub struct TrackResponseJson {
 }
 
 pub fn response_from_result(session_id: String, r: &FrameResult, resumed_from_frame: Option<u64>) -> TrackResponseJson {
-    let d = r.detector.as_ref();
     TrackResponseJson {
         session_id,
         frame_index: r.step.frame,
         tracks: r.step.tracks.iter().map(TrackJson::from).collect(),
         removed: r.step.removed.clone(),
-        timings: TimingsJson {
-            tracker_us: r.tracker_us,
-            server_us: r.server_us,
-            preprocess_us: d.map_or(0, |d| d.preprocess_us),
-            detector_queue_us: d.map_or(0, |d| d.queue_us),
-            detector_us: d.map_or(0, |d| d.inference_us),
-            detector_batch: d.map_or(0, |d| d.batch_size as u32),
-            detections: d.map_or(0, |d| d.detections as u32),
-        },
+        timings: r.timings(),
         replayed: r.replayed,
         resumed_from_frame,
     }

@@ -97,19 +97,19 @@ fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
 }
 
 pub fn response_from_result(session_id: &str, r: &FrameResult) -> pb::TrackResponse {
-    let d = r.detector.as_ref();
+    let t = r.timings();
     pb::TrackResponse {
         frame_index: r.step.frame,
         tracks: r.step.tracks.iter().map(track_to_proto).collect(),
         removed: r.step.removed.clone(),
         timings: Some(pb::Timings {
-            tracker_us: r.tracker_us,
-            server_us: r.server_us,
-            preprocess_us: d.map_or(0, |d| d.preprocess_us),
-            detector_queue_us: d.map_or(0, |d| d.queue_us),
-            detector_us: d.map_or(0, |d| d.inference_us),
-            detector_batch: d.map_or(0, |d| d.batch_size as u32),
-            detections: d.map_or(0, |d| d.detections as u32),
+            tracker_us: t.tracker_us,
+            server_us: t.server_us,
+            preprocess_us: t.preprocess_us,
+            detector_queue_us: t.detector_queue_us,
+            detector_us: t.detector_us,
+            detector_batch: t.detector_batch,
+            detections: t.detections,
         }),
         error: None,
         replayed: r.replayed,
