@@ -385,10 +385,15 @@ async fn two_tenants_share_a_session_id_and_never_see_each_other() {
             assert_eq!(frames.last().map(|f| f.frame_index), Some(last), "{tenant}'s own history");
         }
     };
+    // Both tenants' rows are written behind the answers: wait for each.
     eventually(200, "history written", || async {
-        let mut c = c.clone();
-        let r = pb::TrackHistoryRequest { session_id: "robot-17/cam-0".into(), ..Default::default() };
-        c.get_track_history(request(r, Cred::Reader)).await.is_ok_and(|h| h.into_inner().frames.len() == 12)
+        let mut done = true;
+        for (cred, frames) in [(Cred::Reader, 12), (Cred::OtherTenantWriter, 5)] {
+            let mut c = c.clone();
+            let r = pb::TrackHistoryRequest { session_id: "robot-17/cam-0".into(), ..Default::default() };
+            done &= c.get_track_history(request(r, cred)).await.is_ok_and(|h| h.into_inner().frames.len() == frames);
+        }
+        done
     })
     .await;
     check(server.grpc_addr).await;
