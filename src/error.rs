@@ -60,6 +60,11 @@ pub enum Error {
     #[error("{0}")]
     PermissionDenied(String),
 
+    /// A request that took longer than its configured time (the message
+    /// names the limit).
+    #[error("{0}")]
+    DeadlineExceeded(String),
+
     /// An unexpected failure inside the service.
     #[error("internal error: {0}")]
     Internal(String),
@@ -97,6 +102,7 @@ impl Error {
             Error::PermissionDenied(_) => tonic::Code::PermissionDenied,
             Error::Unavailable(_) => tonic::Code::Unavailable,
             Error::LeaseLost(_) => tonic::Code::Aborted,
+            Error::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
             Error::Internal(_) | Error::Io { .. } => tonic::Code::Internal,
         }
     }
@@ -113,6 +119,7 @@ impl Error {
             Error::FailedPrecondition(_) | Error::LeaseLost(_) => 409,
             Error::ResourceExhausted(_) => 429,
             Error::Unavailable(_) => 503,
+            Error::DeadlineExceeded(_) => 408,
             Error::Internal(_) | Error::Io { .. } => 500,
         }
     }
@@ -146,10 +153,137 @@ pub fn code_name(code: tonic::Code) -> &'static str {
     }
 }
 
+impl Error {
+    /// The message as the wire carries it: at most [`MAX_WIRE_MESSAGE`]
+    /// bytes, so that no input echoed into it can outgrow a client's
+    /// metadata limit (gRPC messages travel in a header).
+    pub fn wire_message(&self) -> String {
+        truncate(self.to_string(), MAX_WIRE_MESSAGE)
+    }
+}
+
+/// The longest error message on the wire, bytes.
+pub const MAX_WIRE_MESSAGE: usize = 1024;
+
+/// The longest piece of a client's input an error message repeats, bytes.
+pub const MAX_ECHO: usize = 64;
+
+/// `text` cut at a character boundary within `max` bytes, marked when cut.
+pub fn truncate(mut text: String, max: usize) -> String {
+    if text.len() <= max {
+        return text;
+    }
+    let total = text.len();
+    let mut end = max;
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    text.truncate(end);
+    text.push_str(&format!("... ({total} bytes)"));
+    text
+}
+
+/// A client's value for an error message: quoted and at most [`MAX_ECHO`]
+/// bytes of it.
+pub fn echo(value: &str) -> String {
+    truncate(format!("{value:?}"), MAX_ECHO)
+}
+
+/// Why serde refused a value, without the value (the caller echoes it,
+/// bounded): "expected a number", "expected one of `iou`, `sph`".
+pub fn serde_reason(message: &str) -> String {
+    let reason = match message.find("expected ") {
+        Some(at) => &message[at..],
+        None => message,
+    };
+    truncate(in_api_terms(reason), 256)
+}
+
+/// A serde message in the API's words: JSON types, not Rust ones (`u64`
+/// is "a non-negative integer", `struct FrameJson` is "an object").
+pub fn in_api_terms(message: &str) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut words = message.split(' ').peekable();
+    while let Some(word) = words.next() {
+        let trimmed = word.trim_end_matches([',', '.', ';', ')']);
+        let tail = &word[trimmed.len()..];
+        let replaced = match trimmed {
+            "struct" | "enum" if words.peek().is_some() => {
+                let name = words.next().unwrap_or_default();
+                let rest = &name[name.trim_end_matches([',', '.', ';', ')']).len()..];
+                out.push(format!(
+                    "{}{rest}",
+                    if trimmed == "struct" { "an object" } else { "one of the named values" }
+                ));
+                continue;
+            }
+            "u8" | "u16" | "u32" | "u64" | "u128" | "usize" => "a non-negative integer",
+            "i8" | "i16" | "i32" | "i64" | "i128" | "isize" => "an integer",
+            "f32" | "f64" => "a number",
+            "sequence" => "array",
+            "map" => "object",
+            "floating" if words.peek() == Some(&"point") => {
+                words.next();
+                out.push("number".to_string());
+                continue;
+            }
+            _ => {
+                out.push(word.to_string());
+                continue;
+            }
+        };
+        out.push(format!("{replaced}{tail}"));
+    }
+    // serde writes "a sequence" and "a map": the article follows the new word.
+    out.join(" ").replace("a array", "an array").replace("a object", "an object")
+}
+
 impl From<Error> for tonic::Status {
     fn from(e: Error) -> Self {
-        tonic::Status::new(e.grpc_code(), e.to_string())
+        tonic::Status::new(e.grpc_code(), e.wire_message())
     }
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn serde_messages_speak_json() {
+        assert_eq!(
+            in_api_terms("invalid type: string \"x\", expected f64 at line 1 column 9"),
+            "invalid type: string \"x\", expected a number at line 1 column 9"
+        );
+        assert_eq!(
+            in_api_terms("invalid value: integer `-1`, expected u64"),
+            "invalid value: integer `-1`, expected a non-negative integer"
+        );
+        assert_eq!(
+            in_api_terms("invalid type: floating point `1.5`, expected i64"),
+            "invalid type: number `1.5`, expected an integer"
+        );
+        assert_eq!(in_api_terms("invalid type: map, expected a sequence"), "invalid type: object, expected an array");
+        assert_eq!(in_api_terms("expected struct FrameJson"), "expected an object");
+        for rust in ["f64", "u64", "u32", "i64", "struct", "sequence"] {
+            let words =
+                in_api_terms("invalid type: map, expected struct BoxJson; expected u32, f64, i64 or a sequence");
+            assert!(!words.split([' ', ',', ';']).any(|w| w == rust), "{rust} in {words}");
+        }
+    }
+
+    #[test]
+    fn echoed_input_and_wire_messages_are_bounded() {
+        let long = "v".repeat(1 << 20);
+        let echoed = echo(&long);
+        assert!(echoed.len() < MAX_ECHO + 32 && echoed.starts_with("\"vvv") && echoed.ends_with("bytes)"), "{echoed}");
+        assert_eq!(echo("short"), "\"short\"");
+        let e = Error::invalid("settings", long);
+        assert!(e.wire_message().len() <= MAX_WIRE_MESSAGE + 32);
+        // A cut never splits a character.
+        let wide = Error::invalid("x", "é".repeat(2000));
+        assert!(wide.wire_message().is_char_boundary(wide.wire_message().len()));
+        assert!(Error::invalid("x", "short").wire_message().ends_with("short"));
+    }
+}

@@ -338,6 +338,13 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             } else {
                 print!("{}", report.to_text());
             }
+            if report.frames_unanswered > 0 {
+                return Err(cylindtrack::Error::Unavailable(format!(
+                    "{} of {} frames got no response (the server went away or ended streams early)",
+                    report.frames_unanswered,
+                    report.frames_unanswered + report.frames_answered
+                )));
+            }
         }
         Command::Bench {
             command: BenchCommand::Service { sessions, frames, detections, rounds, keys, tls_dir, json },

@@ -56,8 +56,9 @@ pub struct SessionSpec {
 
 impl SessionSpec {
     /// The defaults a client may leave out (fps 0 means 30, no preset means
-    /// `cylindtrack`), filled in once at the edge so every reader of a stored
-    /// spec sees the values the tracker runs with.
+    /// `cylindtrack`), filled in once by the registry before a session is
+    /// created, so every reader of a stored spec sees the values the tracker
+    /// runs with.
     pub fn with_defaults(mut self) -> Self {
         if self.fps == 0.0 {
             self.fps = 30.0;
@@ -71,6 +72,9 @@ impl SessionSpec {
     /// A new tracker for this spec; every field is checked here, so a spec
     /// that builds a tracker is one that may be stored.
     pub fn tracker(&self) -> Result<Tracker> {
+        if !self.fps.is_finite() {
+            return Err(Error::invalid("fps", format!("must be a number, got {}", self.fps)));
+        }
         if self.width == 0 {
             return Err(Error::invalid("width", "must be > 0 to create a session"));
         }
@@ -82,14 +86,39 @@ impl SessionSpec {
         Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)
     }
 
-    /// The geometry rule of an attach: a request for an existing session
-    /// must name its frame size or leave it at 0 ("whatever it has").
+    /// The rule of an attach: a request for an existing session must name
+    /// what the session has or leave it out (frame size and fps 0, no
+    /// preset, no settings: "whatever it has"); `requested` is the request as
+    /// sent, before [`Self::with_defaults`]. A different tracker is refused
+    /// like a different geometry rather than silently not applied.
     pub fn check_attach(&self, id: &str, requested: &SessionSpec) -> Result<()> {
         let (w, h) = (self.width, self.height);
         if (requested.width != 0 && requested.width != w) || (requested.height != 0 && requested.height != h) {
             return Err(Error::FailedPrecondition(format!(
                 "session {id:?} exists with a {w}x{h} frame; the request asks for {}x{}",
                 requested.width, requested.height
+            )));
+        }
+        if requested.fps != 0.0 && requested.fps != self.fps {
+            return Err(Error::FailedPrecondition(format!(
+                "session {id:?} exists at {} fps; the request asks for {}",
+                self.fps, requested.fps
+            )));
+        }
+        if !requested.preset.is_empty() && requested.preset != self.preset {
+            return Err(Error::FailedPrecondition(format!(
+                "session {id:?} exists with preset {:?}; the request asks for {}",
+                self.preset,
+                crate::error::echo(&requested.preset)
+            )));
+        }
+        if !requested.settings.is_empty() && requested.settings != self.settings {
+            let named =
+                |m: &BTreeMap<String, String>| m.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(", ");
+            return Err(Error::FailedPrecondition(format!(
+                "session {id:?} exists with settings {{{}}}; the request asks for {}; leave settings out to attach",
+                crate::error::echo(&named(&self.settings)),
+                crate::error::echo(&named(&requested.settings)),
             )));
         }
         Ok(())
@@ -147,12 +176,11 @@ mod tests {
             settings: BTreeMap::new(),
             input: InputKind::Detections,
         }
-        .with_defaults()
     }
 
     #[test]
     fn an_attach_may_leave_the_geometry_out_but_not_change_it() {
-        let live = spec(2048, 480);
+        let live = spec(2048, 480).with_defaults();
         assert!(live.check_attach("a", &spec(0, 0)).is_ok());
         assert!(live.check_attach("a", &spec(2048, 0)).is_ok());
         let e = live.check_attach("a", &spec(1024, 480)).unwrap_err();
@@ -161,8 +189,38 @@ mod tests {
     }
 
     #[test]
+    fn an_attach_may_leave_the_tracker_out_but_not_change_it() {
+        let mut live = spec(2048, 480).with_defaults();
+        live.settings.insert("lambda_z".into(), "0.5".into());
+        let asked = |preset: &str, settings: &[(&str, &str)], fps: f64| SessionSpec {
+            fps,
+            preset: preset.into(),
+            settings: settings.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect(),
+            ..spec(0, 0)
+        };
+        assert!(live.check_attach("a", &asked("", &[], 0.0)).is_ok());
+        assert!(live.check_attach("a", &asked("cylindtrack", &[("lambda_z", "0.5")], 30.0)).is_ok());
+        for (request, what) in [
+            (asked("bytetrack", &[], 0.0), "preset"),
+            (asked("", &[("lambda_z", "0.4")], 0.0), "settings"),
+            (asked("", &[], 10.0), "fps"),
+        ] {
+            let e = live.check_attach("a", &request).unwrap_err();
+            assert_eq!(e.code_name(), "FAILED_PRECONDITION", "{what}");
+            assert!(e.to_string().contains(what), "{what}: {e}");
+        }
+    }
+
+    #[test]
     fn every_invalid_field_is_named_before_anything_is_built() {
+        let spec = |w, h| spec(w, h).with_defaults();
         assert!(spec(0, 480).tracker().unwrap_err().to_string().contains("width"));
+        assert!(spec(70_000, 480).tracker().unwrap_err().to_string().contains("width"));
+        for fps in [f64::NAN, f64::INFINITY, -1.0, 1e9] {
+            let s = SessionSpec { fps, ..spec(2048, 480) };
+            let e = s.tracker().unwrap_err();
+            assert!(e.code_name() == "INVALID_ARGUMENT" && e.to_string().contains("fps"), "{fps}: {e}");
+        }
         assert!(spec(2048, 0).tracker().unwrap_err().to_string().contains("height"));
         let mut s = spec(2048, 480);
         s.preset = "nope".into();

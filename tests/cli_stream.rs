@@ -100,3 +100,39 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
     assert!(stderr.contains("cannot connect"), "{stderr}");
     assert!(stderr.contains(&grpc) && stderr.contains("cylindtrack serve"), "names the address and a fix: {stderr}");
 }
+
+/// A server killed in the middle of a load run makes `loadgen` fail and
+/// count the frames that got no answer, never report a clean run.
+#[test]
+fn loadgen_reports_a_server_that_died_mid_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = cylindtrack()
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--store-url", "none"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    // 4 sessions x 200 frames at 50 frames/s: 4 s of load, killed after 1.
+    let load = cylindtrack()
+        .args(["loadgen", "--target", &grpc, "--sessions", "4", "--frames", "200", "--rate", "50", "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let _ = Command::new("kill").arg("-KILL").arg(child.id().to_string()).status();
+    let _ = child.wait();
+    let out = load.wait_with_output().unwrap();
+    let _ = dir;
+    assert!(!out.status.success(), "loadgen succeeded against a dead server");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the report is still written");
+    let unanswered = report["frames_unanswered"].as_u64().unwrap();
+    assert!(unanswered > 0 && unanswered < 800, "{report}");
+    assert_eq!(report["frames_answered"].as_u64().unwrap() + unanswered, 800, "{report}");
+    assert!(!report["errors"].as_object().unwrap().is_empty(), "the streams' ends are errors: {report}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("got no response"), "{stderr}");
+}

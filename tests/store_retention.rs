@@ -61,7 +61,7 @@ async fn claims_renewals_and_history_batches_never_collide() {
     let streams: Vec<_> = (0..8).map(|i| SessionKey::new("default", &format!("busy-{i}")).unwrap()).collect();
     let mut leases = Vec::new();
     for key in &streams {
-        leases.push(store.claim(key, &spec(), true).await.unwrap().lease);
+        leases.push(store.claim(key, &spec(), &spec(), true).await.unwrap().lease);
     }
     let frames = steps(300);
     let writer = {
@@ -82,7 +82,7 @@ async fn claims_renewals_and_history_batches_never_collide() {
         tokio::spawn(async move {
             for i in 0..150 {
                 let key = SessionKey::new("default", &format!("new-{i}")).unwrap();
-                store.claim(&key, &spec(), true).await.unwrap();
+                store.claim(&key, &spec(), &spec(), true).await.unwrap();
                 store.renew_once().await.unwrap();
             }
         })
@@ -104,7 +104,7 @@ async fn retention_by_size_deletes_the_oldest_rows_and_no_more() {
     let max = 20 * row + row / 2;
     let (store, metrics) = open(dir.path(), |s| s.history_max_bytes = max as u64).await;
     let key = SessionKey::new("default", "sized").unwrap();
-    let lease = store.claim(&key, &spec(), true).await.unwrap().lease;
+    let lease = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
     let all = steps(100);
     assert!(all.iter().all(|s| s.tracks.len() == 4), "every frame stores four tracks");
     for step in &all {
@@ -127,7 +127,7 @@ async fn retention_by_age_deletes_rows_written_before_the_cutoff() {
     let dir = tempfile::tempdir().unwrap();
     let (store, metrics) = open(dir.path(), |s| s.history_max_age_secs = 0.4).await;
     let key = SessionKey::new("default", "aged").unwrap();
-    let lease = store.claim(&key, &spec(), true).await.unwrap().lease;
+    let lease = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
     let all = steps(60);
     for step in &all[..30] {
         store.record_frame(&lease, step.clone());
@@ -152,4 +152,42 @@ fn retention_settings_are_validated() {
     assert!(s.validate().is_err());
     s.history_max_age_secs = 0.0;
     assert!(s.validate().is_ok());
+}
+
+/// A lease this replica released itself (a close whose release commits
+/// while the lease is still referenced, as when CloseSession races the
+/// renewer) is not reported as lost to another replica; one that another
+/// replica claimed is.
+#[tokio::test]
+async fn a_lease_released_here_is_not_lost_to_another_replica() {
+    let dir = tempfile::tempdir().unwrap();
+    let (store, metrics) = open(dir.path(), |_| {}).await;
+    let key = SessionKey::new("default", "closing").unwrap();
+    let lease = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
+    store.release_now(&lease, cylindtrack::store::Release::Closed).await.unwrap();
+    store.renew_once().await.unwrap();
+    assert_eq!(metrics.store_fenced.get(), 0, "a released lease counted as fenced");
+    assert!(lease.is_lost(), "no more writes under a released lease");
+
+    // A purged row is not another replica either.
+    let key = SessionKey::new("default", "purged").unwrap();
+    let _lease = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
+    store.close_stored(&key, true).await.unwrap();
+    store.renew_once().await.unwrap();
+    assert_eq!(metrics.store_fenced.get(), 0);
+
+    // A newer claim of the session (on SQLite the same process takes over
+    // a lease at once): a write under the old lease is fenced and counted.
+    let key = SessionKey::new("default", "taken").unwrap();
+    let old = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
+    let _new = store.claim(&key, &spec(), &spec(), true).await.unwrap().lease;
+    store.record_frame(&old, steps(1).remove(0));
+    for _ in 0..100 {
+        if metrics.store_fenced.get() > 0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(old.is_lost());
+    assert_eq!(metrics.store_fenced.get(), 1, "a newer epoch fences the old lease");
 }

@@ -42,7 +42,11 @@ pub struct LoadReport {
     pub target: String,
     pub sessions: usize,
     pub frames_sent: u64,
+    /// Responses received (including in-band frame errors).
     pub frames_answered: u64,
+    /// Frames the run was to send and never got a response for: a server
+    /// that died or ended streams early. Not zero means the run failed.
+    pub frames_unanswered: u64,
     pub seconds: f64,
     pub frames_per_second: f64,
     pub latency_us: LatencyUs,
@@ -93,6 +97,9 @@ impl LoadReport {
             self.server_us.tracker_p50,
             self.server_us.tracker_mean
         ));
+        if self.frames_unanswered > 0 {
+            s.push_str(&format!("UNANSWERED: {} frames got no response\n", self.frames_unanswered));
+        }
         if self.errors.is_empty() {
             s.push_str("errors: none\n");
         } else {
@@ -208,6 +215,7 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
         };
         let sent_at = Instant::now();
         if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) }).await.is_err() {
+            *outcome.errors.entry("STREAM_CLOSED".to_string()).or_default() += 1;
             break;
         }
         outcome.sent += 1;
@@ -221,7 +229,11 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
                     *outcome.errors.entry(e.code).or_default() += 1;
                 }
             }
-            Ok(None) => break,
+            // The server ended the stream with OK before the last frame.
+            Ok(None) => {
+                *outcome.errors.entry("STREAM_ENDED_EARLY".to_string()).or_default() += 1;
+                break;
+            }
             Err(status) => {
                 *outcome.errors.entry(crate::error::code_name(status.code()).to_string()).or_default() += 1;
                 break;
@@ -299,11 +311,13 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
     }
     let seconds = start.elapsed().as_secs_f64();
     let answered = histogram.len();
+    let planned = options.sessions as u64 * options.frames;
     Ok(LoadReport {
         target: options.target,
         sessions: options.sessions,
         frames_sent: sent,
         frames_answered: answered,
+        frames_unanswered: planned.saturating_sub(answered),
         seconds,
         frames_per_second: answered as f64 / seconds,
         latency_us: LatencyUs {

@@ -155,11 +155,17 @@ impl ModelSpec {
                 path.display()
             )));
         }
-        let spec: ModelSpec = Figment::from(Toml::file(&path))
-            .extract()
-            .map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        Self::from_toml(&text, &path)
+    }
+
+    /// A contract from its TOML text, checked; `origin` names it in errors.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
+        let spec: ModelSpec = Figment::from(Toml::string(text)).extract().map_err(|e| {
+            Error::Config(format!("{}: {}", origin.display(), crate::error::truncate(e.to_string(), 512)))
+        })?;
         spec.validate().map_err(|e| match e {
-            Error::Config(m) => Error::Config(format!("{}: {m}", path.display())),
+            Error::Config(m) => Error::Config(format!("{}: {m}", origin.display())),
             other => other,
         })?;
         Ok(spec)

@@ -43,13 +43,16 @@ pub struct ErpFrame {
     pub height: f64,
 }
 
+/// The largest frame side, pixels: far beyond any panoramic camera, and it
+/// keeps every box-derived filter quantity (quadratic in pixels) finite.
+pub const MAX_FRAME_SIDE: f64 = 65_536.0;
+
 impl ErpFrame {
     pub fn new(width: f64, height: f64) -> Result<Self, crate::Error> {
-        if !(width.is_finite() && width > 0.0) {
-            return Err(crate::Error::invalid("width", format!("must be a positive number, got {width}")));
-        }
-        if !(height.is_finite() && height > 0.0) {
-            return Err(crate::Error::invalid("height", format!("must be a positive number, got {height}")));
+        for (name, v) in [("width", width), ("height", height)] {
+            if !(v.is_finite() && v > 0.0 && v <= MAX_FRAME_SIDE) {
+                return Err(crate::Error::invalid(name, format!("must be in (0, {MAX_FRAME_SIDE}] pixels, got {v}")));
+            }
         }
         Ok(Self { width, height })
     }

@@ -22,13 +22,17 @@ use records::{Fields, each_record, parse_error};
 
 /// Reads `frame,id,x,y,w,h,score` with 7, 10 or 11 columns (11: depth last).
 pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections> {
-    let text = read_text(path)?;
+    parse_detections(&read_text(path)?, path, frame)
+}
+
+/// [`read_detections`] on text already read; `path` names it in errors.
+pub fn parse_detections(text: &str, path: &Path, frame: &ErpFrame) -> Result<FrameDetections> {
     let mut frames = FrameDetections::new();
     // The rows of one frame come together in a MOTChallenge file: they are
     // gathered here and go into the map when the frame changes, sized like
     // the frame before (a frame that comes back later is continued).
     let mut current: Option<(u64, Vec<Detection>)> = None;
-    each_record(&text, |line, cols| {
+    each_record(text, |line, cols| {
         if !matches!(cols.len(), 7 | 10 | 11) {
             return Err(parse_error(
                 path,
@@ -67,9 +71,13 @@ pub fn read_detections(path: &Path, frame: &ErpFrame) -> Result<FrameDetections>
 
 /// Reads `frame,yaw_change_radians` lines.
 pub fn read_ego(path: &Path) -> Result<BTreeMap<u64, f64>> {
-    let text = read_text(path)?;
+    parse_ego(&read_text(path)?, path)
+}
+
+/// [`read_ego`] on text already read; `path` names it in errors.
+pub fn parse_ego(text: &str, path: &Path) -> Result<BTreeMap<u64, f64>> {
     let mut yaw = BTreeMap::new();
-    each_record(&text, |line, cols| {
+    each_record(text, |line, cols| {
         if cols.len() != 2 {
             return Err(parse_error(
                 path,

@@ -50,6 +50,23 @@ pub struct Limits {
     pub max_inflight_frames: usize,
     /// Responses a stream buffers for a slow client before it stops reading.
     pub stream_buffer: usize,
+    /// HTTP/1: the request head must arrive within this (slowloris), also
+    /// the next request's on a kept-alive connection.
+    pub header_read_timeout_secs: f64,
+    /// A connection on either door with no byte read, or a write that cannot
+    /// complete, for this long is closed.
+    pub idle_timeout_secs: f64,
+    /// HTTP/2 on both doors: a ping after this long without a frame ...
+    pub keepalive_interval_secs: f64,
+    /// ... and the connection closed when its answer takes longer.
+    pub keepalive_timeout_secs: f64,
+    /// HTTP/2 streams (gRPC calls) open at once on one connection.
+    pub max_concurrent_streams: u32,
+    /// An HTTP request, body included, must be answered within this.
+    pub request_timeout_secs: f64,
+    /// HTTP bodies over 1 MiB (or of undeclared length) read at once; one
+    /// more is refused with 429 until one is done.
+    pub max_large_bodies: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -97,6 +114,13 @@ impl Default for Limits {
             max_message_bytes: 64 * 1024 * 1024,
             max_inflight_frames: 1024,
             stream_buffer: 32,
+            header_read_timeout_secs: 10.0,
+            idle_timeout_secs: 300.0,
+            keepalive_interval_secs: 20.0,
+            keepalive_timeout_secs: 20.0,
+            max_concurrent_streams: 1024,
+            request_timeout_secs: 60.0,
+            max_large_bodies: 8,
         }
     }
 }
@@ -125,6 +149,17 @@ impl ServiceConfig {
             c.detector.model = Some(REFERENCE_MODEL.into());
         }
         c
+    }
+
+    /// A configuration from TOML text over the library defaults, checked
+    /// (what `load` does with a file, without the environment).
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let config: ServiceConfig = Figment::from(Serialized::defaults(ServiceConfig::default()))
+            .merge(Toml::string(text))
+            .extract()
+            .map_err(|e| Error::Config(crate::error::truncate(e.to_string(), 512)))?;
+        config.validate()?;
+        Ok(config)
     }
 
     /// Serve defaults (the embedded store, the reference detector when the
@@ -161,6 +196,8 @@ impl ServiceConfig {
             ("limits.max_message_bytes", l.max_message_bytes),
             ("limits.max_inflight_frames", l.max_inflight_frames),
             ("limits.stream_buffer", l.stream_buffer),
+            ("limits.max_concurrent_streams", l.max_concurrent_streams as usize),
+            ("limits.max_large_bodies", l.max_large_bodies),
         ] {
             if v == 0 {
                 return Err(Error::Config(format!("{name} must be at least 1")));
@@ -170,6 +207,11 @@ impl ServiceConfig {
             ("sessions.idle_timeout_secs", self.sessions.idle_timeout_secs),
             ("sessions.sweep_interval_secs", self.sessions.sweep_interval_secs),
             ("drain_timeout_secs", self.drain_timeout_secs),
+            ("limits.header_read_timeout_secs", l.header_read_timeout_secs),
+            ("limits.idle_timeout_secs", l.idle_timeout_secs),
+            ("limits.keepalive_interval_secs", l.keepalive_interval_secs),
+            ("limits.keepalive_timeout_secs", l.keepalive_timeout_secs),
+            ("limits.request_timeout_secs", l.request_timeout_secs),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::Config(format!("{name} must be a positive number of seconds, got {v}")));

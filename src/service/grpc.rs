@@ -58,6 +58,39 @@ impl GrpcService {
     }
 }
 
+/// tonic's status for a request it could not read (over the size limit, or
+/// not a protobuf message of the method's type), in the service's terms:
+/// RESOURCE_EXHAUSTED naming `limits.max_message_bytes`, or INVALID_ARGUMENT
+/// saying what was wrong without prost's decoder path. `None` for any other
+/// status (a client that went away).
+pub(super) fn unreadable_request(status: &Status, max_message_bytes: usize) -> Option<Status> {
+    match status.code() {
+        tonic::Code::OutOfRange if status.message().contains("too large") => Some(Status::resource_exhausted(format!(
+            "a request message is larger than limits.max_message_bytes ({max_message_bytes} bytes)"
+        ))),
+        tonic::Code::Internal if status.message().starts_with("failed to decode Protobuf message") => {
+            const REASONS: &[&str] = &[
+                "invalid wire type",
+                "invalid varint",
+                "invalid tag value",
+                "invalid key value",
+                "buffer underflow",
+                "delimited length exceeded",
+                "recursion limit reached",
+                "unexpected end group tag",
+                "invalid string value",
+                "invalid enum value",
+            ];
+            let reason =
+                REASONS.iter().find(|r| status.message().contains(**r)).copied().unwrap_or("malformed message");
+            Some(Status::invalid_argument(format!(
+                "a request message is not a valid protobuf message of the method's request type ({reason})"
+            )))
+        }
+        _ => None,
+    }
+}
+
 type TrackStream = Pin<Box<dyn Stream<Item = Result<pb::TrackResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -83,6 +116,7 @@ impl TrackingService for GrpcService {
                 let _attachment = session.attach();
                 manager.metrics().open_streams.inc();
                 let mut resumed_from = session.resumed_from;
+                let mut last_index: Option<u64> = None;
                 loop {
                     let next = tokio::select! {
                         biased;
@@ -95,6 +129,7 @@ impl TrackingService for GrpcService {
                     let reply = match next {
                         Ok(Some(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) })) => {
                             let frame_index = frame.frame_index;
+                            last_index = Some(frame_index);
                             let mut response = match Self::frame(&manager, &session, &caller, frame).await {
                                 Ok(response) => response,
                                 // In-band: this frame was rejected, the stream goes on.
@@ -119,20 +154,21 @@ impl TrackingService for GrpcService {
                         }
                         // Half-close: every frame already has its response queued.
                         Ok(None) => break,
-                        // tonic's own answer to an oversized message is
-                        // OUT_OF_RANGE; the service's contract is
-                        // RESOURCE_EXHAUSTED naming the limit.
-                        Err(status) if status.code() == tonic::Code::OutOfRange => {
-                            Err(Status::resource_exhausted(format!(
-                                "a request is larger than limits.max_message_bytes ({} bytes): {}",
-                                manager.config().limits.max_message_bytes,
-                                status.message()
-                            )))
-                        }
-                        Err(status) => {
-                            debug!(%status, "client stream error");
-                            break;
-                        }
+                        Err(status) => match unreadable_request(&status, manager.config().limits.max_message_bytes) {
+                            // The stream ends with what could not be read,
+                            // never with OK after the last good frame.
+                            Some(refusal) => Err(match last_index {
+                                Some(i) => Status::new(
+                                    refusal.code(),
+                                    format!("{} (after frame_index {i})", refusal.message()),
+                                ),
+                                None => refusal,
+                            }),
+                            None => {
+                                debug!(%status, "client stream error");
+                                break;
+                            }
+                        },
                     };
                     let end = reply.is_err();
                     if tx.send(reply).await.is_err() || end {

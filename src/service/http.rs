@@ -49,9 +49,14 @@ impl IntoResponse for ApiError {
     }
 }
 
-/// axum's rejections, in the error table's terms: the message keeps axum's
-/// text, which names the field or the byte where parsing stopped.
+/// axum's rejections, in the error table's terms: the message keeps the
+/// field path or the byte where parsing stopped, in JSON's words (not
+/// Rust's types), and repeats at most a few hundred bytes of the input.
 fn body_error(status: StatusCode, text: String) -> Error {
+    let text = text
+        .replace("Failed to deserialize the JSON body into the target type: ", "")
+        .replace("Failed to parse the request body as JSON: ", "not JSON: ");
+    let text = crate::error::truncate(crate::error::in_api_terms(&text), 300);
     match status {
         StatusCode::UNSUPPORTED_MEDIA_TYPE => Error::UnsupportedMediaType(text),
         StatusCode::PAYLOAD_TOO_LARGE => {
@@ -69,13 +74,14 @@ impl From<JsonRejection> for ApiError {
 
 impl From<QueryRejection> for ApiError {
     fn from(r: QueryRejection) -> Self {
-        ApiError(Error::invalid("query", r.body_text()))
+        let text = r.body_text().replace("Failed to deserialize query string: ", "");
+        ApiError(Error::invalid("query", crate::error::truncate(crate::error::in_api_terms(&text), 300)))
     }
 }
 
 impl From<PathRejection> for ApiError {
     fn from(r: PathRejection) -> Self {
-        ApiError(Error::invalid("path", r.body_text()))
+        ApiError(Error::invalid("path", crate::error::truncate(crate::error::in_api_terms(&r.body_text()), 300)))
     }
 }
 
@@ -125,7 +131,8 @@ struct ImageBody(Vec<u8>);
 #[openapi(info(title = "cylindtrack", description = "Depth-aware cylindrical multi-object tracking service"))]
 struct ApiDoc;
 
-/// The router with its request layer (the caller and the request metrics).
+/// The router with its request layer (the caller and the request metrics)
+/// and, inside it, the body limits (`doors::BodyLimits`).
 pub fn router(state: HttpState) -> axum::Router {
     let manager = state.manager.clone();
     let auth = state.auth.clone();
@@ -155,7 +162,16 @@ pub fn router(state: HttpState) -> axum::Router {
             ApiError(Error::MethodNotAllowed(format!("{} does not take {method}", uri.path())))
         })
         .layer(body_limit)
-        .layer(RequestLayer::new(Door::Http, manager.metrics().clone(), auth))
+        .layer(axum::middleware::from_fn_with_state(
+            super::doors::BodyLimits::new(&manager.config().limits),
+            super::doors::BodyLimits::check,
+        ))
+        .layer(RequestLayer::new(
+            Door::Http,
+            manager.metrics().clone(),
+            auth,
+            manager.config().limits.max_message_bytes,
+        ))
 }
 
 /// The credentials the API takes (`authorization: Bearer`, `x-api-key`),
@@ -368,7 +384,8 @@ fn image_format(headers: &axum::http::HeaderMap) -> Result<ImageFormat, Error> {
         "image/png" => Ok(ImageFormat::Png),
         "application/octet-stream" => Ok(ImageFormat::Rgb8),
         other => Err(Error::UnsupportedMediaType(format!(
-            "content-type {other:?}: send image/jpeg, image/png or application/octet-stream (raw RGB8 with width and height)"
+            "content-type {}: send image/jpeg, image/png or application/octet-stream (raw RGB8 with width and height)",
+            crate::error::echo(other)
         ))),
     }
 }

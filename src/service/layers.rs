@@ -144,11 +144,25 @@ pub struct RequestLayer {
     door: Door,
     metrics: Arc<Metrics>,
     auth: Arc<Authenticator>,
+    /// `limits.max_message_bytes`, named when tonic refuses a unary request.
+    max_message_bytes: usize,
 }
 
 impl RequestLayer {
-    pub fn new(door: Door, metrics: Arc<Metrics>, auth: Arc<Authenticator>) -> Self {
-        Self { door, metrics, auth }
+    pub fn new(door: Door, metrics: Arc<Metrics>, auth: Arc<Authenticator>, max_message_bytes: usize) -> Self {
+        Self { door, metrics, auth, max_message_bytes }
+    }
+}
+
+/// A unary request tonic could not read is answered trailers-only, in
+/// tonic's words; this puts it in the service's (as the Track stream does).
+fn restate_unreadable(headers: &mut HeaderMap, max_message_bytes: usize) {
+    let Some(status) = tonic::Status::from_header_map(headers) else { return };
+    if let Some(restated) = super::grpc::unreadable_request(&status, max_message_bytes) {
+        for name in ["grpc-status", "grpc-message", "grpc-status-details-bin"] {
+            headers.remove(name);
+        }
+        let _ = restated.add_header(headers);
     }
 }
 
@@ -168,7 +182,7 @@ fn peer_subjects<B>(request: &Request<B>) -> Option<Vec<String>> {
 fn refusal_response(door: Door, error: &Error) -> Response<Bytes> {
     let mut response = match door {
         Door::Grpc => {
-            let status = tonic::Status::new(error.grpc_code(), error.to_string());
+            let status = tonic::Status::new(error.grpc_code(), error.wire_message());
             let mut r = Response::new(Bytes::new());
             r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/grpc"));
             let _ = status.add_header(r.headers_mut());
@@ -302,8 +316,12 @@ where
             }
         }
         let response = self.inner.call(request);
+        let max_message_bytes = self.layer.max_message_bytes;
         Box::pin(async move {
-            let response = response.await?;
+            let mut response = response.await?;
+            if door == Door::Grpc && grpc_code(response.headers()).is_some() {
+                restate_unreadable(response.headers_mut(), max_message_bytes);
+            }
             let pending = match door {
                 Door::Http => {
                     outcome.record(response.status().as_str());

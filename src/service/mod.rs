@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod doors;
 pub mod frames;
 pub mod grpc;
 pub mod http;
@@ -90,37 +91,50 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit);
 
+    let l = &config.limits;
     let router = tonic::transport::Server::builder()
-        .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), auth.clone()))
+        .http2_keepalive_interval(Some(Duration::from_secs_f64(l.keepalive_interval_secs)))
+        .http2_keepalive_timeout(Some(Duration::from_secs_f64(l.keepalive_timeout_secs)))
+        .max_concurrent_streams(Some(l.max_concurrent_streams))
+        .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), auth.clone(), limit))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(tracking);
     let ready = Arc::new(AtomicBool::new(false));
-    let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone(), auth: auth.clone() })
-        .into_make_service_with_connect_info::<tls::PeerSubjects>();
+    let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone(), auth: auth.clone() });
     let stop = || stop_listeners.clone().cancelled_owned();
-    let (grpc_task, http_task) = match &tls {
-        None => (
-            // Frames are small messages answered one by one: without
-            // TCP_NODELAY, Nagle and delayed ACKs add milliseconds to a round trip.
-            tokio::spawn(router.serve_with_incoming_shutdown(
-                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
-                stop(),
-            )),
-            tokio::spawn(axum::serve(http_listener, app).with_graceful_shutdown(stop()).into_future()),
-        ),
-        Some(tls) => {
-            use tokio_stream::StreamExt;
-            let grpc_incoming =
-                tokio_stream::wrappers::ReceiverStream::new(tls.incoming(grpc_listener, stop_listeners.clone()))
-                    .map(|(stream, _)| Ok::<_, std::io::Error>(stream));
-            let http_incoming =
-                tls::TlsListener { incoming: tls.incoming(http_listener, stop_listeners.clone()), local: http_addr };
-            (
-                tokio::spawn(router.serve_with_incoming_shutdown(grpc_incoming, stop())),
-                tokio::spawn(axum::serve(http_incoming, app).with_graceful_shutdown(stop()).into_future()),
-            )
+    let grpc_accepted = doors::accept(grpc_listener, l, stop_listeners.clone());
+    let http_accepted = doors::accept(http_listener, l, stop_listeners.clone());
+    // The HTTP door's open requests get what is left of the drain once the
+    // listeners stop (the gRPC streams had the drain itself).
+    let http_drain = Duration::from_secs(2);
+    let (grpc_task, http_task) = {
+        use tokio_stream::StreamExt;
+        use tokio_stream::wrappers::ReceiverStream;
+        let limits = l.clone();
+        let stop_http = stop_listeners.clone();
+        match &tls {
+            None => (
+                tokio::spawn(router.serve_with_incoming_shutdown(
+                    ReceiverStream::new(grpc_accepted).map(Ok::<_, std::io::Error>),
+                    stop(),
+                )),
+                tokio::spawn(
+                    async move { doors::serve_http(http_accepted, app, &limits, stop_http, http_drain).await },
+                ),
+            ),
+            Some(tls) => {
+                let grpc_incoming =
+                    ReceiverStream::new(doors::handshake(tls.clone(), grpc_accepted)).map(Ok::<_, std::io::Error>);
+                let http_incoming = doors::handshake(tls.clone(), http_accepted);
+                (
+                    tokio::spawn(router.serve_with_incoming_shutdown(grpc_incoming, stop())),
+                    tokio::spawn(
+                        async move { doors::serve_http(http_incoming, app, &limits, stop_http, http_drain).await },
+                    ),
+                )
+            }
         }
     };
     let reloader = tls::spawn_reloader(tls.clone(), auth.clone());

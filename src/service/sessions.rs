@@ -235,10 +235,16 @@ impl SessionManager {
     }
 
     /// `open`, recording who opened it.
-    fn open_by(&self, opened_by: Option<Arc<str>>, key: SessionKey, spec: SessionSpec) -> Result<(Arc<Session>, bool)> {
-        if let Some(live) = self.live(&key, &spec)? {
+    fn open_by(
+        &self,
+        opened_by: Option<Arc<str>>,
+        key: SessionKey,
+        requested: SessionSpec,
+    ) -> Result<(Arc<Session>, bool)> {
+        if let Some(live) = self.live(&key, &requested)? {
             return Ok((live, true));
         }
+        let spec = requested.with_defaults();
         let tracker = spec.tracker()?;
         self.insert(key, spec, tracker, Origin { opened_by, ..Default::default() })
     }
@@ -297,21 +303,22 @@ impl SessionManager {
         &self,
         opened_by: Option<Arc<str>>,
         key: SessionKey,
-        spec: SessionSpec,
+        requested: SessionSpec,
     ) -> Result<(Arc<Session>, bool, Option<String>)> {
         let Some(store) = self.store.clone() else {
-            return self.open_by(opened_by, key, spec).map(|(s, attached)| (s, attached, None));
+            return self.open_by(opened_by, key, requested).map(|(s, attached)| (s, attached, None));
         };
-        if let Some(live) = self.live(&key, &spec)? {
+        if let Some(live) = self.live(&key, &requested)? {
             return Ok((live, true, None));
         }
+        let spec = requested.clone().with_defaults();
         let fresh = spec.tracker();
         let _one_claim_at_a_time = self.attach_lock.lock().await;
-        if let Some(live) = self.live(&key, &spec)? {
+        if let Some(live) = self.live(&key, &requested)? {
             return Ok((live, true, None));
         }
         self.check_capacity(self.len())?;
-        let claim = match store.claim(&key, &spec, fresh.is_ok()).await {
+        let claim = match store.claim(&key, &spec, &requested, fresh.is_ok()).await {
             Ok(claim) => claim,
             // Nothing to attach to, and the spec cannot create a session: its
             // own error says why.
@@ -343,13 +350,13 @@ impl SessionManager {
         Ok(())
     }
 
-    /// The live session with this key, checked against the requested geometry.
-    fn live(&self, key: &SessionKey, spec: &SessionSpec) -> Result<Option<Arc<Session>>> {
+    /// The live session with this key, checked against the request as sent.
+    fn live(&self, key: &SessionKey, requested: &SessionSpec) -> Result<Option<Arc<Session>>> {
         if self.is_draining() {
             return Err(Error::Unavailable("the server is draining and accepts no new sessions".into()));
         }
         if let Some(existing) = self.sessions.read().expect("sessions lock").get(key) {
-            existing.spec.check_attach(&key.id, spec)?;
+            existing.spec.check_attach(&key.id, requested)?;
             return Ok(Some(existing.clone()));
         }
         Ok(None)

@@ -3,10 +3,10 @@
 //! whenever a file changes, without a restart: each new connection takes
 //! the configuration in force, open connections keep theirs.
 //!
-//! The handshake runs here, before tonic or axum see the connection, so that
-//! one acceptor serves both doors and a reload reaches both at once; the
-//! client certificate's subjects travel with the connection to the request
-//! layer.
+//! The handshake runs before tonic or axum see the connection
+//! (`doors::handshake`), so that one acceptor serves both doors and a reload
+//! reaches both at once; the client certificate's subjects travel with the
+//! connection to the request layer.
 
 use crate::{Error, Result};
 use arc_swap::ArcSwap;
@@ -14,14 +14,10 @@ use rustls::pki_types::pem::PemObject;
 use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 use rustls::server::WebPkiClientVerifier;
 use serde::{Deserialize, Serialize};
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::mpsc;
-use tokio_rustls::server::TlsStream;
-use tracing::{debug, info, warn};
+use tracing::{info, warn};
 
 /// `[tls]` in the service configuration.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -150,52 +146,9 @@ impl Tls {
         modified_times(&self.settings) != *self.loaded.lock().expect("tls file times")
     }
 
-    /// Accepts TCP connections on `listener` and hands over the ones whose
-    /// handshake succeeds, each with the subjects of its client certificate.
-    /// Handshakes run concurrently and are bounded in time, so a client that
-    /// stalls in one holds nothing else up.
-    pub fn incoming(
-        self: &Arc<Self>,
-        listener: TcpListener,
-        stop: tokio_util::sync::CancellationToken,
-    ) -> mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)> {
-        let (tx, rx) = mpsc::channel(64);
-        let tls = self.clone();
-        tokio::spawn(async move {
-            loop {
-                let accepted = tokio::select! {
-                    _ = stop.cancelled() => return,
-                    accepted = listener.accept() => accepted,
-                };
-                let (tcp, peer) = match accepted {
-                    Ok(accepted) => accepted,
-                    Err(e) => {
-                        // Out of file descriptors and the like: wait, go on.
-                        warn!(error = %e, "accept failed");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
-                    }
-                };
-                let _ = tcp.set_nodelay(true);
-                if tx.is_closed() {
-                    return;
-                }
-                let acceptor = tokio_rustls::TlsAcceptor::from(tls.config.load_full());
-                let tx = tx.clone();
-                tokio::spawn(async move {
-                    match tokio::time::timeout(Duration::from_secs(10), acceptor.accept(tcp)).await {
-                        Ok(Ok(stream)) => {
-                            let _ = tx.send((stream, peer)).await;
-                        }
-                        // A plaintext client, a wrong CA, a missing client
-                        // certificate: the client sees the handshake fail.
-                        Ok(Err(e)) => debug!(%peer, error = %e, "TLS handshake refused"),
-                        Err(_) => debug!(%peer, "TLS handshake timed out"),
-                    }
-                });
-            }
-        });
-        rx
+    /// An acceptor with the configuration in force now.
+    pub fn acceptor(&self) -> tokio_rustls::TlsAcceptor {
+        tokio_rustls::TlsAcceptor::from(self.config.load_full())
     }
 }
 
@@ -218,48 +171,10 @@ pub fn certificate_subjects(cert: &CertificateDer<'_>) -> Vec<String> {
     subjects
 }
 
-/// The axum side: the handshaken connections as a listener.
-pub struct TlsListener {
-    pub incoming: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
-    pub local: SocketAddr,
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        match self.incoming.recv().await {
-            Some(connection) => connection,
-            // The acceptor is gone only when the process stops.
-            None => std::future::pending().await,
-        }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        Ok(self.local)
-    }
-}
-
 /// What the request layer learns of a connection: the client certificate's
 /// subjects (empty without one or without TLS).
 #[derive(Debug, Clone, Default)]
 pub struct PeerSubjects(pub Arc<Vec<String>>);
-
-impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, TlsListener>> for PeerSubjects {
-    fn connect_info(stream: axum::serve::IncomingStream<'_, TlsListener>) -> Self {
-        let (_, session) = stream.io().get_ref();
-        let subjects =
-            session.peer_certificates().and_then(|c| c.first()).map(certificate_subjects).unwrap_or_default();
-        PeerSubjects(Arc::new(subjects))
-    }
-}
-
-impl axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, TcpListener>> for PeerSubjects {
-    fn connect_info(_: axum::serve::IncomingStream<'_, TcpListener>) -> Self {
-        PeerSubjects::default()
-    }
-}
 
 /// Watches for SIGHUP and for changed files, and reloads what changed.
 pub fn spawn_reloader(tls: Option<Arc<Tls>>, auth: Arc<super::auth::Authenticator>) -> tokio::task::JoinHandle<()> {

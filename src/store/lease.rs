@@ -10,7 +10,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Weak};
 use std::time::Duration;
-use tracing::warn;
+use tracing::{debug, warn};
 
 /// A replica's claim on one session. `lost` flips when a write or a lease
 /// check finds that another replica holds the session now.
@@ -46,7 +46,16 @@ impl Store {
     /// is valid (`SessionSpec::tracker` succeeded) and is written as it is
     /// for a new or reopened session; without, nothing is written for a
     /// session that has no open row, and the claim is `NotFound`.
-    pub async fn claim(&self, key: &SessionKey, spec: &SessionSpec, create: bool) -> Result<Claim> {
+    ///
+    /// `spec` is what a new session is created with, `requested` the request
+    /// as sent, which an existing session must agree with.
+    pub async fn claim(
+        &self,
+        key: &SessionKey,
+        spec: &SessionSpec,
+        requested: &SessionSpec,
+        create: bool,
+    ) -> Result<Claim> {
         let _one_at_a_time = self.claims.lock().await;
         self.wait_for_pending_checkpoint(key).await;
         let now = now_ms();
@@ -149,7 +158,7 @@ impl Store {
                     key.id
                 ))
             })?;
-            stored.check_attach(&key.id, spec)?;
+            stored.check_attach(&key.id, requested)?;
             let latest = sqlx::query(
                 "SELECT frame, state FROM checkpoints WHERE tenant = $1 AND session_id = $2
                  ORDER BY frame DESC LIMIT 1",
@@ -165,7 +174,12 @@ impl Store {
                     let frame: i64 = r.try_get("frame").map_err(db_err("claim"))?;
                     let state: String = r.try_get("state").map_err(db_err("claim"))?;
                     let checkpoint: Checkpoint = serde_json::from_str(&state).map_err(|e| {
-                        Error::Internal(format!("checkpoint {frame} of session {:?} is unreadable: {e}", key.id))
+                        Error::Internal(format!(
+                            "checkpoint {frame} of session {:?} is unreadable ({}); close it with purge \
+                             (DELETE ?purge=true or CloseSession with purge) to reuse the id",
+                            key.id,
+                            crate::error::in_api_terms(&e.to_string())
+                        ))
                     })?;
                     Some((frame as u64, checkpoint))
                 }
@@ -253,42 +267,66 @@ impl Store {
         Ok(())
     }
 
-    /// The sessions among `keys` whose rows name this replica, with their epochs.
-    pub(super) async fn owned(
+    /// Who holds each of `keys` as its row stands: the owner (empty when
+    /// released) and the epoch. A key without a row is absent.
+    pub(super) async fn holders(
         &self,
         tx: &mut sqlx::Transaction<'_, sqlx::Any>,
         keys: &HashSet<&SessionKey>,
         lock: bool,
-    ) -> Result<HashMap<SessionKey, i64>> {
-        let mut owned = HashMap::new();
+    ) -> Result<HashMap<SessionKey, Holder>> {
+        let mut holders = HashMap::new();
         let ids: Vec<&SessionKey> = keys.iter().copied().collect();
         for chunk in ids.chunks(500) {
-            let placeholders: Vec<String> = (0..chunk.len()).map(|i| format!("${}", i + 2)).collect();
+            let placeholders: Vec<String> = (0..chunk.len()).map(|i| format!("${}", i + 1)).collect();
             // FOR SHARE holds a takeover's UPDATE until this batch commits, so
             // a write checked here cannot land after the session moved.
             let lock = if lock && self.backend == Backend::Postgres { " FOR SHARE" } else { "" };
             let sql = format!(
-                "SELECT tenant, session_id, epoch FROM sessions WHERE owner = $1 AND session_id IN ({}){lock}",
+                "SELECT tenant, session_id, owner, epoch FROM sessions WHERE session_id IN ({}){lock}",
                 placeholders.join(", ")
             );
-            let mut query = sqlx::query(AssertSqlSafe(sql)).bind(&self.replica);
+            let mut query = sqlx::query(AssertSqlSafe(sql));
             for k in chunk {
                 query = query.bind(&k.id);
             }
             for row in query.fetch_all(&mut **tx).await.map_err(db_err("lease check"))? {
                 let tenant: String = row.try_get("tenant").map_err(db_err("lease check"))?;
                 let id: String = row.try_get("session_id").map_err(db_err("lease check"))?;
+                let owner: String = row.try_get("owner").map_err(db_err("lease check"))?;
                 let epoch: i64 = row.try_get("epoch").map_err(db_err("lease check"))?;
-                owned.insert(SessionKey { tenant, id }, epoch);
+                holders.insert(SessionKey { tenant, id }, Holder { owner, epoch });
             }
         }
-        Ok(owned)
+        Ok(holders)
     }
 
-    pub(super) fn fence(&self, lease: &Lease) {
+    /// Whether `lease` still holds its session, as `holders` found it.
+    pub(super) fn holds(&self, holders: &HashMap<SessionKey, Holder>, lease: &Lease) -> bool {
+        holders.get(&lease.key).is_some_and(|h| h.owner == self.replica && h.epoch == lease.epoch)
+    }
+
+    /// Marks a lease lost. Only a session that another replica holds now, or
+    /// claimed after this one, is lost to another replica: a row this
+    /// replica released itself (a close, an eviction or a drain whose
+    /// release committed while the lease was still referenced) or one
+    /// purged is not, and is not reported as such.
+    pub(super) fn fence(&self, lease: &Lease, holder: Option<&Holder>) {
+        let released_here = match holder {
+            None => true,
+            Some(h) => h.owner.is_empty() && h.epoch == lease.epoch,
+        };
+        let first = !lease.lost.swap(true, Ordering::SeqCst);
+        if released_here {
+            if first {
+                debug!(session = %lease.key.id, epoch = lease.epoch, "lease released here; no more writes for it");
+            }
+            return;
+        }
         self.metrics.fenced.inc();
-        if !lease.lost.swap(true, Ordering::SeqCst) {
-            warn!(session = %lease.key.id, epoch = lease.epoch, "lease lost to another replica; this replica no longer writes the session");
+        if first {
+            let owner = holder.map_or("", |h| h.owner.as_str());
+            warn!(session = %lease.key.id, epoch = lease.epoch, owner, "lease lost to another replica; this replica no longer writes the session");
         }
     }
 
@@ -322,15 +360,22 @@ impl Store {
             .await
             .map_err(db_err("lease renewal"))?;
         let keys: HashSet<&SessionKey> = live.iter().map(|l| &l.key).collect();
-        let owned = self.owned(&mut tx, &keys, false).await?;
+        let holders = self.holders(&mut tx, &keys, false).await?;
         tx.commit().await.map_err(db_err("lease check"))?;
         for l in &live {
-            if owned.get(&l.key) != Some(&l.epoch) {
-                self.fence(l);
+            if !self.holds(&holders, l) {
+                self.fence(l, holders.get(&l.key));
             }
         }
         Ok(())
     }
+}
+
+/// A session row's holder: its owner (empty when released) and epoch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct Holder {
+    pub owner: String,
+    pub epoch: i64,
 }
 
 fn held_elsewhere(key: &SessionKey, owner: &str, remaining_ms: i64) -> Error {

@@ -286,8 +286,8 @@ impl Store {
         let mut tx = self.begin_write("begin").await?;
         let keys: HashSet<&SessionKey> =
             history.iter().map(|h| &h.lease.key).chain(checkpoints.iter().map(|c| &c.lease.key)).collect();
-        let owned = self.owned(&mut tx, &keys, true).await?;
-        let holds = |l: &Lease| owned.get(&l.key) == Some(&l.epoch);
+        let holders = self.holders(&mut tx, &keys, true).await?;
+        let holds = |l: &Lease| self.holds(&holders, l);
         let mut fenced: Vec<&Lease> = Vec::new();
         let rows: Vec<&HistoryItem> = history
             .iter()
@@ -374,7 +374,7 @@ impl Store {
         }
         tx.commit().await.map_err(db_err("commit"))?;
         for l in fenced {
-            self.fence(l);
+            self.fence(l, holders.get(&l.key));
         }
         self.metrics.history_rows.inc_by(written_rows);
         self.metrics.history_tracks.inc_by(written_tracks);

@@ -6,6 +6,9 @@ use crate::geometry::Overlap;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 
+/// The largest value of a numeric threshold or noise-scale setting.
+const MAX_SETTING: f64 = 1e6;
+
 /// The motion state's horizontal coordinate (the paper's `C` axis).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -250,7 +253,8 @@ impl TrackerConfig {
         }
         ablation_rows().into_iter().find(|r| r.name == name).map(|r| r.config).ok_or_else(|| {
             Error::Config(format!(
-                "unknown preset {name:?}; known: cylindtrack, bytetrack, deptr, or an ablation row such as ablation_5:1"
+                "unknown preset {}; known: cylindtrack, bytetrack, deptr, or an ablation row such as ablation_5:1",
+                crate::error::echo(name)
             ))
         })
     }
@@ -267,26 +271,41 @@ impl TrackerConfig {
     /// Applies `key=value` overrides. Values are JSON (numbers, booleans,
     /// `null`) or bare words for the enum settings.
     pub fn with_overrides<'a>(self, overrides: impl IntoIterator<Item = &'a str>) -> Result<Self> {
+        use crate::error::{echo, in_api_terms};
         let mut value = serde_json::to_value(&self).expect("config serializes");
         let fields = value.as_object_mut().expect("config is an object");
         for item in overrides {
-            let (key, raw) =
-                item.split_once('=').ok_or_else(|| Error::Config(format!("override {item:?} is not key=value")))?;
+            let (key, raw) = item
+                .split_once('=')
+                .ok_or_else(|| Error::Config(format!("override {} is not key=value", echo(item))))?;
             let (key, raw) = (key.trim(), raw.trim());
             if !fields.contains_key(key) {
                 let mut known: Vec<&str> = fields.keys().map(String::as_str).collect();
                 known.sort_unstable();
-                return Err(Error::Config(format!("unknown setting {key:?}; known: {}", known.join(", "))));
+                return Err(Error::Config(format!("unknown setting {}; known: {}", echo(key), known.join(", "))));
             }
             let parsed = serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
+            // Each value is checked on its own first, so that the error
+            // names the setting it is about.
+            let mut alone = serde_json::to_value(&self).expect("config serializes");
+            alone.as_object_mut().expect("config is an object").insert(key.to_string(), parsed.clone());
+            if let Err(e) = serde_json::from_value::<TrackerConfig>(alone) {
+                return Err(Error::Config(format!(
+                    "setting {key} = {}: {}",
+                    echo(raw),
+                    crate::error::serde_reason(&e.to_string())
+                )));
+            }
             fields.insert(key.to_string(), parsed);
         }
-        let config: TrackerConfig =
-            serde_json::from_value(value).map_err(|e| Error::Config(format!("bad setting value: {e}")))?;
+        let config: TrackerConfig = serde_json::from_value(value)
+            .map_err(|e| Error::Config(format!("bad setting value: {}", in_api_terms(&e.to_string()))))?;
         config.validate()?;
         Ok(config)
     }
 
+    /// Thresholds and noise scales are bounded as well as non-negative: a
+    /// noise scale of 1e300 overflows the covariances within a frame.
     pub fn validate(&self) -> Result<()> {
         let unit = [
             ("lambda_z", self.lambda_z),
@@ -313,14 +332,14 @@ impl TrackerConfig {
             ("tau_new", self.tau_new()),
         ];
         for (name, v) in non_negative {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(Error::Config(format!("{name} must be a finite number >= 0, got {v}")));
+            if !(v.is_finite() && (0.0..=MAX_SETTING).contains(&v)) {
+                return Err(Error::Config(format!("{name} must be a number in [0, {MAX_SETTING}], got {v}")));
             }
         }
         if let Some(s) = self.depth_cost_scale
-            && !(s.is_finite() && s > 0.0)
+            && !(s.is_finite() && s > 0.0 && s <= MAX_SETTING)
         {
-            return Err(Error::Config(format!("depth_cost_scale must be > 0, got {s}")));
+            return Err(Error::Config(format!("depth_cost_scale must be in (0, {MAX_SETTING}], got {s}")));
         }
         if self.tau_low > self.tau_high {
             return Err(Error::Config(format!("tau_low {} is above tau_high {}", self.tau_low, self.tau_high)));

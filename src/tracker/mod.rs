@@ -7,7 +7,20 @@ mod cost;
 mod track;
 
 pub use config::{AblationRow, DepthMode, MotionModel, Preset, TrackerConfig, ablation_rows};
-pub use track::{Compact, Detection, Sentinel, Track, TrackDepth, TrackState};
+pub use track::{
+    Compact, Detection, MAX_DEPTH, MAX_EMBEDDING_LEN, MAX_EMBEDDING_VALUE, Sentinel, Track, TrackDepth, TrackState,
+};
+
+/// The highest frame index: every accepted index fits the stores' signed
+/// 64-bit columns, so each answered frame can be stored and checkpointed.
+pub const MAX_FRAME_INDEX: u64 = i64::MAX as u64;
+
+/// The frame rates a tracker runs at: below, one frame's noise (`dt = 1/fps`
+/// in the lost-track buffer) loses meaning; above, no camera streams.
+pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 0.01..=10_000.0;
+
+/// The largest camera turn between two frames, radians (one full turn).
+pub const MAX_EGO_YAW: f64 = std::f64::consts::TAU;
 
 use crate::geometry::{BBox, ErpFrame, OverlapMeasure, lift, wrap};
 use crate::motion::{BoxKalman, DepthKalman};
@@ -105,8 +118,9 @@ struct Arena {
 impl Tracker {
     pub fn new(config: TrackerConfig, frame: ErpFrame, fps: f64) -> Result<Self> {
         config.validate()?;
-        if !(fps.is_finite() && fps > 0.0) {
-            return Err(Error::invalid("fps", format!("must be a positive number, got {fps}")));
+        if !(fps.is_finite() && FPS_RANGE.contains(&fps)) {
+            let (low, high) = FPS_RANGE.into_inner();
+            return Err(Error::invalid("fps", format!("must be a number in [{low}, {high}], got {fps}")));
         }
         Ok(Self {
             config,
@@ -158,7 +172,7 @@ impl Tracker {
 
     /// One frame. Invalid input changes nothing and names what was wrong.
     pub fn step(&mut self, frame: u64, detections: &[Detection], ego_yaw: Option<f64>) -> Result<StepOutput> {
-        self.validate(frame, detections, ego_yaw)?;
+        self.embedding_dim = self.validate(frame, detections, ego_yaw)?;
         let frames_elapsed = self.last_frame.map_or(1, |last| frame - last);
         let first_frame = self.last_frame.is_none();
         self.last_frame = Some(frame);
@@ -212,9 +226,11 @@ impl Tracker {
         Ok(self.finish(arena, tracked, lost, frame))
     }
 
-    fn validate(&self, frame: u64, detections: &[Detection], ego_yaw: Option<f64>) -> Result<()> {
-        if frame == <u64 as Sentinel>::NONE {
-            return Err(Error::invalid("frame_index", format!("{frame} is reserved; frame indices stay below it")));
+    /// Returns the stream's embedding length after this frame: fixed by the
+    /// first embedding, whichever frame and stage it comes in.
+    fn validate(&self, frame: u64, detections: &[Detection], ego_yaw: Option<f64>) -> Result<Option<usize>> {
+        if frame > MAX_FRAME_INDEX {
+            return Err(Error::invalid("frame_index", format!("must be at most {MAX_FRAME_INDEX}, got {frame}")));
         }
         if let Some(last) = self.last_frame
             && frame <= last
@@ -224,9 +240,12 @@ impl Tracker {
             )));
         }
         if let Some(yaw) = ego_yaw
-            && !yaw.is_finite()
+            && !(yaw.is_finite() && yaw.abs() <= MAX_EGO_YAW)
         {
-            return Err(Error::invalid("ego_yaw", format!("must be finite, got {yaw}")));
+            return Err(Error::invalid(
+                "ego_yaw",
+                format!("must be in [-{MAX_EGO_YAW}, {MAX_EGO_YAW}] radians, got {yaw}"),
+            ));
         }
         let mut dim = self.embedding_dim;
         for (i, d) in detections.iter().enumerate() {
@@ -243,7 +262,7 @@ impl Tracker {
                 }
             }
         }
-        Ok(())
+        Ok(dim)
     }
 
     fn take_tracks(&mut self) -> Arena {
@@ -379,13 +398,14 @@ impl Tracker {
                 None => t.depth = Some(TrackDepth { filter: dkf.initiate(depth), observed: depth }),
             }
         }
-        if let Some(e) = &d.embedding {
-            let e = track::unit(e);
+        if let Some(e) = d.embedding.as_deref().and_then(track::unit) {
             let alpha = self.config.embedding_momentum as f32;
             t.embedding = Some(match &t.embedding {
+                // A mixture that cancels out keeps the new appearance.
                 Some(old) => track::unit(
                     &old.iter().zip(e.iter()).map(|(o, n)| alpha * o + (1.0 - alpha) * n).collect::<Vec<_>>(),
-                ),
+                )
+                .unwrap_or(e),
                 None => e,
             });
         }
@@ -425,7 +445,7 @@ impl Tracker {
                 id: self.next_id,
                 motion: self.box_filter().initiate(&z),
                 depth: d.depth.map(|q| TrackDepth { filter: self.depth_filter().initiate(q), observed: q }),
-                embedding: d.embedding.as_deref().map(track::unit),
+                embedding: d.embedding.as_deref().and_then(track::unit),
                 state: TrackState::Tracked,
                 is_activated: first_frame,
                 score: d.score,
@@ -436,9 +456,6 @@ impl Tracker {
                 first_removed_frame: Compact::NONE,
             };
             self.next_id += 1;
-            if let Some(e) = &d.embedding {
-                self.embedding_dim = Some(e.len());
-            }
             activated.push(arena.tracks.len());
             arena.tracks.push(track);
         }

@@ -31,42 +31,70 @@ impl Detection {
     }
 
     /// Checks docs/method.md §2's rules; the error names the field and the index.
+    ///
+    /// Every bound is what keeps the filters finite: a box within one frame
+    /// size of the frame, a depth within [`MAX_DEPTH`], an embedding whose
+    /// norm neither overflows nor vanishes in `f32`. Beyond them the Kalman
+    /// covariances (quadratic in `h` and depth, cubic in a frame gap) could
+    /// overflow to infinity, and a state with a NaN can be neither answered
+    /// nor checkpointed.
     pub fn validate(&self, index: usize, frame: &ErpFrame) -> Result<()> {
         let field = |name: &str| format!("detections[{index}].{name}");
         let b = &self.bbox;
-        for (name, v) in [("x", b.x), ("y", b.y), ("w", b.w), ("h", b.h)] {
-            if !v.is_finite() {
-                return Err(Error::invalid(field(name), format!("must be finite, got {v}")));
+        let (width, height) = (frame.width, frame.height);
+        for (name, v, low, high) in [("x", b.x, -width, 2.0 * width), ("y", b.y, -height, 2.0 * height)] {
+            if !(v.is_finite() && (low..=high).contains(&v)) {
+                return Err(Error::invalid(field(name), format!("must be in [{low}, {high}], got {v}")));
             }
         }
-        if b.w <= 0.0 || b.w > frame.width {
-            return Err(Error::invalid(field("w"), format!("must be in (0, {}], got {}", frame.width, b.w)));
+        if !(b.w.is_finite() && b.w > 0.0 && b.w <= width) {
+            return Err(Error::invalid(field("w"), format!("must be in (0, {width}], got {}", b.w)));
         }
-        if b.h <= 0.0 {
-            return Err(Error::invalid(field("h"), format!("must be > 0, got {}", b.h)));
+        if !(b.h.is_finite() && b.h > 0.0 && b.h <= 2.0 * height) {
+            return Err(Error::invalid(field("h"), format!("must be in (0, {}], got {}", 2.0 * height, b.h)));
         }
         if !(self.score.is_finite() && (0.0..=1.0).contains(&self.score)) {
             return Err(Error::invalid(field("score"), format!("must be in [0, 1], got {}", self.score)));
         }
         if let Some(d) = self.depth
-            && !d.is_finite()
+            && !(d.is_finite() && (0.0..=MAX_DEPTH).contains(&d))
         {
-            return Err(Error::invalid(field("depth"), format!("must be finite, got {d}")));
+            return Err(Error::invalid(field("depth"), format!("must be in [0, {MAX_DEPTH}], got {d}")));
         }
         if self.class == Some(i64::MIN) {
             return Err(Error::invalid(field("class"), format!("{} is reserved", i64::MIN)));
         }
         if let Some(e) = &self.embedding {
-            if e.is_empty() || e.iter().any(|v| !v.is_finite()) {
-                return Err(Error::invalid(field("embedding"), "must be a non-empty vector of finite numbers"));
+            if e.is_empty() || e.len() > MAX_EMBEDDING_LEN {
+                return Err(Error::invalid(
+                    field("embedding"),
+                    format!("must have 1 to {MAX_EMBEDDING_LEN} values, got {}", e.len()),
+                ));
             }
-            if e.iter().all(|v| *v == 0.0) {
-                return Err(Error::invalid(field("embedding"), "must not be all zeros"));
+            if e.iter().any(|v| !(v.is_finite() && v.abs() <= MAX_EMBEDDING_VALUE)) {
+                return Err(Error::invalid(
+                    field("embedding"),
+                    format!("values must be finite numbers in [-{MAX_EMBEDDING_VALUE}, {MAX_EMBEDDING_VALUE}]"),
+                ));
+            }
+            if norm(e) == 0.0 {
+                return Err(Error::invalid(field("embedding"), "must not be all zeros (or too small to normalise)"));
             }
         }
         Ok(())
     }
 }
+
+/// The largest depth a detection may carry, on the detector's scale (a
+/// kilometre in millimetres, with room to spare).
+pub const MAX_DEPTH: f64 = 1e7;
+
+/// The longest embedding a detection may carry.
+pub const MAX_EMBEDDING_LEN: usize = 8192;
+
+/// The largest magnitude of an embedding value: squares summed over
+/// [`MAX_EMBEDDING_LEN`] values stay far inside `f32`.
+pub const MAX_EMBEDDING_VALUE: f32 = 1e6;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -115,7 +143,7 @@ pub trait Sentinel: Copy + PartialEq {
 }
 
 impl Sentinel for u64 {
-    /// Frame indices are refused at `u64::MAX` (`Tracker::step`).
+    /// Frame indices are refused above `MAX_FRAME_INDEX` (`Tracker::step`).
     const NONE: Self = u64::MAX;
 }
 
@@ -180,9 +208,15 @@ impl Track {
 }
 
 /// Normalises an embedding to unit length (validated non-zero at the edge).
-pub(crate) fn unit(v: &[f32]) -> ThinVec<f32> {
-    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    v.iter().map(|x| x / norm).collect()
+fn norm(v: &[f32]) -> f32 {
+    v.iter().map(|x| x * x).sum::<f32>().sqrt()
+}
+
+/// `v / |v|`; `None` when the norm vanishes (a mixture of opposite unit
+/// vectors), which would divide by zero.
+pub(crate) fn unit(v: &[f32]) -> Option<ThinVec<f32>> {
+    let norm = norm(v);
+    (norm > 0.0 && norm.is_finite()).then(|| v.iter().map(|x| x / norm).collect())
 }
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ pub struct ErrorBody {
 
 impl From<&Error> for ErrorBody {
     fn from(e: &Error) -> Self {
-        Self { code: e.code_name().to_string(), message: e.to_string() }
+        Self { code: e.code_name().to_string(), message: e.wire_message() }
     }
 }
 
@@ -108,7 +108,6 @@ impl From<CreateSessionJson> for SessionSpec {
             settings: body.settings,
             input: body.input,
         }
-        .with_defaults()
     }
 }
 

@@ -21,7 +21,6 @@ pub fn spec_from_open(open: &pb::SessionOpen) -> SessionSpec {
             _ => InputKind::Detections,
         },
     }
-    .with_defaults()
 }
 
 pub fn frame_from_proto(frame: pb::Frame) -> Result<FrameInput> {
@@ -122,7 +121,7 @@ pub fn response_from_result(session_id: &str, r: &FrameResult) -> pb::TrackRespo
 pub fn response_from_error(session_id: &str, frame_index: u64, e: &Error) -> pb::TrackResponse {
     pb::TrackResponse {
         frame_index,
-        error: Some(pb::FrameError { code: e.code_name().to_string(), message: e.to_string() }),
+        error: Some(pb::FrameError { code: e.code_name().to_string(), message: e.wire_message() }),
         session_id: session_id.to_string(),
         ..Default::default()
     }
