@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test fmt-check clippy unit python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline serve
+.PHONY: all build test fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline serve
 
 all: build
 
@@ -10,7 +10,7 @@ build:
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
 # reference parity against the Python references).
-test: fmt-check clippy python-env ort-runtime unit
+test: fmt-check clippy python-env ort-runtime unit fuzz-smoke
 
 fmt-check:
 	$(CARGO) fmt --all -- --check
@@ -32,6 +32,26 @@ ort-runtime:
 
 unit:
 	$(CARGO) test --all-targets
+
+# Every fuzz target for a few seconds from its seeds and committed
+# regressions (coverage-guided, libFuzzer on the stable toolchain).
+fuzz-smoke:
+	bash tools/fuzz.sh 8
+
+# The long run: five minutes a target; grows fuzz/corpus/ (not committed).
+fuzz:
+	bash tools/fuzz.sh 300
+
+# 500 sessions x 20 detections at 2 frames/s each for 30 minutes, history on
+# (SQLite, 256 MB bound): errors, lost frames, RSS slope, p99, database size.
+soak: build
+	python3 tools/soak.py --sessions 500 --detections 20 --rate 2 --minutes 30 \
+	  --out docs/results/soak.json --markdown docs/results/soak.md
+
+# Three replicas on PostgreSQL: kill -9, PostgreSQL restarts, a partition
+# from the database, clock skew (docs/reliability.md).
+chaos: build python-env
+	.venv/bin/python tools/chaos.py --sessions 24 --frames 900 --rounds 3 --out docs/results/chaos.json
 
 # Criterion benchmarks of Tracker::step (reports under target/criterion).
 bench:

@@ -124,7 +124,7 @@ async fn no_accepted_input_makes_the_state_non_finite() {
     let at_bounds = || {
         vec![
             detection(-2048.0, -1024.0, 2048.0, 2048.0, Some(1e7)),
-            detection(4096.0, 2048.0, 1e-9, 1e-9, Some(0.0)),
+            detection(4096.0, 2048.0, 1e-3, 1e-3, Some(0.0)),
             detection(2000.0, 500.0, 100.0, 200.0, Some(3.0)),
         ]
     };

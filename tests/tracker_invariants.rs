@@ -8,7 +8,8 @@
 
 use cylindtrack::geometry::{BBox, ErpFrame};
 use cylindtrack::tracker::{
-    Detection, MAX_DEPTH, MAX_EGO_YAW, MAX_EMBEDDING_VALUE, MAX_FRAME_INDEX, Preset, Tracker, TrackerConfig,
+    Detection, MAX_DEPTH, MAX_EGO_YAW, MAX_EMBEDDING_VALUE, MAX_FRAME_INDEX, MIN_BOX_SIDE, Preset, Tracker,
+    TrackerConfig,
 };
 use proptest::prelude::*;
 
@@ -40,8 +41,8 @@ fn detection() -> impl Strategy<Value = Detection> {
     (
         edgy(-W, 2.0 * W),
         edgy(-H, 2.0 * H),
-        edgy(1e-9, W),
-        edgy(1e-9, 2.0 * H),
+        edgy(MIN_BOX_SIDE, W),
+        edgy(MIN_BOX_SIDE, 2.0 * H),
         edgy(0.0, 1.0),
         prop::option::of(edgy(0.0, MAX_DEPTH)),
         embedding(),
@@ -151,6 +152,8 @@ fn each_bound_refuses_the_first_value_past_it() {
         (Detection { bbox: BBox::new(10.0, past(2.0 * H), 40.0, 100.0), ..base.clone() }, "y"),
         (Detection { bbox: BBox::new(10.0, 10.0, past(W), 100.0), ..base.clone() }, "w"),
         (Detection { bbox: BBox::new(10.0, 10.0, 40.0, past(2.0 * H)), ..base.clone() }, "h"),
+        (Detection { bbox: BBox::new(10.0, 10.0, 40.0, MIN_BOX_SIDE * 0.999), ..base.clone() }, "h"),
+        (Detection { bbox: BBox::new(10.0, 10.0, 1.3654545572098e-312, 10.0), ..base.clone() }, "w"),
         (base.clone().with_depth(past(MAX_DEPTH)), "depth"),
         (base.clone().with_depth(-1e-9), "depth"),
         (Detection { embedding: Some(vec![MAX_EMBEDDING_VALUE * 1.01]), ..base.clone() }, "embedding"),

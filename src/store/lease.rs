@@ -173,12 +173,11 @@ impl Store {
                 Some(r) => {
                     let frame: i64 = r.try_get("frame").map_err(db_err("claim"))?;
                     let state: String = r.try_get("state").map_err(db_err("claim"))?;
-                    let checkpoint: Checkpoint = serde_json::from_str(&state).map_err(|e| {
+                    let checkpoint = Checkpoint::decode(state.as_bytes()).map_err(|e| {
                         Error::Internal(format!(
-                            "checkpoint {frame} of session {:?} is unreadable ({}); close it with purge \
+                            "checkpoint {frame} of session {:?} is unreadable ({e}); close it with purge \
                              (DELETE ?purge=true or CloseSession with purge) to reuse the id",
-                            key.id,
-                            crate::error::in_api_terms(&e.to_string())
+                            key.id
                         ))
                     })?;
                     Some((frame as u64, checkpoint))

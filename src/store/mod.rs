@@ -72,6 +72,15 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
+    /// A stored checkpoint, read and checked ([`Tracker::check_restored`]).
+    pub fn decode(stored: &[u8]) -> Result<Checkpoint> {
+        let checkpoint: Checkpoint = serde_json::from_slice(stored).map_err(|e| {
+            crate::Error::invalid("checkpoint", crate::error::truncate(crate::error::in_api_terms(&e.to_string()), 256))
+        })?;
+        checkpoint.tracker.check_restored()?;
+        Ok(checkpoint)
+    }
+
     /// The stored form, written from borrowed parts so that the frame path
     /// does not clone the tracker.
     pub fn encode(tracker: &Tracker, frames: u64, last_tracker_us: u64) -> Result<String> {

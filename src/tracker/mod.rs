@@ -8,7 +8,8 @@ mod track;
 
 pub use config::{AblationRow, DepthMode, MotionModel, Preset, TrackerConfig, ablation_rows};
 pub use track::{
-    Compact, Detection, MAX_DEPTH, MAX_EMBEDDING_LEN, MAX_EMBEDDING_VALUE, Sentinel, Track, TrackDepth, TrackState,
+    Compact, Detection, MAX_DEPTH, MAX_EMBEDDING_LEN, MAX_EMBEDDING_VALUE, MIN_BOX_SIDE, Sentinel, Track, TrackDepth,
+    TrackState,
 };
 
 /// The highest frame index: every accepted index fits the stores' signed
@@ -156,6 +157,43 @@ impl Tracker {
             self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
         );
         Some(StepOutput { frame, tracks, removed: self.last_removed.clone() })
+    }
+
+    /// Checks a state read back from storage against what `new` and `step`
+    /// guarantee (the geometry, the frame rate, the settings, finite filter
+    /// states, one embedding length), so that a damaged or foreign
+    /// checkpoint is refused as unreadable instead of restored into a
+    /// session that answers NaN or panics later.
+    pub fn check_restored(&self) -> Result<()> {
+        ErpFrame::new(self.frame.width, self.frame.height)?;
+        Tracker::new(self.config.clone(), self.frame, self.fps)?;
+        if self.last_frame.is_some_and(|f| f > MAX_FRAME_INDEX) {
+            return Err(Error::invalid("last_frame", "is above the highest frame index"));
+        }
+        for t in self.tracks() {
+            let finite = t.motion.mean.iter().chain(t.motion.covariance_blocks.iter()).all(|v| v.is_finite())
+                && t.score.is_finite()
+                && t.depth.as_ref().is_none_or(|d| {
+                    d.observed.is_finite()
+                        && d.filter.mean.iter().chain(d.filter.covariance_upper.iter()).all(|v| v.is_finite())
+                });
+            if !finite {
+                return Err(Error::invalid(format!("track {}", t.id), "holds a number that is not finite"));
+            }
+            if let Some(e) = &t.embedding
+                && (Some(e.len()) != self.embedding_dim || e.iter().any(|v| !v.is_finite()))
+            {
+                return Err(Error::invalid(format!("track {}", t.id), "has an embedding of another length"));
+            }
+            let within = match self.last_frame {
+                Some(f) => t.start_frame <= t.last_frame && t.last_frame <= f,
+                None => false,
+            };
+            if t.id >= self.next_id || !within {
+                return Err(Error::invalid(format!("track {}", t.id), "does not fit the tracker's counters"));
+            }
+        }
+        Ok(())
     }
 
     /// Releases spare capacity (for sessions that sit idle).

@@ -47,11 +47,14 @@ impl Detection {
                 return Err(Error::invalid(field(name), format!("must be in [{low}, {high}], got {v}")));
             }
         }
-        if !(b.w.is_finite() && b.w > 0.0 && b.w <= width) {
-            return Err(Error::invalid(field("w"), format!("must be in (0, {width}], got {}", b.w)));
+        if !(b.w.is_finite() && (MIN_BOX_SIDE..=width).contains(&b.w)) {
+            return Err(Error::invalid(field("w"), format!("must be in [{MIN_BOX_SIDE}, {width}], got {}", b.w)));
         }
-        if !(b.h.is_finite() && b.h > 0.0 && b.h <= 2.0 * height) {
-            return Err(Error::invalid(field("h"), format!("must be in (0, {}], got {}", 2.0 * height, b.h)));
+        if !(b.h.is_finite() && (MIN_BOX_SIDE..=2.0 * height).contains(&b.h)) {
+            return Err(Error::invalid(
+                field("h"),
+                format!("must be in [{MIN_BOX_SIDE}, {}], got {}", 2.0 * height, b.h),
+            ));
         }
         if !(self.score.is_finite() && (0.0..=1.0).contains(&self.score)) {
             return Err(Error::invalid(field("score"), format!("must be in [0, 1], got {}", self.score)));
@@ -84,6 +87,10 @@ impl Detection {
         Ok(())
     }
 }
+
+/// The smallest box side, pixels: the aspect ratio `w / h` stays finite
+/// (a subnormal height made it infinite).
+pub const MIN_BOX_SIDE: f64 = 1e-3;
 
 /// The largest depth a detection may carry, on the detector's scale (a
 /// kilometre in millimetres, with room to spare).
