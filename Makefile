@@ -51,7 +51,7 @@ soak: build
 # Three replicas on PostgreSQL: kill -9, PostgreSQL restarts, a partition
 # from the database, clock skew (docs/reliability.md).
 chaos: build python-env
-	.venv/bin/python tools/chaos.py --sessions 24 --frames 900 --rounds 3 --out docs/results/chaos.json
+	.venv/bin/python tools/chaos.py --sessions 24 --rounds 3 --out docs/results/chaos.json
 
 # Criterion benchmarks of Tracker::step (reports under target/criterion).
 bench:

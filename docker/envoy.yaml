@@ -27,6 +27,20 @@ static_resources:
                             timeout: 0s
                             hash_policy:
                               - header: { header_name: x-session-id }
+                            # A session another replica holds (UNAVAILABLE,
+                            # naming the owner: after a replica came back,
+                            # the ring sends its sessions home while the
+                            # replica that took them over still holds them)
+                            # or a replica that is gone: retry on the next
+                            # hosts of the ring (tools/chaos.py routes so).
+                            retry_policy:
+                              retry_on: "unavailable,reset,connect-failure"
+                              num_retries: 2
+                              retry_host_predicate:
+                                - name: envoy.retry_host_predicates.previous_hosts
+                                  typed_config:
+                                    "@type": type.googleapis.com/envoy.extensions.retry.host.previous_hosts.v3.PreviousHostsPredicate
+                              host_selection_retry_max_attempts: 3
                 http_filters:
                   - name: envoy.filters.http.router
                     typed_config:

@@ -1,6 +1,6 @@
 //! The doors under slow and hostile clients: slowloris sockets and idle
 //! connections are closed, a body declared over the limit is refused before
-//! it is sent, large bodies are read a few at a time, a request that dribbles
+//! it is sent, large bodies in flight are bounded in bytes, a request that dribbles
 //! its body times out, HTTP/2 streams per connection are capped, and at the
 //! descriptor limit the accept loop waits instead of spinning.
 
@@ -17,8 +17,8 @@ fn config() -> ServiceConfig {
     c.limits.header_read_timeout_secs = 1.0;
     c.limits.idle_timeout_secs = 2.0;
     c.limits.request_timeout_secs = 1.5;
-    c.limits.max_large_bodies = 2;
     c.limits.max_message_bytes = 8 << 20;
+    c.limits.max_body_bytes_in_flight = 8 << 20;
     c
 }
 
@@ -92,7 +92,8 @@ async fn bodies_are_bounded_before_they_are_read() {
     assert!(answer.starts_with("HTTP/1.1 413"), "{answer}");
     assert!(answer.contains("limits.max_message_bytes") && answer.contains("RESOURCE_EXHAUSTED"), "{answer}");
 
-    // Two large bodies being read; a third is refused at once.
+    // Two 4 MiB bodies being read fill the 8 MiB budget; a third is refused
+    // at once.
     let mut reading = Vec::new();
     for _ in 0..2 {
         let mut s = post_head(&server, 4 << 20).await;
@@ -102,13 +103,13 @@ async fn bodies_are_bounded_before_they_are_read() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     let mut third = post_head(&server, 4 << 20).await;
     let (answer, _) = until_closed(&mut third, Duration::from_secs(1)).await;
-    assert!(answer.starts_with("HTTP/1.1 429") && answer.contains("limits.max_large_bodies"), "{answer}");
+    assert!(answer.starts_with("HTTP/1.1 429") && answer.contains("limits.max_body_bytes_in_flight"), "{answer}");
     // The two that dribble their bodies run out of request time.
     for s in &mut reading {
         let (answer, _) = until_closed(s, Duration::from_secs(10)).await;
         assert!(answer.starts_with("HTTP/1.1 408") && answer.contains("limits.request_timeout_secs"), "{answer}");
     }
-    // Their permits are back: a small and a large body go through.
+    // Their room is back: a small and a large body go through.
     let mut s = TcpStream::connect(server.http_addr).await.unwrap();
     let body = r#"{"session_id":"x","width":2048,"height":1024}"#;
     let req = format!(
@@ -120,7 +121,7 @@ async fn bodies_are_bounded_before_they_are_read() {
     let mut s = post_head(&server, 2 << 20).await;
     s.write_all(&vec![0u8; 2 << 20]).await.unwrap();
     let (answer, _) = until_closed(&mut s, Duration::from_secs(10)).await;
-    assert!(answer.contains("detector") && !answer.contains("limits.max_large_bodies"), "{answer}");
+    assert!(answer.contains("detector") && !answer.contains("limits.max_body_bytes_in_flight"), "{answer}");
     server.shutdown().await.unwrap();
 }
 

@@ -22,7 +22,7 @@ and checks, per scenario and at the end:
   - how long a takeover took (kill to the first answer from another
     replica).
 
-  tools/chaos.py --sessions 24 --frames 600 --rounds 2 [--out FILE]
+  tools/chaos.py --sessions 24 --rounds 3 [--out FILE]
 
 Needs PostgreSQL on 127.0.0.1:5432 (trust), gcc (the clock shim), and the
 gRPC stubs' packages (.venv: grpcio, grpcio-tools, protobuf).
@@ -36,7 +36,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 p = argparse.ArgumentParser()
 p.add_argument("--sessions", type=int, default=24)
-p.add_argument("--frames", type=int, default=600, help="frames per session")
+p.add_argument("--frames", type=int, default=None,
+               help="frames per session (default: enough to outlast every scenario)")
 p.add_argument("--rate", type=float, default=20.0, help="frames/s per session")
 p.add_argument("--rounds", type=int, default=2, help="times each scenario is tried")
 p.add_argument("--lease", type=float, default=3.0, help="store.lease_secs")
@@ -45,6 +46,10 @@ p.add_argument("--bin", default=str(ROOT / "target/release/cylindtrack"))
 p.add_argument("--out", default=None)
 a = p.parse_args()
 SKEW = a.lease / 4 if a.skew is None else a.skew
+if a.frames is None:
+    # The steady phase, then per round: kill (5 leases), PostgreSQL restart
+    # (7.1), partition (8), with a margin.
+    a.frames = int(a.rate * (max(10.0, a.lease * 4) + a.rounds * 20.1 * a.lease + 30))
 
 work = Path(tempfile.mkdtemp(prefix="chaos-"))
 gen = work / "gen"
@@ -260,6 +265,10 @@ class Session(threading.Thread):
                 requests.put(pb.TrackRequest(open=pb.SessionOpen(session_id=self.id)))
                 responses = stub.Track(iter(requests.get, None), metadata=meta)
                 for f in range(start, a.frames + 1):
+                    if not r.alive:
+                        # Ejected by the router: its streams are cut.
+                        responses.cancel()
+                        raise RuntimeError("ejected")
                     requests.put(pb.TrackRequest(frame=pb.Frame(frame_index=f,
                                                                 detections=pb.Detections(items=detections(self.id, f)))))
                     resp = next(responses)
@@ -316,11 +325,24 @@ def takeover_time(victim, since):
                 waits.append(after[0] - since)
     return (max(waits) if waits else None), len(victims)
 
+def log_count(text_of):
+    return sum((work / f"replica-{i}.log").read_text(errors="replace").count(text_of) for i in range(3))
+
+def busiest(candidates):
+    """The replica that owns the most sessions now (the one whose failure
+    moves the most)."""
+    held = list(owners().values())
+    return max(candidates, key=lambda r: held.count(f"r{r.index}"))
+
 results = {"kill": [], "pg-restart": [], "partition": []}
-time.sleep(3)
+# A steady phase first: replica 2's clock runs SKEW ahead; within the bound
+# no live owner loses a session to it.
+time.sleep(max(10.0, a.lease * 4))
+steady = {"seconds": max(10.0, a.lease * 4), "takeovers": log_count("session_takeover"),
+          "fenced": log_count("lease lost to another replica")}
 for round_ in range(a.rounds):
-    # kill -9 of an owner under load, restarted after a lease.
-    victim = replicas[round_ % 2]
+    # kill -9 of an owner under load, restarted after three leases.
+    victim = busiest(replicas)
     t0 = time.time()
     victim.kill()
     note("kill", replica=victim.index)
@@ -331,7 +353,7 @@ for round_ in range(a.rounds):
     time.sleep(a.lease * 2)
 
     # PostgreSQL restarted during the takeover of a killed replica's sessions.
-    victim = replicas[(round_ + 1) % 2]
+    victim = busiest(replicas)
     t0 = time.time()
     victim.kill()
     time.sleep(a.lease * 1.1)
@@ -344,8 +366,8 @@ for round_ in range(a.rounds):
     time.sleep(a.lease * 2)
 
     # A replica partitioned from the database while its clients stay, then
-    # ejected by the router (as its /readyz goes degraded), then healed.
-    victim = replicas[round_ % 2]
+    # ejected by the router (its /readyz says degraded), then healed.
+    victim = busiest(replicas)
     t0 = time.time()
     victim.proxy.partition()
     note("partition", replica=victim.index)
@@ -399,12 +421,16 @@ report = {
     "sessions_with_incomplete_history": incomplete,
     "epoch_decreases_in_history": owned_twice,
     "fenced_leases_logged": fenced, "takeovers_logged": takeovers,
+    "steady_phase_with_skew": steady,
     "scenarios": results,
 }
 print(json.dumps(report, indent=1))
 if a.out:
     Path(a.out).write_text(json.dumps(report, indent=1) + "\n")
-shutil.rmtree(work, ignore_errors=True)
+if not os.environ.get("CHAOS_KEEP"):
+    shutil.rmtree(work, ignore_errors=True)
+else:
+    print(f"kept {work}", file=sys.stderr)
 ok = (report["frames_lost"] == 0 and incomplete == 0 and owned_twice == 0
-      and report["finished_sessions"] == a.sessions)
+      and report["finished_sessions"] == a.sessions and steady["takeovers"] == 0 and steady["fenced"] == 0)
 sys.exit(0 if ok else 1)

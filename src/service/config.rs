@@ -64,9 +64,10 @@ pub struct Limits {
     pub max_concurrent_streams: u32,
     /// An HTTP request, body included, must be answered within this.
     pub request_timeout_secs: f64,
-    /// HTTP bodies over 1 MiB (or of undeclared length) read at once; one
-    /// more is refused with 429 until one is done.
-    pub max_large_bodies: usize,
+    /// Bytes of request bodies (HTTP) and messages (gRPC) over 64 KiB being
+    /// received at once, together; one that does not fit is refused with 429
+    /// / RESOURCE_EXHAUSTED. At least `max_message_bytes`.
+    pub max_body_bytes_in_flight: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,7 +121,7 @@ impl Default for Limits {
             keepalive_timeout_secs: 20.0,
             max_concurrent_streams: 1024,
             request_timeout_secs: 60.0,
-            max_large_bodies: 8,
+            max_body_bytes_in_flight: 256 * 1024 * 1024,
         }
     }
 }
@@ -197,11 +198,18 @@ impl ServiceConfig {
             ("limits.max_inflight_frames", l.max_inflight_frames),
             ("limits.stream_buffer", l.stream_buffer),
             ("limits.max_concurrent_streams", l.max_concurrent_streams as usize),
-            ("limits.max_large_bodies", l.max_large_bodies),
+            ("limits.max_body_bytes_in_flight", l.max_body_bytes_in_flight),
         ] {
             if v == 0 {
                 return Err(Error::Config(format!("{name} must be at least 1")));
             }
+        }
+        if l.max_body_bytes_in_flight < l.max_message_bytes {
+            return Err(Error::Config(format!(
+                "limits.max_body_bytes_in_flight ({}) must be at least limits.max_message_bytes ({}), or no \
+                 message of the largest size could ever be received",
+                l.max_body_bytes_in_flight, l.max_message_bytes
+            )));
         }
         for (name, v) in [
             ("sessions.idle_timeout_secs", self.sessions.idle_timeout_secs),

@@ -14,11 +14,13 @@
 //!   included, within `limits.request_timeout_secs`.
 //! - HTTP/2, both doors: keepalive pings, and at most
 //!   `limits.max_concurrent_streams` streams per connection.
-//! - Bodies (HTTP door): a declared length over `limits.max_message_bytes`
-//!   is refused before a byte of the body is read, and at most
-//!   `limits.max_large_bodies` bodies over [`LARGE_BODY_BYTES`] (or of
-//!   undeclared length) are read at once, so that memory stays bounded by the
-//!   limits rather than by how many clients send large bodies.
+//! - Bodies: a declared length over `limits.max_message_bytes` is refused
+//!   before a byte of the body is read (HTTP), and the bodies (HTTP, by
+//!   declared length) and messages (gRPC, by length prefix) over
+//!   [`SMALL_BODY_BYTES`] being received at once may hold at most
+//!   `limits.max_body_bytes_in_flight` together; one that does not fit is
+//!   refused at once (429 / RESOURCE_EXHAUSTED), so that memory is bounded by
+//!   the limits rather than by how many clients send large bodies.
 
 use super::config::Limits;
 use super::tls::{PeerSubjects, Tls, certificate_subjects};
@@ -40,9 +42,40 @@ use tokio_rustls::server::TlsStream;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, warn};
 
-/// A body larger than this (declared, or of undeclared length) takes one of
-/// `limits.max_large_bodies` permits while it is read and handled.
-pub const LARGE_BODY_BYTES: u64 = 1 << 20;
+/// Bodies and messages up to this size (frames of detections) are not
+/// counted against `limits.max_body_bytes_in_flight`; larger ones hold their
+/// size of it, in units of this size, while they are received.
+pub const SMALL_BODY_BYTES: u64 = 64 << 10;
+
+/// The budget of bodies in flight, in units of [`SMALL_BODY_BYTES`].
+#[derive(Clone)]
+pub struct BodyBudget {
+    units: Arc<Semaphore>,
+    max_bytes: usize,
+}
+
+impl BodyBudget {
+    fn new(max_bytes: usize) -> Self {
+        let units = (max_bytes as u64 / SMALL_BODY_BYTES).min(u64::from(u32::MAX)) as usize;
+        Self { units: Arc::new(Semaphore::new(units.max(1))), max_bytes }
+    }
+
+    /// Room for a body of `bytes`, held until the permit drops; `None` when
+    /// the bodies in flight leave no room (or `bytes` is small: no permit).
+    fn reserve(&self, bytes: u64) -> Result<Option<tokio::sync::OwnedSemaphorePermit>, Error> {
+        if bytes <= SMALL_BODY_BYTES {
+            return Ok(None);
+        }
+        let units = bytes.div_ceil(SMALL_BODY_BYTES).min(u64::from(u32::MAX)) as u32;
+        self.units.clone().try_acquire_many_owned(units).map(Some).map_err(|_| {
+            Error::ResourceExhausted(format!(
+                "a body of {bytes} bytes does not fit limits.max_body_bytes_in_flight ({} bytes) beside the \
+                 bodies being received; retry",
+                self.max_bytes
+            ))
+        })
+    }
+}
 
 /// An accepted TCP connection with its idle timeouts.
 pub struct Conn {
@@ -233,14 +266,14 @@ pub async fn serve_http<IO: HttpIo>(
 }
 
 /// The HTTP door's request limits, as an axum middleware: a declared length
-/// over the message limit is refused at once, a large body waits for no
-/// one (it is refused while `limits.max_large_bodies` are being read), and
-/// every request, body included, has `limits.request_timeout_secs`.
+/// over the message limit is refused at once, a large body must fit the
+/// budget of bodies in flight (refused at once when it does not: nothing
+/// waits holding a connection), and every request, body included, has
+/// `limits.request_timeout_secs`.
 #[derive(Clone)]
 pub struct BodyLimits {
     max_message_bytes: u64,
-    large_bodies: Arc<Semaphore>,
-    max_large_bodies: usize,
+    budget: BodyBudget,
     request_timeout: Duration,
 }
 
@@ -248,8 +281,7 @@ impl BodyLimits {
     pub fn new(limits: &Limits) -> Self {
         Self {
             max_message_bytes: limits.max_message_bytes as u64,
-            large_bodies: Arc::new(Semaphore::new(limits.max_large_bodies)),
-            max_large_bodies: limits.max_large_bodies,
+            budget: BodyBudget::new(limits.max_body_bytes_in_flight),
             request_timeout: secs(limits.request_timeout_secs),
         }
     }
@@ -273,20 +305,11 @@ impl BodyLimits {
             )))
             .into_response();
         }
-        let large = has_body && hint.upper().is_none_or(|n| n > LARGE_BODY_BYTES);
-        let _permit = if large {
-            match limits.large_bodies.clone().try_acquire_owned() {
-                Ok(permit) => Some(permit),
-                Err(_) => {
-                    return super::http::ApiError::from(Error::ResourceExhausted(format!(
-                        "limits.max_large_bodies ({}) bodies over {LARGE_BODY_BYTES} bytes are being read; retry",
-                        limits.max_large_bodies
-                    )))
-                    .into_response();
-                }
-            }
-        } else {
-            None
+        // A body of undeclared length may grow to the message limit.
+        let size = if has_body { hint.upper().unwrap_or(limits.max_message_bytes) } else { 0 };
+        let _room = match limits.budget.reserve(size) {
+            Ok(room) => room,
+            Err(e) => return super::http::ApiError::from(e).into_response(),
         };
         match tokio::time::timeout(limits.request_timeout, next.run(request)).await {
             Ok(response) => response,
@@ -296,5 +319,187 @@ impl BodyLimits {
             )))
             .into_response(),
         }
+    }
+}
+
+/// The gRPC door's share of the budget of bodies in flight: a message whose
+/// length prefix declares more than [`SMALL_BODY_BYTES`] holds its size of
+/// the same budget as the HTTP bodies while its bytes arrive, or is refused
+/// with RESOURCE_EXHAUSTED naming `limits.max_body_bytes_in_flight`. tonic
+/// buffers each message whole before decoding it, so without this,
+/// concurrent large messages on many streams add up without bound.
+#[derive(Clone)]
+pub struct MessageGateLayer {
+    budget: BodyBudget,
+}
+
+impl MessageGateLayer {
+    pub fn new(limits: &BodyLimits) -> Self {
+        Self { budget: limits.budget.clone() }
+    }
+}
+
+impl<S> tower::Layer<S> for MessageGateLayer {
+    type Service = MessageGate<S>;
+
+    fn layer(&self, inner: S) -> MessageGate<S> {
+        MessageGate { inner, layer: self.clone() }
+    }
+}
+
+#[derive(Clone)]
+pub struct MessageGate<S> {
+    inner: S,
+    layer: MessageGateLayer,
+}
+
+impl<S> tower::Service<http::Request<tonic::body::Body>> for MessageGate<S>
+where
+    S: tower::Service<http::Request<tonic::body::Body>>,
+{
+    type Response = S::Response;
+    type Error = S::Error;
+    type Future = S::Future;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, request: http::Request<tonic::body::Body>) -> Self::Future {
+        let layer = self.layer.clone();
+        self.inner.call(request.map(|body| {
+            tonic::body::Body::new(GatedBody { body, frames: MessageFrames::default(), permit: None, layer })
+        }))
+    }
+}
+
+/// Where the byte stream of gRPC messages stands: inside a message's
+/// 5-byte prefix, or `remaining` bytes into its payload.
+#[derive(Default)]
+struct MessageFrames {
+    prefix: [u8; 5],
+    have: usize,
+    remaining: u64,
+}
+
+pin_project_lite::pin_project! {
+    struct GatedBody {
+        #[pin]
+        body: tonic::body::Body,
+        frames: MessageFrames,
+        permit: Option<tokio::sync::OwnedSemaphorePermit>,
+        layer: MessageGateLayer,
+    }
+}
+
+impl http_body::Body for GatedBody {
+    type Data = bytes::Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        let this = self.project();
+        let polled = match this.body.poll_frame(cx) {
+            Poll::Ready(Some(Ok(frame))) => frame,
+            Poll::Ready(Some(Err(e))) => return Poll::Ready(Some(Err(e))),
+            Poll::Ready(None) => return Poll::Ready(None),
+            Poll::Pending => return Poll::Pending,
+        };
+        if let Some(data) = polled.data_ref() {
+            let mut rest = &data[..];
+            let frames = this.frames;
+            while !rest.is_empty() {
+                if frames.remaining > 0 {
+                    let n = (frames.remaining as usize).min(rest.len());
+                    frames.remaining -= n as u64;
+                    rest = &rest[n..];
+                    if frames.remaining == 0 {
+                        *this.permit = None;
+                    }
+                    continue;
+                }
+                let n = (5 - frames.have).min(rest.len());
+                frames.prefix[frames.have..frames.have + n].copy_from_slice(&rest[..n]);
+                frames.have += n;
+                rest = &rest[n..];
+                if frames.have < 5 {
+                    break;
+                }
+                frames.have = 0;
+                let length =
+                    u32::from_be_bytes([frames.prefix[1], frames.prefix[2], frames.prefix[3], frames.prefix[4]]);
+                frames.remaining = u64::from(length);
+                match this.layer.budget.reserve(frames.remaining) {
+                    Ok(room) => *this.permit = room,
+                    Err(e) => return Poll::Ready(Some(Err(tonic::Status::resource_exhausted(e.to_string())))),
+                }
+            }
+        }
+        Poll::Ready(Some(Ok(polled)))
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use http_body_util::BodyExt;
+
+    fn message(len: usize) -> Vec<u8> {
+        let mut m = vec![0u8];
+        m.extend((len as u32).to_be_bytes());
+        m.extend(std::iter::repeat_n(7u8, len));
+        m
+    }
+
+    /// A gated body over `chunks`, and the budget's units it draws from.
+    fn gated(chunks: Vec<Vec<u8>>, budget_bytes: usize) -> (GatedBody, Arc<Semaphore>) {
+        let budget = BodyBudget::new(budget_bytes);
+        let units = budget.units.clone();
+        let stream = tokio_stream::iter(chunks.into_iter().map(|c| Ok::<_, std::io::Error>(bytes::Bytes::from(c))));
+        let body = tonic::body::Body::new(axum::body::Body::from_stream(stream));
+        (GatedBody { body, frames: MessageFrames::default(), permit: None, layer: MessageGateLayer { budget } }, units)
+    }
+
+    #[tokio::test]
+    async fn a_large_message_holds_its_size_of_the_budget_while_its_bytes_arrive() {
+        let big = message(1 << 20);
+        // The prefix split across chunks, the payload in three.
+        let mut chunks = vec![big[..3].to_vec(), big[3..1000].to_vec()];
+        chunks.push(big[1000..500_000].to_vec());
+        chunks.push(big[500_000..].to_vec());
+        chunks.push(message(10));
+        let (mut body, units) = gated(chunks, 4 << 20);
+        let all = units.available_permits();
+        assert_eq!(all, 64, "4 MiB in 64 KiB units");
+        body.frame().await.unwrap().unwrap();
+        assert_eq!(units.available_permits(), all, "only 3 prefix bytes seen");
+        body.frame().await.unwrap().unwrap();
+        assert_eq!(units.available_permits(), all - 16, "the prefix declares 1 MiB");
+        body.frame().await.unwrap().unwrap();
+        assert_eq!(units.available_permits(), all - 16);
+        body.frame().await.unwrap().unwrap();
+        assert_eq!(units.available_permits(), all, "released once the message is through");
+        body.frame().await.unwrap().unwrap();
+        assert_eq!(units.available_permits(), all, "a small message takes none");
+        assert!(body.frame().await.is_none());
+    }
+
+    #[tokio::test]
+    async fn a_message_that_does_not_fit_the_budget_is_refused_naming_it() {
+        let (mut body, units) = gated(vec![message(3 << 20)], 4 << 20);
+        let _held = units.clone().try_acquire_many_owned(32).unwrap();
+        let e = body.frame().await.unwrap().unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("limits.max_body_bytes_in_flight"), "{e:?}");
     }
 }

@@ -65,6 +65,8 @@ impl GrpcService {
 /// status (a client that went away).
 pub(super) fn unreadable_request(status: &Status, max_message_bytes: usize) -> Option<Status> {
     match status.code() {
+        // The door's own refusal of a large message (`doors::MessageGate`).
+        tonic::Code::ResourceExhausted => Some(status.clone()),
         tonic::Code::OutOfRange if status.message().contains("too large") => Some(Status::resource_exhausted(format!(
             "a request message is larger than limits.max_message_bytes ({max_message_bytes} bytes)"
         ))),

@@ -29,6 +29,8 @@ use utoipa_axum::routes;
 #[derive(Clone)]
 pub struct HttpState {
     pub manager: Arc<SessionManager>,
+    /// The body limits, whose large-body permits the gRPC door shares.
+    pub body_limits: super::doors::BodyLimits,
     /// True once both listeners are bound and serving.
     pub ready: Arc<AtomicBool>,
     pub auth: Arc<super::auth::Authenticator>,
@@ -136,6 +138,7 @@ struct ApiDoc;
 pub fn router(state: HttpState) -> axum::Router {
     let manager = state.manager.clone();
     let auth = state.auth.clone();
+    let body_limits = state.body_limits.clone();
     // axum's 2 MB default would refuse raw RGB8 panoramas
     let body_limit = axum::extract::DefaultBodyLimit::max(manager.config().limits.max_message_bytes);
     let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
@@ -162,10 +165,7 @@ pub fn router(state: HttpState) -> axum::Router {
             ApiError(Error::MethodNotAllowed(format!("{} does not take {method}", uri.path())))
         })
         .layer(body_limit)
-        .layer(axum::middleware::from_fn_with_state(
-            super::doors::BodyLimits::new(&manager.config().limits),
-            super::doors::BodyLimits::check,
-        ))
+        .layer(axum::middleware::from_fn_with_state(body_limits, super::doors::BodyLimits::check))
         .layer(RequestLayer::new(
             Door::Http,
             manager.metrics().clone(),
@@ -416,7 +416,8 @@ async fn post_image(
         ego_yaw: query.ego_yaw,
         payload: FramePayload::Image(ImageInput {
             format,
-            data: body.to_vec(),
+            // Bytes to Vec without a copy when, as here, it is the only owner.
+            data: body.into(),
             width: query.width,
             height: query.height,
         }),

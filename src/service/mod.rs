@@ -92,17 +92,24 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
             .max_encoding_message_size(limit);
 
     let l = &config.limits;
+    let body_limits = doors::BodyLimits::new(l);
     let router = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs_f64(l.keepalive_interval_secs)))
         .http2_keepalive_timeout(Some(Duration::from_secs_f64(l.keepalive_timeout_secs)))
         .max_concurrent_streams(Some(l.max_concurrent_streams))
         .layer(layers::RequestLayer::new(layers::Door::Grpc, metrics.clone(), auth.clone(), limit))
+        .layer(doors::MessageGateLayer::new(&body_limits))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(tracking);
     let ready = Arc::new(AtomicBool::new(false));
-    let app = http::router(http::HttpState { manager: manager.clone(), ready: ready.clone(), auth: auth.clone() });
+    let app = http::router(http::HttpState {
+        manager: manager.clone(),
+        body_limits: body_limits.clone(),
+        ready: ready.clone(),
+        auth: auth.clone(),
+    });
     let stop = || stop_listeners.clone().cancelled_owned();
     let grpc_accepted = doors::accept(grpc_listener, l, stop_listeners.clone());
     let http_accepted = doors::accept(http_listener, l, stop_listeners.clone());
