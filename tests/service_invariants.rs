@@ -138,12 +138,20 @@ async fn no_accepted_input_makes_the_state_non_finite() {
         assert_eq!(status, 200, "the last frame again is a replay: {v}");
         assert_finite_tracks(&v);
     }
-    // The top index is stored like any other.
-    let (status, history) = http(&server, "GET", &format!("/v1/sessions/edge/tracks?from_frame={}", top - 1), "").await;
-    assert_eq!(status, 200, "{history}");
-    let stored: Vec<u64> =
-        history["frames"].as_array().unwrap().iter().map(|f| f["frame_index"].as_u64().unwrap()).collect();
-    assert_eq!(stored, [top - 1, top], "{history}");
+    // The top index is stored like any other (the writer commits in the
+    // background: wait for it).
+    let mut stored: Vec<u64> = Vec::new();
+    for _ in 0..100 {
+        let path = format!("/v1/sessions/edge/tracks?from_frame={}", top - 1);
+        let (status, history) = http(&server, "GET", &path, "").await;
+        assert_eq!(status, 200, "{history}");
+        stored = history["frames"].as_array().unwrap().iter().map(|f| f["frame_index"].as_u64().unwrap()).collect();
+        if stored.len() == 2 {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_eq!(stored, [top - 1, top]);
     server.shutdown().await.unwrap();
 
     // Resumed from its checkpoint at the top index, it answers a replay.

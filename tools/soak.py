@@ -24,6 +24,7 @@ p.add_argument("--minutes", type=float, default=30.0)
 p.add_argument("--warmup-minutes", type=float, default=5.0)
 p.add_argument("--interval", type=float, default=15.0)
 p.add_argument("--history-max-bytes", type=int, default=256_000_000)
+p.add_argument("--history", default="all", choices=["all", "none"], help="store.history")
 p.add_argument("--bin", default="./target/release/cylindtrack")
 p.add_argument("--out", default=None, help="write the JSON report here")
 p.add_argument("--markdown", default=None, help="write a markdown summary here")
@@ -32,7 +33,7 @@ a = p.parse_args()
 work = tempfile.mkdtemp(prefix="soak-")
 db = f"{work}/soak.db"
 env = dict(os.environ,
-           CYLINDTRACK__STORE__URL=f"sqlite://{db}", CYLINDTRACK__STORE__HISTORY="all",
+           CYLINDTRACK__STORE__URL=f"sqlite://{db}", CYLINDTRACK__STORE__HISTORY=a.history,
            CYLINDTRACK__STORE__HISTORY_MAX_BYTES=str(a.history_max_bytes),
            CYLINDTRACK__LIMITS__MAX_SESSIONS=str(max(20000, a.sessions * 2)),
            CYLINDTRACK__LOG__LEVEL="warn", CYLINDTRACK__DETECTOR__MODEL="")
@@ -127,7 +128,7 @@ def slope(points):
     return sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx if sxx else None
 p99s = [s["p99_ms"] for s in samples if s.get("p99_ms") is not None]
 report = {
-    "sessions": a.sessions, "detections": a.detections, "rate_per_session": a.rate, "minutes": a.minutes,
+    "history": a.history, "sessions": a.sessions, "detections": a.detections, "rate_per_session": a.rate, "minutes": a.minutes,
     "frames_planned": a.sessions * frames,
     "frames_answered": report_load.get("frames_answered"), "frames_unanswered": report_load.get("frames_unanswered"),
     "loadgen_errors": report_load.get("errors"), "loadgen_latency_us": report_load.get("latency_us"),

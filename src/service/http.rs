@@ -113,13 +113,37 @@ struct Query<T>(T);
 struct Path<T>(T);
 
 /// The raw body, its rejections (over the size limit) as [`ErrorBody`].
-struct Body(axum::body::Bytes);
+///
+/// Read into one buffer sized by the declared length: axum's `Bytes`
+/// extractor gathers the chunks and then copies them into one buffer, twice
+/// the body at its peak, which the body budget (`doors::BodyLimits`) counts
+/// once (16 clients sending 60 MiB at once peaked at 408 MiB with it).
+struct Body(Vec<u8>);
 
 impl<S: Send + Sync> FromRequest<S> for Body {
     type Rejection = ApiError;
 
     async fn from_request(request: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
-        axum::body::Bytes::from_request(request, state).await.map(Body).map_err(ApiError::from)
+        use tokio_stream::StreamExt;
+        let _ = state;
+        let limit = request.extensions().get::<super::doors::MessageLimit>().map_or(usize::MAX, |l| l.0);
+        let body = request.into_body();
+        let declared = http_body::Body::size_hint(&body).upper().unwrap_or(0) as usize;
+        let too_large =
+            || ApiError(Error::TooLarge(format!("the body is larger than limits.max_message_bytes ({limit})")));
+        if declared > limit {
+            return Err(too_large());
+        }
+        let mut data = Vec::with_capacity(declared);
+        let mut chunks = body.into_data_stream();
+        while let Some(chunk) = chunks.next().await {
+            let chunk = chunk.map_err(|e| ApiError(Error::invalid("body", format!("could not be read: {e}"))))?;
+            if data.len() + chunk.len() > limit {
+                return Err(too_large());
+            }
+            data.extend_from_slice(&chunk);
+        }
+        Ok(Body(data))
     }
 }
 
@@ -414,13 +438,7 @@ async fn post_image(
     let frame = image_format(&headers).map(|format| FrameInput {
         frame_index: query.frame_index,
         ego_yaw: query.ego_yaw,
-        payload: FramePayload::Image(ImageInput {
-            format,
-            // Bytes to Vec without a copy when, as here, it is the only owner.
-            data: body.into(),
-            width: query.width,
-            height: query.height,
-        }),
+        payload: FramePayload::Image(ImageInput { format, data: body, width: query.width, height: query.height }),
     });
     track(&state, &caller, id, frame, received).await
 }
