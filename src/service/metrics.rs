@@ -23,6 +23,8 @@ pub struct Metrics {
     pub frame_seconds: Histogram,
     pub detections: Histogram,
     pub sessions_restored: IntCounter,
+    /// Sessions claimed from another replica whose lease had expired.
+    pub sessions_taken_over: IntCounter,
     pub store_queue_depth: IntGauge,
     pub store_history_rows: IntCounter,
     pub store_history_tracks: IntCounter,
@@ -140,6 +142,10 @@ impl Metrics {
             frame_errors,
             active_sessions: gauge("cylindtrack_active_sessions", "Sessions held in memory"),
             sessions_evicted: counter("cylindtrack_sessions_evicted_total", "Sessions evicted for idleness"),
+            sessions_taken_over: counter(
+                "cylindtrack_sessions_taken_over_total",
+                "Sessions claimed from another replica whose lease had expired",
+            ),
             inflight_frames: gauge("cylindtrack_inflight_frames", "Frames being processed now (queue depth)"),
             open_streams: gauge("cylindtrack_open_streams", "Track streams open now"),
             tracker_step_seconds: histogram(

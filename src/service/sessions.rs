@@ -282,6 +282,7 @@ impl SessionManager {
             session = %session.key.id, attached, resumed_from = ?session.resumed_from,
             taken_over_from = taken_from.as_deref(), "session opened");
         if let Some(previous) = &taken_from {
+            self.metrics.sessions_taken_over.inc();
             tracing::warn!(target: "audit", event = "session_takeover", identity = %identity.name,
                 tenant = %session.key.tenant, session = %session.key.id, from = %previous,
                 "session taken over from a replica whose lease had expired");
