@@ -183,10 +183,20 @@ pub fn truncate(mut text: String, max: usize) -> String {
     text
 }
 
-/// A client's value for an error message: quoted and at most [`MAX_ECHO`]
-/// bytes of it.
+/// A client's value for an error message: quoted and escaped as `{:?}`
+/// writes it, at most [`MAX_ECHO`] bytes of it, marked when cut. Only the
+/// head is formatted: the value may be megabytes.
 pub fn echo(value: &str) -> String {
-    truncate(format!("{value:?}"), MAX_ECHO)
+    let (mut end, mut escaped) = (0, 2);
+    for c in value.chars() {
+        escaped += c.escape_debug().len();
+        if escaped > MAX_ECHO {
+            break;
+        }
+        end += c.len_utf8();
+    }
+    let head = format!("{:?}", &value[..end]);
+    if end == value.len() { head } else { format!("{head}... ({} bytes)", value.len()) }
 }
 
 /// Why serde refused a value, without the value (the caller echoes it,

@@ -72,9 +72,6 @@ impl SessionSpec {
     /// A new tracker for this spec; every field is checked here, so a spec
     /// that builds a tracker is one that may be stored.
     pub fn tracker(&self) -> Result<Tracker> {
-        if !self.fps.is_finite() {
-            return Err(Error::invalid("fps", format!("must be a number, got {}", self.fps)));
-        }
         if self.width == 0 {
             return Err(Error::invalid("width", "must be > 0 to create a session"));
         }

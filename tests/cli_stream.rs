@@ -18,6 +18,22 @@ impl Drop for ServerProcess {
     }
 }
 
+/// `cylindtrack serve` on free loopback ports with `extra` arguments, and
+/// its gRPC address from the line it prints.
+fn serve(extra: &[&str]) -> (ServerProcess, String) {
+    let mut child = cylindtrack()
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    (ServerProcess(child), grpc)
+}
+
 #[test]
 fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
     let dir = tempfile::tempdir().unwrap();
@@ -42,19 +58,9 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
             .success()
     );
 
-    let mut child = cylindtrack()
-        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
-        // Its own store: sessions of another run are not restored.
-        .arg("--data-dir")
-        .arg(dir.path().join("data"))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let mut server = ServerProcess(child);
-    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    // Its own store: sessions of another run are not restored.
+    let data = dir.path().join("data");
+    let (mut server, grpc) = serve(&["--data-dir", data.to_str().unwrap()]);
 
     let stream = |extra: &[&str]| {
         let online = dir.path().join("online.txt");
@@ -105,16 +111,7 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
 /// count the frames that got no answer, never report a clean run.
 #[test]
 fn loadgen_reports_a_server_that_died_mid_run() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut child = cylindtrack()
-        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--store-url", "none"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
+    let (mut server, grpc) = serve(&["--store-url", "none"]);
     // 4 sessions x 200 frames at 50 frames/s: 4 s of load, killed after 1.
     let load = cylindtrack()
         .args(["loadgen", "--target", &grpc, "--sessions", "4", "--frames", "200", "--rate", "50", "--json"])
@@ -123,10 +120,9 @@ fn loadgen_reports_a_server_that_died_mid_run() {
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_secs(1));
-    let _ = Command::new("kill").arg("-KILL").arg(child.id().to_string()).status();
-    let _ = child.wait();
+    let _ = Command::new("kill").arg("-KILL").arg(server.0.id().to_string()).status();
+    let _ = server.0.wait();
     let out = load.wait_with_output().unwrap();
-    let _ = dir;
     assert!(!out.status.success(), "loadgen succeeded against a dead server");
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the report is still written");
     let unanswered = report["frames_unanswered"].as_u64().unwrap();

@@ -1,6 +1,8 @@
 //! The service as clients see it: a real server on 127.0.0.1:0, real gRPC
 //! and HTTP clients.
 
+mod http_common;
+
 use cylindtrack::geometry::{BBox, ErpFrame};
 use cylindtrack::service::config::ServiceConfig;
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
@@ -8,7 +10,6 @@ use cylindtrack::service::proto::{self as pb, track_request};
 use cylindtrack::service::{self, Server};
 use cylindtrack::tracker::{Detection, Preset, Tracker};
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
@@ -80,18 +81,8 @@ impl Stream {
 }
 
 async fn http_get(server: &Server, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
-    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
-    let body = body.unwrap_or("");
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nhost: test\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    let status = out[9..12].parse().unwrap();
-    let body = out.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
-    // axum answers with chunked encoding for streaming bodies; our bodies are sized.
+    let (status, _, body) =
+        http_common::request(server.http_addr, method, path, Some("application/json"), body.unwrap_or("")).await;
     (status, body)
 }
 
@@ -445,11 +436,8 @@ async fn shutdown_drains_flips_health_refuses_new_sessions_then_closes_streams_u
     // health flips; readiness says so too
     let r = HealthClient::new(channel.clone()).check(HealthCheckRequest { service: String::new() }).await.unwrap();
     assert_eq!(r.into_inner().status, ServingStatus::NotServing as i32);
-    let mut tcp = tokio::net::TcpStream::connect(http_addr).await.unwrap();
-    tcp.write_all(b"GET /readyz HTTP/1.1\r\nhost: t\r\nconnection: close\r\n\r\n").await.unwrap();
-    let mut out = String::new();
-    tcp.read_to_string(&mut out).await.unwrap();
-    assert!(out.starts_with("HTTP/1.1 503"), "{out}");
+    let (status, _, body) = http_common::request(http_addr, "GET", "/readyz", None, "").await;
+    assert_eq!(status, 503, "{body}");
     // new sessions are refused, the open stream still tracks
     let err = match Stream::open(&mut c, open("late")).await {
         Err(e) => e,

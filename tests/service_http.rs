@@ -3,11 +3,13 @@
 //! sessions in the store are visible and closable, a rejected create writes
 //! nothing, and the metrics a scraper expects are there.
 
+mod http_common;
+
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb};
-use cylindtrack::service::{self, Server, config::ServiceConfig};
+use cylindtrack::service::{self, config::ServiceConfig};
+use http_common::{json, request};
 use std::path::Path;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 
 fn memory_config() -> ServiceConfig {
@@ -19,33 +21,6 @@ fn sqlite_config(dir: &Path) -> ServiceConfig {
     config.store.url = format!("sqlite://{}", dir.join("store.db").display());
     config.store.checkpoint_every = 5;
     config
-}
-
-/// One HTTP/1.1 request; `content_type` `None` sends no such header.
-async fn request(
-    addr: std::net::SocketAddr,
-    method: &str,
-    path: &str,
-    content_type: Option<&str>,
-    body: &str,
-) -> (u16, String, String) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let content_type = content_type.map(|c| format!("content-type: {c}\r\n")).unwrap_or_default();
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nhost: test\r\nconnection: close\r\n{content_type}content-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    let status = out[9..12].parse().unwrap();
-    let (head, body) = out.split_once("\r\n\r\n").map(|(h, b)| (h.to_string(), b.to_string())).unwrap_or_default();
-    (status, head.to_ascii_lowercase(), body)
-}
-
-async fn json(server: &Server, method: &str, path: &str, body: &str) -> (u16, serde_json::Value) {
-    let (status, _, body) = request(server.http_addr, method, path, Some("application/json"), body).await;
-    (status, serde_json::from_str(&body).unwrap_or(serde_json::Value::String(body)))
 }
 
 /// Every error of the router itself answers `{code, message}` as JSON with

@@ -3,12 +3,14 @@
 //! frames go unanswered, or get an error that speaks Rust or protobuf
 //! instead of the API. Each test here failed before its fix.
 
+mod http_common;
+
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb, track_request};
 use cylindtrack::service::{self, Server, config::ServiceConfig};
+use http_common::json as http;
 use prost::Message;
 use std::path::Path;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_stream::StreamExt;
 use tonic::Code;
 use tonic::transport::Channel;
@@ -22,20 +24,6 @@ fn sqlite_config(dir: &Path) -> ServiceConfig {
     config.store.url = format!("sqlite://{}", dir.join("store.db").display());
     config.store.checkpoint_every = 1;
     config
-}
-
-async fn http(server: &Server, method: &str, path: &str, body: &str) -> (u16, serde_json::Value) {
-    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nhost: test\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    let status = out[9..12].parse().unwrap();
-    let body = out.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
-    (status, serde_json::from_str(&body).unwrap_or(serde_json::Value::String(body)))
 }
 
 async fn grpc(server: &Server) -> TrackingServiceClient<Channel> {
@@ -87,6 +75,12 @@ async fn no_accepted_input_makes_the_state_non_finite() {
     let server = service::start(sqlite_config(dir.path())).await.unwrap();
     let mut c = grpc(&server).await;
     c.create_session(pb::CreateSessionRequest { open: Some(open("edge", 2048, 0.0)) }).await.unwrap();
+    // With a store too, a non-finite fps is the caller's error (and writes nothing).
+    for fps in [f64::NAN, f64::INFINITY] {
+        let e = c.create_session(pb::CreateSessionRequest { open: Some(open("nan", 2048, fps)) }).await.unwrap_err();
+        assert!(e.code() == Code::InvalidArgument && e.message().contains("fps"), "{fps}: {e:?}");
+    }
+    assert_eq!(http(&server, "GET", "/v1/sessions/nan", "").await.0, 404);
     let refused = [
         (detection(10.0, 10.0, 40.0, 1e308, None), "detections[0].h"),
         (detection(10.0, 10.0, 40.0, 100.0, Some(1e308)), "detections[0].depth"),
@@ -208,7 +202,7 @@ async fn an_unreadable_checkpoint_does_not_kill_the_id() {
 }
 
 /// A codec that sends raw bytes as messages and reads `TrackResponse`s, so a
-/// test can put an undecodable message into a stream.
+/// test can put an undecodable message into a stream or a unary call.
 #[derive(Clone, Default)]
 struct RawCodec;
 
@@ -303,7 +297,7 @@ async fn an_undecodable_message_ends_the_stream_with_invalid_argument() {
     let path = http::uri::PathAndQuery::from_static("/cylindtrack.v1.TrackingService/TrackFrame");
     // TrackFrameRequest field 2 (`frame`) holding the same bad bytes.
     let bad = vec![0x12, 0x02, 0x08, 0x80];
-    let e = raw.unary(tonic::Request::new(bad), path.clone(), UnaryRawCodec).await.unwrap_err();
+    let e = raw.unary(tonic::Request::new(bad), path, RawCodec).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
     assert_speaks_the_api(e.message());
     let limit = memory_config().limits.max_message_bytes;
@@ -318,23 +312,6 @@ async fn an_undecodable_message_ends_the_stream_with_invalid_argument() {
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains("limits.max_message_bytes"), "{e:?}");
     server.shutdown().await.unwrap();
-}
-
-/// Raw bytes out, a `TrackResponse` back: the unary form of [`RawCodec`].
-#[derive(Clone, Default)]
-struct UnaryRawCodec;
-
-impl tonic::codec::Codec for UnaryRawCodec {
-    type Encode = Vec<u8>;
-    type Decode = pb::TrackResponse;
-    type Encoder = RawEncoder;
-    type Decoder = ResponseDecoder;
-    fn encoder(&mut self) -> RawEncoder {
-        RawEncoder
-    }
-    fn decoder(&mut self) -> ResponseDecoder {
-        ResponseDecoder
-    }
 }
 
 /// Errors speak the API and stay small whatever the input: a 1 MB setting

@@ -152,15 +152,10 @@ impl ServiceConfig {
         c
     }
 
-    /// A configuration from TOML text over the library defaults, checked
-    /// (what `load` does with a file, without the environment).
+    /// A configuration from TOML text, read as [`Self::load`] reads a file
+    /// (without the environment).
     pub fn from_toml(text: &str) -> Result<Self> {
-        let config: ServiceConfig = Figment::from(Serialized::defaults(ServiceConfig::default()))
-            .merge(Toml::string(text))
-            .extract()
-            .map_err(|e| Error::Config(crate::error::truncate(e.to_string(), 512)))?;
-        config.validate()?;
-        Ok(config)
+        Self::over_serve_defaults(Figment::from(Toml::string(text)))
     }
 
     /// Serve defaults (the embedded store, the reference detector when the
@@ -174,11 +169,15 @@ impl ServiceConfig {
             }
             user = user.merge(Toml::file(path));
         }
-        let user = user.merge(Env::prefixed("CYLINDTRACK__").split("__").lowercase(true));
+        Self::over_serve_defaults(user.merge(Env::prefixed("CYLINDTRACK__").split("__").lowercase(true)))
+    }
+
+    /// What the user gave over the serve defaults, checked.
+    fn over_serve_defaults(user: Figment) -> Result<Self> {
         let mut config: ServiceConfig = Figment::from(Serialized::defaults(ServiceConfig::serve_defaults()))
             .merge(user.clone())
             .extract()
-            .map_err(|e| Error::Config(e.to_string()))?;
+            .map_err(|e| Error::Config(crate::error::truncate(e.to_string(), 512)))?;
         // The reference detector loaded by default is a convenience: on a
         // machine without the runtime it must not stop a start nobody asked
         // it for. A model the user names is required unless they say not.

@@ -265,11 +265,6 @@ pub async fn serve_http<IO: HttpIo>(
     Ok(())
 }
 
-/// `limits.max_message_bytes`, for the extractors that read a body
-/// themselves.
-#[derive(Debug, Clone, Copy)]
-pub struct MessageLimit(pub usize);
-
 /// The HTTP door's request limits, as an axum middleware: a declared length
 /// over the message limit is refused at once, a large body must fit the
 /// budget of bodies in flight (refused at once when it does not: nothing
@@ -310,8 +305,6 @@ impl BodyLimits {
             )))
             .into_response();
         }
-        let mut request = request;
-        request.extensions_mut().insert(MessageLimit(limits.max_message_bytes as usize));
         // A body of undeclared length may grow to the message limit.
         let size = if has_body { hint.upper().unwrap_or(limits.max_message_bytes) } else { 0 };
         let _room = match limits.budget.reserve(size) {

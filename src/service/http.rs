@@ -55,7 +55,9 @@ impl IntoResponse for ApiError {
 /// field path or the byte where parsing stopped, in JSON's words (not
 /// Rust's types), and repeats at most a few hundred bytes of the input.
 fn body_error(status: StatusCode, text: String) -> Error {
-    let text = text
+    // serde repeats a refused value whole, which may be megabytes: cut
+    // before the rewording, which reads every word.
+    let text = crate::error::truncate(text, 4096)
         .replace("Failed to deserialize the JSON body into the target type: ", "")
         .replace("Failed to parse the request body as JSON: ", "not JSON: ");
     let text = crate::error::truncate(crate::error::in_api_terms(&text), 300);
@@ -120,26 +122,24 @@ struct Path<T>(T);
 /// once (16 clients sending 60 MiB at once peaked at 408 MiB with it).
 struct Body(Vec<u8>);
 
-impl<S: Send + Sync> FromRequest<S> for Body {
+impl FromRequest<HttpState> for Body {
     type Rejection = ApiError;
 
-    async fn from_request(request: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
+    async fn from_request(request: axum::extract::Request, state: &HttpState) -> Result<Self, ApiError> {
         use tokio_stream::StreamExt;
-        let _ = state;
-        let limit = request.extensions().get::<super::doors::MessageLimit>().map_or(usize::MAX, |l| l.0);
+        // A declared length over the limit never gets here
+        // (`doors::BodyLimits`); a body of undeclared length is counted.
+        let limit = state.manager.config().limits.max_message_bytes;
         let body = request.into_body();
         let declared = http_body::Body::size_hint(&body).upper().unwrap_or(0) as usize;
-        let too_large =
-            || ApiError(Error::TooLarge(format!("the body is larger than limits.max_message_bytes ({limit})")));
-        if declared > limit {
-            return Err(too_large());
-        }
-        let mut data = Vec::with_capacity(declared);
+        let mut data = Vec::with_capacity(declared.min(limit));
         let mut chunks = body.into_data_stream();
         while let Some(chunk) = chunks.next().await {
             let chunk = chunk.map_err(|e| ApiError(Error::invalid("body", format!("could not be read: {e}"))))?;
             if data.len() + chunk.len() > limit {
-                return Err(too_large());
+                return Err(ApiError(Error::TooLarge(format!(
+                    "the body is larger than limits.max_message_bytes ({limit})"
+                ))));
             }
             data.extend_from_slice(&chunk);
         }

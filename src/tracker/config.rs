@@ -271,9 +271,11 @@ impl TrackerConfig {
     /// Applies `key=value` overrides. Values are JSON (numbers, booleans,
     /// `null`) or bare words for the enum settings.
     pub fn with_overrides<'a>(self, overrides: impl IntoIterator<Item = &'a str>) -> Result<Self> {
-        use crate::error::{echo, in_api_terms};
-        let mut value = serde_json::to_value(&self).expect("config serializes");
+        use crate::error::{echo, in_api_terms, serde_reason};
+        let defaults = serde_json::to_value(&self).expect("config serializes");
+        let mut value = defaults.clone();
         let fields = value.as_object_mut().expect("config is an object");
+        let mut parsed_overrides = Vec::new();
         for item in overrides {
             let (key, raw) = item
                 .split_once('=')
@@ -285,21 +287,28 @@ impl TrackerConfig {
                 return Err(Error::Config(format!("unknown setting {}; known: {}", echo(key), known.join(", "))));
             }
             let parsed = serde_json::from_str(raw).unwrap_or_else(|_| serde_json::Value::String(raw.to_string()));
-            // Each value is checked on its own first, so that the error
-            // names the setting it is about.
-            let mut alone = serde_json::to_value(&self).expect("config serializes");
-            alone.as_object_mut().expect("config is an object").insert(key.to_string(), parsed.clone());
-            if let Err(e) = serde_json::from_value::<TrackerConfig>(alone) {
-                return Err(Error::Config(format!(
-                    "setting {key} = {}: {}",
-                    echo(raw),
-                    crate::error::serde_reason(&e.to_string())
-                )));
-            }
-            fields.insert(key.to_string(), parsed);
+            fields.insert(key.to_string(), parsed.clone());
+            parsed_overrides.push((key, raw, parsed));
         }
-        let config: TrackerConfig = serde_json::from_value(value)
-            .map_err(|e| Error::Config(format!("bad setting value: {}", in_api_terms(&e.to_string()))))?;
+        let config: TrackerConfig = match serde_json::from_value(value) {
+            Ok(config) => config,
+            // Which value it was: each on its own over the defaults, so that
+            // the error names the setting it is about.
+            Err(e) => {
+                for (key, raw, parsed) in parsed_overrides {
+                    let mut alone = defaults.clone();
+                    alone.as_object_mut().expect("config is an object").insert(key.to_string(), parsed);
+                    if let Err(e) = serde_json::from_value::<TrackerConfig>(alone) {
+                        return Err(Error::Config(format!(
+                            "setting {key} = {}: {}",
+                            echo(raw),
+                            serde_reason(&e.to_string())
+                        )));
+                    }
+                }
+                return Err(Error::Config(format!("bad setting value: {}", in_api_terms(&e.to_string()))));
+            }
+        };
         config.validate()?;
         Ok(config)
     }

@@ -98,6 +98,15 @@ pub struct Tracker {
     embedding_dim: Option<usize>,
 }
 
+/// The frame-rate rule of [`Tracker::new`], also checked on a restored state.
+fn check_fps(fps: f64) -> Result<()> {
+    if !(fps.is_finite() && FPS_RANGE.contains(&fps)) {
+        let (low, high) = FPS_RANGE.into_inner();
+        return Err(Error::invalid("fps", format!("must be a number in [{low}, {high}], got {fps}")));
+    }
+    Ok(())
+}
+
 /// Collects into a vector of `capacity`: a filtered iterator gives no size
 /// hint, so a plain collect grows from empty, reallocating and copying
 /// several times per list in every step.
@@ -119,10 +128,7 @@ struct Arena {
 impl Tracker {
     pub fn new(config: TrackerConfig, frame: ErpFrame, fps: f64) -> Result<Self> {
         config.validate()?;
-        if !(fps.is_finite() && FPS_RANGE.contains(&fps)) {
-            let (low, high) = FPS_RANGE.into_inner();
-            return Err(Error::invalid("fps", format!("must be a number in [{low}, {high}], got {fps}")));
-        }
+        check_fps(fps)?;
         Ok(Self {
             config,
             frame,
@@ -166,7 +172,8 @@ impl Tracker {
     /// session that answers NaN or panics later.
     pub fn check_restored(&self) -> Result<()> {
         ErpFrame::new(self.frame.width, self.frame.height)?;
-        Tracker::new(self.config.clone(), self.frame, self.fps)?;
+        self.config.validate()?;
+        check_fps(self.fps)?;
         if self.last_frame.is_some_and(|f| f > MAX_FRAME_INDEX) {
             return Err(Error::invalid("last_frame", "is above the highest frame index"));
         }
@@ -183,7 +190,10 @@ impl Tracker {
             if let Some(e) = &t.embedding
                 && (Some(e.len()) != self.embedding_dim || e.iter().any(|v| !v.is_finite()))
             {
-                return Err(Error::invalid(format!("track {}", t.id), "has an embedding of another length"));
+                return Err(Error::invalid(
+                    format!("track {}", t.id),
+                    "has an embedding of another length than the stream's, or not finite",
+                ));
             }
             let within = match self.last_frame {
                 Some(f) => t.start_frame <= t.last_frame && t.last_frame <= f,
