@@ -69,9 +69,21 @@ fn config(which: usize) -> TrackerConfig {
     match which {
         0..=2 => Preset::ALL[which].config(),
         // Appearance and the angle term on, with the noise scales high.
-        _ => Preset::Cylindtrack
+        3 => Preset::Cylindtrack
             .config()
             .with_overrides(["lambda_a=0.5", "motion_q_scale=1000", "depth_q_scale=1000", "embedding_momentum=0.5"])
+            .unwrap(),
+        // Every setting the filters read at its largest accepted value.
+        _ => Preset::Cylindtrack
+            .config()
+            .with_overrides([
+                "lambda_a=0.5",
+                "motion_q_scale=1000000",
+                "depth_q_scale=1000000",
+                "motion_r_scale=0",
+                "depth_r_scale=0",
+                "track_buffer=1000000",
+            ])
             .unwrap(),
     }
 }
@@ -83,18 +95,11 @@ fn assert_storable(tracker: &Tracker) {
 }
 
 proptest! {
-    // A fixed seed while a counterexample found by a random one is open
-    // (fps 0.01, motion_q_scale 1000, boxes up to 2H, gaps of 2^40 frames:
-    // a state that does not read back); a random seed finds it now and then.
-    #![proptest_config(ProptestConfig {
-        cases: 96,
-        rng_seed: proptest::test_runner::RngSeed::Fixed(20261215),
-        ..ProptestConfig::default()
-    })]
+    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
 
     #[test]
     fn every_accepted_frame_leaves_a_finite_storable_state(
-        which in 0usize..4,
+        which in 0usize..5,
         fps in prop_oneof![Just(0.01), Just(10_000.0), 1.0f64..120.0],
         frames in prop::collection::vec(frame_step(), 1..40),
     ) {
@@ -177,4 +182,39 @@ fn each_bound_refuses_the_first_value_past_it() {
     tracker.step(MAX_FRAME_INDEX, &[base], Some(-MAX_EGO_YAW)).unwrap();
     assert!(Tracker::new(config(0), frame, 10_000.1).is_err() && Tracker::new(config(0), frame, 0.009).is_err());
     assert!(ErpFrame::new(65_537.0, 100.0).is_err() && ErpFrame::new(65_536.0, 65_536.0).is_ok());
+}
+
+/// The counterexample a random seed found (every filter setting at its
+/// largest, fps 0.01, a tiny box, then one 3300 px high, then a gap of 2^40
+/// frames): predicting over the whole gap grew the covariance past what the
+/// next updates could take back, and the state filled with infinities. The
+/// prediction now stops at the lost buffer.
+#[test]
+fn a_gap_far_beyond_the_lost_buffer_keeps_the_state_finite() {
+    let frame = ErpFrame::new(W, H).unwrap();
+    let mut tracker = Tracker::new(config(4), frame, 0.01).unwrap();
+    let m = MAX_EMBEDDING_VALUE;
+    let d = |x: f64, w: f64, h: f64, score: f64, e: Option<[f32; 4]>| Detection {
+        embedding: e.map(|e| e.to_vec()),
+        ..Detection::new(BBox::new(x, 0.0, w, h), score)
+    };
+    let tiny = MIN_BOX_SIDE;
+    let frames: [(u64, Vec<Detection>); 10] = [
+        (0, vec![]),
+        (1, vec![d(0.0, tiny, tiny, 1.0, Some([-m, -m, m, -m]))]),
+        (1, vec![d(0.0, tiny, tiny, 1.0, None)]),
+        (1, vec![d(0.0, tiny, 3319.479557278252, 0.7976835496814169, Some([0.0, -m, 0.0, 0.0]))]),
+        (1 << 40, vec![d(0.0, tiny, tiny, 1.0, Some([-0.5178666, -m, 0.0, 0.0]))]),
+        (1, vec![d(0.0, tiny, tiny, 1.0, Some([0.0, -m, 0.0, 0.0]))]),
+        (36, vec![d(0.0, 2312.9213806401917, tiny, 1.0, Some([0.0, -m, 0.0, 0.0]))]),
+        (1, vec![d(0.0, tiny, tiny, 1.0, Some([-m, -m, 0.0, 0.0]))]),
+        (1, vec![d(1253.3930620293079, tiny, tiny, 1.0, Some([-m, -m, 0.0, 0.0]))]),
+        (1, vec![d(0.0, tiny, tiny, 0.8840859853910231, Some([-m, 0.0, 0.0, 0.0]))]),
+    ];
+    let mut index = 0;
+    for (gap, detections) in frames {
+        index += gap;
+        tracker.step(index, &detections, None).unwrap();
+        assert_storable(&tracker);
+    }
 }

@@ -229,7 +229,13 @@ impl Tracker {
         self.compensate_ego_motion(&mut arena, ego_yaw);
         let (high, low) = self.split_by_score(detections);
         let (unconfirmed, pool) = self.unconfirmed_and_pool(&arena);
-        self.predict(&mut arena, &pool, frames_elapsed);
+        // A track unseen for longer than the lost buffer is removed this frame
+        // unless it matches now, so extrapolating farther has no meaning; and
+        // the covariance of a gap of 2^40 frames grows past what an update can
+        // take back without cancelling to garbage (a state that is no longer
+        // finite). Up to the buffer, every gap is predicted in full.
+        let prediction_frames = frames_elapsed.min(self.config.lost_buffer(self.fps).saturating_add(1));
+        self.predict(&mut arena, &pool, prediction_frames);
 
         let mut activated = Vec::with_capacity(arena.tracks.len() + detections.len());
         let mut refound = Vec::with_capacity(arena.tracks.len() - arena.tracked_before);
