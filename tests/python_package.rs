@@ -3,7 +3,9 @@
 //! its own tests pass against real `cylindtrack serve` processes started by
 //! them: output identical to offline `track`, sessions and history, in-band
 //! errors, reconnect after kill -9 and after a lost answer, API keys, no
-//! server, and the README's example. The venv comes from
+//! server, the README's example, and `examples/fleet_backend.py` writing two
+//! cameras' tracks to PostgreSQL through a server kill and its own restart.
+//! The venv comes from
 //! `tools/setup_venv.sh`; this test never skips.
 
 use std::path::{Path, PathBuf};
@@ -73,5 +75,5 @@ fn the_python_client_wheel_builds_and_passes_its_tests_against_a_real_server() {
         .lines()
         .find_map(|l| l.strip_prefix("Ran ")?.split_whitespace().next()?.parse().ok())
         .unwrap_or(0);
-    assert!(ran >= 9, "the client's tests did not all run ({ran}):\n{report}");
+    assert!(ran >= 10, "the client's tests did not all run ({ran}):\n{report}");
 }
