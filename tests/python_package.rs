@@ -71,9 +71,7 @@ fn the_python_client_wheel_builds_and_passes_its_tests_against_a_real_server() {
             .env("CYLINDTRACK_BIN", env!("CARGO_BIN_EXE_cylindtrack"))
             .env("PYTHONDONTWRITEBYTECODE", "1"),
     );
-    let ran: usize = report
-        .lines()
-        .find_map(|l| l.strip_prefix("Ran ")?.split_whitespace().next()?.parse().ok())
-        .unwrap_or(0);
+    let ran: usize =
+        report.lines().find_map(|l| l.strip_prefix("Ran ")?.split_whitespace().next()?.parse().ok()).unwrap_or(0);
     assert!(ran >= 10, "the client's tests did not all run ({ran}):\n{report}");
 }
