@@ -82,7 +82,8 @@ class FleetBackendTests(unittest.TestCase):
             self.db.execute(f"DELETE FROM {self.table} WHERE camera = 'robot-2/cam-0' AND frame > 50")
             self.db.execute(f"UPDATE {self.table}_progress SET last_frame = 50 WHERE camera = 'robot-2/cam-0'")
 
-            run = self.backend(server.target, full, "--rate", "150")
+            # 60 frames/s: the kill below comes with 2 s of frames still to send.
+            run = self.backend(server.target, full, "--rate", "60")
             wait_until(lambda: min(self.progress(c) for c in scenes) >= 120, timeout=60, what="frame 120 stored")
             server.kill()
             server = Server(self.tmp / "server", port=port, env=env).start()
