@@ -2,7 +2,8 @@
 //! repository (stubs generated from `proto/` by the build, no download), and
 //! its own tests pass against real `cylindtrack serve` processes started by
 //! them: output identical to offline `track`, sessions and history, in-band
-//! errors, reconnect after kill -9 and after a lost answer, API keys, no
+//! errors, reconnect after kill -9 and after a lost answer, API keys, TLS
+//! and mutual TLS, no
 //! server, the README's example, and `examples/fleet_backend.py` writing two
 //! cameras' tracks to PostgreSQL through a server kill and its own restart.
 //! The venv comes from
@@ -73,5 +74,5 @@ fn the_python_client_wheel_builds_and_passes_its_tests_against_a_real_server() {
     );
     let ran: usize =
         report.lines().find_map(|l| l.strip_prefix("Ran ")?.split_whitespace().next()?.parse().ok()).unwrap_or(0);
-    assert!(ran >= 10, "the client's tests did not all run ({ran}):\n{report}");
+    assert!(ran >= 11, "the client's tests did not all run ({ran}):\n{report}");
 }

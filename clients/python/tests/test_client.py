@@ -204,6 +204,30 @@ class ClientTests(unittest.TestCase):
                     self.assertEqual(len(stream.track(1, [(100, 800, 60, 160, 0.9)]).tracks), 1)
                 self.assertEqual([(s.session_id, s.tenant) for s in client.list_sessions()], [("py/keys", "fleet-a")])
 
+    def test_tls_and_mutual_tls(self):
+        certs = self.tmp / "certs"
+        subprocess.run(["bash", str(REPO / "tools" / "make_test_certs.sh"), str(certs)], check=True, capture_output=True)
+        env = {
+            "CYLINDTRACK__TLS__CERT": str(certs / "server.pem"),
+            "CYLINDTRACK__TLS__KEY": str(certs / "server.key"),
+            "CYLINDTRACK__TLS__CLIENT_CA": str(certs / "ca.pem"),
+            "CYLINDTRACK__TLS__REQUIRE_CLIENT_CERT": "true",
+        }
+        with self.server("tls", env=env) as server:
+            target = f"localhost:{server.port}"
+            mutual = ct.Tls(ca=certs / "ca.pem", cert=certs / "client.pem", key=(certs / "client.key").read_bytes())
+            with ct.Client(target, tls=mutual) as client:
+                with client.stream("py/tls", width=WIDTH, height=HEIGHT, fps=FPS) as stream:
+                    self.assertEqual(len(stream.track(1, [(100, 800, 60, 160, 0.9)]).tracks), 1)
+            # By IP, the name checked is overridden to the certificate's.
+            by_ip = ct.Tls(ca=certs / "ca.pem", cert=certs / "client.pem", key=certs / "client.key", server_name="localhost")
+            with ct.Client(server.target, tls=by_ip) as client:
+                self.assertIn("py/tls", [s.session_id for s in client.list_sessions()])
+            # Without a client certificate, or without TLS, nothing gets through.
+            for tls in (ct.Tls(ca=certs / "ca.pem"), None):
+                with ct.Client(target, tls=tls, timeout=5) as client, self.assertRaises(ct.Unavailable):
+                    client.list_sessions()
+
     def test_the_readme_example_runs(self):
         readme = (REPO / "clients" / "python" / "README.md").read_text()
         code = re.search(r"```python\n(.*?)```", readme, re.S).group(1)
