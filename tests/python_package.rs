@@ -2,11 +2,10 @@
 //! repository (stubs generated from `proto/` by the build, no download), and
 //! its own tests pass against real `cylindtrack serve` processes started by
 //! them: output identical to offline `track`, sessions and history, in-band
-//! errors, reconnect after kill -9 and after a lost answer, API keys, TLS
-//! and mutual TLS, no
-//! server, the README's example, and `examples/fleet_backend.py` writing two
-//! cameras' tracks to PostgreSQL through a server kill and its own restart.
-//! The venv comes from
+//! errors, reconnect after kill -9 and after a lost answer, API keys, TLS and
+//! mutual TLS, no server, the README's example, and
+//! `examples/fleet_backend.py` writing two cameras' tracks to PostgreSQL
+//! through a server kill and its own restart. The venv comes from
 //! `tools/setup_venv.sh`; this test never skips.
 
 use std::path::{Path, PathBuf};
