@@ -2,7 +2,7 @@
 
 use crate::geometry::ErpFrame;
 use crate::io::{self, FrameDetections};
-use crate::tracker::{Tracker, TrackerConfig};
+use crate::tracker::{StepOutput, Tracker, TrackerConfig};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::collections::BTreeMap;
@@ -43,15 +43,31 @@ pub fn track_sequence(
     let first = detections.keys().next().copied().unwrap_or(1).min(1);
     let last = detections.keys().next_back().copied().unwrap_or(0).max(length.unwrap_or(0));
     progress.set_length(last.saturating_sub(first) + 1);
-    let mut out = String::with_capacity(io::tracks_text_capacity(detections.values().map(Vec::len).sum()));
-    let empty = Vec::new();
-    for f in first..=last {
-        let dets = detections.get(&f).unwrap_or(&empty);
-        let step = tracker.step(f, dets, ego.get(&f).copied())?;
-        io::format_tracks(&mut out, &step);
-        progress.inc(1);
-    }
-    Ok(out)
+    let capacity = io::tracks_text_capacity(detections.values().map(Vec::len).sum());
+    // The text is written on a thread of its own while the tracker steps:
+    // formatting costs about half as much as the steps (docs/benchmarks.md,
+    // offline tracking), and the frames' outputs are independent.
+    std::thread::scope(|scope| {
+        let (outputs, formatter_inbox) = std::sync::mpsc::sync_channel::<StepOutput>(256);
+        let formatter = scope.spawn(move || {
+            let mut out = String::with_capacity(capacity);
+            for step in formatter_inbox {
+                io::format_tracks(&mut out, &step);
+            }
+            out
+        });
+        let empty = Vec::new();
+        let stepped = (first..=last).try_for_each(|f| {
+            let dets = detections.get(&f).unwrap_or(&empty);
+            let step = tracker.step(f, dets, ego.get(&f).copied())?;
+            progress.inc(1);
+            outputs.send(step).expect("the formatter runs until the last output");
+            Ok::<(), Error>(())
+        });
+        drop(outputs);
+        let text = formatter.join().expect("formatting does not panic");
+        stepped.map(|()| text)
+    })
 }
 
 fn progress_bar(label: String) -> ProgressBar {
@@ -69,7 +85,8 @@ pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOpt
         return Err(Error::invalid("--width/--height", "required when --detections is a file"));
     };
     let frame = ErpFrame::new(w, h)?;
-    let dets = io::read_detections(detections, &frame)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let dets = io::read_detections_parallel(detections, &frame, cores)?;
     let ego = ego.map(io::read_ego).transpose()?.unwrap_or_default();
     let bar = progress_bar(detections.display().to_string());
     let text = track_sequence(config, frame, options.fps, &dets, &ego, None, &bar)?;

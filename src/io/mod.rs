@@ -33,23 +33,7 @@ pub fn parse_detections(text: &str, path: &Path, frame: &ErpFrame) -> Result<Fra
     // the frame before (a frame that comes back later is continued).
     let mut current: Option<(u64, Vec<Detection>)> = None;
     each_record(text, |line, cols| {
-        if !matches!(cols.len(), 7 | 10 | 11) {
-            return Err(parse_error(
-                path,
-                line,
-                format!("expected 7, 10 or 11 comma-separated columns, found {}", cols.len()),
-            ));
-        }
-        let fields = Fields { path, line, cols };
-        let f = fields.integer(0, "frame", 0.0)?;
-        let mut v = [0.0; 5];
-        for (k, name) in ["x", "y", "w", "h", "score"].iter().enumerate() {
-            v[k] = fields.parsed(2 + k, name)?;
-        }
-        let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
-        if fields.cols.len() == 11 {
-            det.depth = Some(fields.parsed(10, "depth")?);
-        }
+        let (f, det) = detection_row(path, line, cols)?;
         if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
             let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
             if let Some((cf, list)) = current.take() {
@@ -67,6 +51,100 @@ pub fn parse_detections(text: &str, path: &Path, frame: &ErpFrame) -> Result<Fra
         frames.insert(f, list);
     }
     Ok(frames)
+}
+
+/// One detection row: its frame and the detection, not yet validated.
+fn detection_row(path: &Path, line: usize, cols: &[&str]) -> Result<(u64, Detection)> {
+    if !matches!(cols.len(), 7 | 10 | 11) {
+        return Err(parse_error(
+            path,
+            line,
+            format!("expected 7, 10 or 11 comma-separated columns, found {}", cols.len()),
+        ));
+    }
+    let fields = Fields { path, line, cols };
+    let f = fields.integer(0, "frame", 0.0)?;
+    let mut v = [0.0; 5];
+    for (k, name) in ["x", "y", "w", "h", "score"].iter().enumerate() {
+        v[k] = fields.parsed(2 + k, name)?;
+    }
+    let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
+    if fields.cols.len() == 11 {
+        det.depth = Some(fields.parsed(10, "depth")?);
+    }
+    Ok((f, det))
+}
+
+/// Below this size a file is read on one thread: starting threads would cost
+/// more than they save.
+const PARALLEL_READ_BYTES: usize = 1 << 18;
+
+/// [`read_detections`] with the text split at line boundaries into up to
+/// `parts` pieces read at once. The result is the same map: each piece's rows
+/// are appended in file order. On any error the file is read again on one
+/// thread, so that the error is the one a sequential read reports (the first
+/// bad line, and a detection's index within its whole frame).
+pub fn read_detections_parallel(path: &Path, frame: &ErpFrame, parts: usize) -> Result<FrameDetections> {
+    let text = read_text(path)?;
+    let pieces = split_at_lines(&text, if text.len() < PARALLEL_READ_BYTES { 1 } else { parts });
+    if pieces.len() < 2 {
+        return parse_detections(&text, path, frame);
+    }
+    let runs: Vec<Option<Vec<FrameRun>>> = std::thread::scope(|scope| {
+        let readers: Vec<_> =
+            pieces.iter().map(|piece| scope.spawn(move || frame_runs(piece, path, frame).ok())).collect();
+        readers.into_iter().map(|r| r.join().expect("a reader does not panic")).collect()
+    });
+    if runs.iter().any(Option::is_none) {
+        return parse_detections(&text, path, frame);
+    }
+    let mut frames = FrameDetections::new();
+    for (f, list) in runs.into_iter().flatten().flatten() {
+        match frames.entry(f) {
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(list);
+            }
+            std::collections::btree_map::Entry::Occupied(mut e) => e.get_mut().extend(list),
+        }
+    }
+    Ok(frames)
+}
+
+/// Consecutive rows of one frame.
+type FrameRun = (u64, Vec<Detection>);
+
+/// The rows of `text` as runs of one frame each, in file order.
+fn frame_runs(text: &str, path: &Path, frame: &ErpFrame) -> Result<Vec<FrameRun>> {
+    let mut runs: Vec<FrameRun> = Vec::new();
+    each_record(text, |line, cols| {
+        let (f, det) = detection_row(path, line, cols)?;
+        if runs.last().is_none_or(|(rf, _)| *rf != f) {
+            let capacity = runs.last().map_or(0, |(_, list)| list.len());
+            runs.push((f, Vec::with_capacity(capacity)));
+        }
+        let (_, list) = runs.last_mut().expect("pushed above");
+        det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
+        list.push(det);
+        Ok(())
+    })?;
+    Ok(runs)
+}
+
+/// `text` in up to `parts` pieces of about equal size, each ending after a
+/// newline (the last at the end of the text).
+fn split_at_lines(text: &str, parts: usize) -> Vec<&str> {
+    let mut pieces = Vec::with_capacity(parts.max(1));
+    let mut start = 0;
+    for k in 1..parts.max(1) {
+        let target = (text.len() * k / parts).max(start);
+        let Some(newline) = text.as_bytes()[target..].iter().position(|&b| b == b'\n') else { break };
+        let end = target + newline + 1;
+        pieces.push(&text[start..end]);
+        start = end;
+    }
+    pieces.push(&text[start..]);
+    pieces.retain(|p| !p.is_empty());
+    pieces
 }
 
 /// Reads `frame,yaw_change_radians` lines.
@@ -182,6 +260,48 @@ mod tests {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
         p
+    }
+
+    /// Split at every line boundary the pieces can take, the parallel read
+    /// gives the sequential read's map (frames that straddle a piece, frames
+    /// that come back later, comments and blank lines), and on a bad line
+    /// the sequential read's error, word for word.
+    #[test]
+    fn a_parallel_read_is_the_sequential_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = ErpFrame::new(3840.0, 1920.0).unwrap();
+        let mut text = String::from("# a comment\n\n");
+        for f in 1..=4000u64 {
+            // Frame 7 comes back at the end; some rows carry depth.
+            let frame_index = if f == 4000 { 7 } else { f };
+            for k in 0..(f % 5 + 1) {
+                let x = (f * 37 + k * 101) % 3800;
+                if k % 2 == 0 {
+                    text.push_str(&format!("{frame_index},-1,{x}.25,{}.5,40.125,90,0.{k}9\n", 100 + k));
+                } else {
+                    text.push_str(&format!("{frame_index},-1,{x},{},40,90,0.8,-1,-1,-1,{}.5\r\n", 200 + k, k));
+                }
+            }
+        }
+        assert!(text.len() > PARALLEL_READ_BYTES, "the file must be large enough to be split");
+        let good = write(dir.path(), "det.txt", &text);
+        let sequential = read_detections(&good, &frame).unwrap();
+        for parts in [2, 3, 7, 64] {
+            assert_eq!(read_detections_parallel(&good, &frame, parts).unwrap(), sequential, "{parts} parts");
+        }
+        // A detection out of bounds in frame 7's second run, and a bad line
+        // before it: the first in file order is reported.
+        let bad = text.replacen("\n3000,-1,", "\n3000,-1,x", 1) + "7,-1,10,10,40,90,1.5\n";
+        let bad = write(dir.path(), "bad.txt", &bad);
+        let want = read_detections(&bad, &frame).unwrap_err().to_string();
+        assert!(want.contains("x"), "{want}");
+        for parts in [2, 5] {
+            assert_eq!(read_detections_parallel(&bad, &frame, parts).unwrap_err().to_string(), want);
+        }
+        let only_late = write(dir.path(), "late.txt", &(text + "7,-1,10,10,40,90,1.5\n"));
+        let want = read_detections(&only_late, &frame).unwrap_err().to_string();
+        assert!(want.contains("score"), "{want}");
+        assert_eq!(read_detections_parallel(&only_late, &frame, 4).unwrap_err().to_string(), want);
     }
 
     #[test]
