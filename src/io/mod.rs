@@ -291,10 +291,11 @@ mod tests {
         }
         // A detection out of bounds in frame 7's second run, and a bad line
         // before it: the first in file order is reported.
-        let bad = text.replacen("\n3000,-1,", "\n3000,-1,x", 1) + "7,-1,10,10,40,90,1.5\n";
-        let bad = write(dir.path(), "bad.txt", &bad);
+        let bad_text = text.replacen("\n3000,-1,", "\n3000,-1,x", 1) + "7,-1,10,10,40,90,1.5\n";
+        let bad_line = bad_text.lines().position(|l| l.starts_with("3000,-1,x")).unwrap() + 1;
+        let bad = write(dir.path(), "bad.txt", &bad_text);
         let want = read_detections(&bad, &frame).unwrap_err().to_string();
-        assert!(want.contains("x"), "{want}");
+        assert!(want.contains(&format!(":{bad_line}:")), "the first bad line ({bad_line}) is reported: {want}");
         for parts in [2, 5] {
             assert_eq!(read_detections_parallel(&bad, &frame, parts).unwrap_err().to_string(), want);
         }

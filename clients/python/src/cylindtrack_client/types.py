@@ -27,6 +27,10 @@ class Box:
     w: float
     h: float
 
+    @staticmethod
+    def from_proto(b: pb.Box) -> "Box":
+        return Box(b.x, b.y, b.w, b.h)
+
 
 @dataclass(frozen=True)
 class Detection:
@@ -105,7 +109,7 @@ class Track:
         opt = lambda name: getattr(t, name) if t.HasField(name) else None  # noqa: E731
         return Track(
             id=t.id,
-            box=Box(t.box.x, t.box.y, t.box.w, t.box.h),
+            box=Box.from_proto(t.box),
             theta=t.theta,
             theta_velocity=t.theta_velocity,
             y_center=t.y_center,
@@ -256,7 +260,7 @@ class HistoryFrame:
                 HistoryTrack(
                     id=t.id,
                     state=_STATE_NAMES.get(t.state, "unspecified"),
-                    box=Box(t.box.x, t.box.y, t.box.w, t.box.h),
+                    box=Box.from_proto(t.box),
                     theta=t.theta,
                     theta_velocity=t.theta_velocity,
                     y_center=t.y_center,
