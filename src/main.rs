@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 use cylindtrack::commands::{accuracy, bench, eval, render, simulate, track};
 use cylindtrack::service::{self, config::ServiceConfig};
+use cylindtrack::tracker::Preset;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -32,8 +33,8 @@ enum Command {
         height: Option<f64>,
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
-        /// cylindtrack, bytetrack, deptr, or an ablation row (e.g. ablation_5:3).
-        #[arg(long, default_value = "cylindtrack")]
+        /// gated (the default), cylindtrack (the paper's), bytetrack, deptr, or an ablation row (e.g. ablation_5:3).
+        #[arg(long, default_value = Preset::DEFAULT.name())]
         preset: String,
         /// Override one setting, e.g. --set lambda_z=0.3 --set overlap=sph.
         #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -84,7 +85,8 @@ enum Command {
         height: u32,
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
-        #[arg(long, default_value = "cylindtrack")]
+        /// The preset of a session this opens: gated (the default), cylindtrack (the paper's), bytetrack, deptr.
+        #[arg(long, default_value = Preset::DEFAULT.name())]
         preset: String,
         /// The session to open or attach to (default: a fresh `stream-<unix time>-<pid>`).
         #[arg(long)]
@@ -111,7 +113,8 @@ enum Command {
         /// Frames per second per session (0: as fast as answers come).
         #[arg(long, default_value_t = 0.0)]
         rate: f64,
-        #[arg(long, default_value = "cylindtrack")]
+        /// The sessions' preset: gated (the default), cylindtrack (the paper's), bytetrack, deptr.
+        #[arg(long, default_value = Preset::DEFAULT.name())]
         preset: String,
         /// Send the frames in this folder (NNNNNN.jpg/.png, cycled) for the server's detector instead of detections.
         #[arg(long)]
@@ -250,6 +253,9 @@ enum BenchCommand {
         seed: u64,
         #[arg(long, default_value = "cylindtrack")]
         preset: String,
+        /// Override one setting of the preset, e.g. --set recovery_gate=null.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        overrides: Vec<String>,
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
@@ -426,8 +432,10 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             let scene = cylindtrack::sim::bench_scene(objects, frames, seed);
             cylindtrack::io::write_atomically(&out, &scene.to_mot())?;
         }
-        Command::Bench { command: BenchCommand::Speed { objects, scene, frames, seed, preset, repeats } } => {
-            let report = bench::speed(&preset, &scene, objects, frames, seed, repeats)?;
+        Command::Bench {
+            command: BenchCommand::Speed { objects, scene, frames, seed, preset, overrides, repeats },
+        } => {
+            let report = bench::speed(&preset, &overrides, &scene, objects, frames, seed, repeats)?;
             println!("{}", serde_json::to_string(&report).expect("report serializes"));
         }
         Command::Simulate { args, out } => {

@@ -56,15 +56,16 @@ pub struct SessionSpec {
 
 impl SessionSpec {
     /// The defaults a client may leave out (fps 0 means 30, no preset means
-    /// `cylindtrack`), filled in once by the registry before a session is
-    /// created, so every reader of a stored spec sees the values the tracker
-    /// runs with.
+    /// [`crate::tracker::Preset::DEFAULT`]), filled in once by the registry before a session
+    /// is created, so every reader of a stored spec sees the values the
+    /// tracker runs with (a session stored before the default changed keeps
+    /// the preset it was created with).
     pub fn with_defaults(mut self) -> Self {
         if self.fps == 0.0 {
             self.fps = 30.0;
         }
         if self.preset.is_empty() {
-            self.preset = "cylindtrack".into();
+            self.preset = crate::tracker::Preset::DEFAULT.name().into();
         }
         self
     }
@@ -196,7 +197,8 @@ mod tests {
             ..spec(0, 0)
         };
         assert!(live.check_attach("a", &asked("", &[], 0.0)).is_ok());
-        assert!(live.check_attach("a", &asked("cylindtrack", &[("lambda_z", "0.5")], 30.0)).is_ok());
+        // Naming the default preset is the same as leaving it out.
+        assert!(live.check_attach("a", &asked("gated", &[("lambda_z", "0.5")], 30.0)).is_ok());
         for (request, what) in [
             (asked("bytetrack", &[], 0.0), "preset"),
             (asked("", &[("lambda_z", "0.4")], 0.0), "settings"),

@@ -41,10 +41,10 @@ fn crosser_centre(f: u64) -> f64 {
 }
 
 /// The lines the example should print, from the library's tracker with the
-/// session's preset (the default, `cylindtrack`), geometry and fps.
+/// session's preset (the default, `gated`), geometry and fps.
 fn offline_lines() -> Vec<String> {
     let frame = ErpFrame::new(WIDTH, HEIGHT).unwrap();
-    let mut tracker = Tracker::new(Preset::Cylindtrack.config(), frame, FPS).unwrap();
+    let mut tracker = Tracker::new(Preset::DEFAULT.config(), frame, FPS).unwrap();
     (1..=FRAMES)
         .map(|f| {
             let out = tracker.step(f, &scene(f), None).unwrap();

@@ -91,8 +91,7 @@ async fn stream_returns_exactly_what_the_library_tracker_computes() {
     let server = service::start(test_config()).await.unwrap();
     let mut c = client(&server).await;
     let mut stream = Stream::open(&mut c, open("robot-17/cam-0")).await.unwrap();
-    let mut reference =
-        Tracker::new(Preset::Cylindtrack.config(), ErpFrame::new(2048.0, 480.0).unwrap(), 30.0).unwrap();
+    let mut reference = Tracker::new(Preset::DEFAULT.config(), ErpFrame::new(2048.0, 480.0).unwrap(), 30.0).unwrap();
     for f in 1..=40 {
         let r = stream.call(frame_req(f)).await.unwrap();
         assert!(r.error.is_none(), "{:?}", r.error);
@@ -217,7 +216,7 @@ async fn unary_calls_return_statuses_and_manage_sessions() {
     };
     let created =
         c.create_session(pb::CreateSessionRequest { open: Some(open_msg.clone()) }).await.unwrap().into_inner();
-    assert_eq!((created.width, created.preset.as_str()), (2048, "cylindtrack"));
+    assert_eq!((created.width, created.preset.as_str()), (2048, "gated"), "no preset is the default preset");
     let r =
         c.track_frame(pb::TrackFrameRequest { session_id: "unary".into(), frame: Some(frame_msg(1)) }).await.unwrap();
     assert_eq!(r.into_inner().tracks.len(), 5);

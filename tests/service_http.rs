@@ -143,7 +143,7 @@ async fn a_rejected_create_writes_nothing() {
     let server = service::start(sqlite_config(dir.path())).await.unwrap();
     let mut c = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
     let made = c.create_session(open("", 2048)).await.unwrap().into_inner();
-    assert_eq!((made.width, made.preset.as_str()), (2048, "cylindtrack"));
+    assert_eq!((made.width, made.preset.as_str()), (2048, "gated"), "no preset is the default preset");
     let (status, v) =
         json(&server, "POST", "/v1/sessions", r#"{"session_id":"robot-9/cam-1","width":1024,"height":256}"#).await;
     assert_eq!((status, v["width"].as_u64()), (200, Some(1024)), "{v}");

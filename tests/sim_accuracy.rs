@@ -6,7 +6,7 @@
 use cylindtrack::commands::accuracy::{self, Headline};
 use cylindtrack::commands::simulate::SimulateArgs;
 use cylindtrack::eval::EvalOptions;
-use cylindtrack::tracker::TrackerConfig;
+use cylindtrack::tracker::{Preset, TrackerConfig};
 use std::process::Command;
 
 fn cylindtrack() -> Command {
@@ -58,7 +58,8 @@ fn the_benchmark_scores_what_simulate_track_and_eval_give_on_files() {
 
     let mut args = SimulateArgs::new("seam", 2);
     args.frames = Some(120);
-    let h = headline("cylindtrack", &[], &args.sequence().unwrap());
+    // `track` without --preset runs the default preset.
+    let h = headline(Preset::DEFAULT.name(), &[], &args.sequence().unwrap());
     assert_eq!(from_files["IDF1"].as_f64().unwrap(), h.idf1);
     assert_eq!(from_files["HOTA"].as_f64().unwrap(), h.hota);
     assert_eq!(from_files["IDSW"].as_u64().unwrap(), h.idsw);
@@ -105,9 +106,72 @@ fn render_draws_the_space_time_plot_the_top_down_view_and_a_frame_with_boxes() {
     assert!(status.success());
     let size = |name: &str| image::image_dimensions(pictures.join(name)).unwrap();
     let (w, h) = size("spacetime.png");
-    assert!(w > h, "two panels side by side: {w} x {h}");
+    assert!(w > 2 * h, "one panel per default preset (three) side by side: {w} x {h}");
     assert!(size("topdown.png").0 > 500);
     let (fw, fh) = size("frame-35.png");
     assert_eq!(fw, 2048, "the whole panorama");
     assert!(fh > 480, "the frame and a title bar");
+}
+
+#[test]
+fn the_gated_preset_beats_the_papers_on_a_seed_never_used_to_choose_it() {
+    // Seed 201 is one of the held-out seeds of `bench accuracy --robustness`.
+    let mut gated = Vec::new();
+    let mut paper = Vec::new();
+    for scenario in cylindtrack::sim::SCENARIOS {
+        let sequence = SimulateArgs::new(scenario, 201).sequence().unwrap();
+        let options = EvalOptions::default();
+        gated.push(accuracy::evaluate(&Preset::Gated.config(), &sequence, &options).unwrap());
+        paper.push(accuracy::evaluate(&Preset::Cylindtrack.config(), &sequence, &options).unwrap());
+    }
+    let (g, p) = (
+        Headline::of(&cylindtrack::eval::combine("all", &gated)),
+        Headline::of(&cylindtrack::eval::combine("all", &paper)),
+    );
+    assert!(g.idf1 > p.idf1 + 1.0, "IDF1 gated {} vs cylindtrack {}", g.idf1, p.idf1);
+    assert!(g.bcic.unwrap() > p.bcic.unwrap(), "BCIC gated {:?} vs cylindtrack {:?}", g.bcic, p.bcic);
+    assert!(
+        g.hota >= p.hota - 0.5 && g.mota >= p.mota - 0.5,
+        "HOTA {} vs {}, MOTA {} vs {}",
+        g.hota,
+        p.hota,
+        g.mota,
+        p.mota
+    );
+}
+
+#[test]
+fn bench_accuracy_robustness_compares_two_presets_in_every_condition() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = cylindtrack()
+        .args(["bench", "accuracy", "--robustness", "--frames", "30", "--seeds", "1,7", "--threads", "2"])
+        .args(["--candidate", "cylindtrack", "--baseline", "bytetrack", "--out", dir.path().to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("robustness.json")).unwrap()).unwrap();
+    let variants = accuracy::robustness::variants();
+    let cells = json["cells"].as_array().unwrap();
+    assert_eq!(
+        cells.len(),
+        variants.len() * (cylindtrack::sim::SCENARIOS.len() + 1),
+        "a cell per condition and scenario, and all"
+    );
+    assert_eq!(json["held_out"], false, "seed 1 is a tuning seed");
+    for cell in cells {
+        let (c, b) = (&cell["candidate"]["IDF1"], &cell["baseline"]["IDF1"]);
+        let diff = c.as_f64().unwrap() - b.as_f64().unwrap();
+        assert!((cell["idf1"].as_f64().unwrap() - diff).abs() < 1e-9, "the margin is candidate minus baseline");
+        let per_cell = if cell["scenario"] == "all" { 2 * cylindtrack::sim::SCENARIOS.len() } else { 2 };
+        assert_eq!(cell["idf1_seeds"]["seeds"], per_cell, "one difference per sequence");
+    }
+    let md = std::fs::read_to_string(dir.path().join("robustness.md")).unwrap();
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), md);
+    for v in &variants {
+        assert!(md.contains(&format!("- **{}**", v.name)), "{} described", v.name);
+    }
+    let bad = cylindtrack().args(["bench", "accuracy", "--robustness", "--seeds", "7,x"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--seeds"), "{}", String::from_utf8_lossy(&bad.stderr));
 }

@@ -367,3 +367,141 @@ proptest! {
         prop_assert_eq!(unique.len(), live.len());
     }
 }
+
+/// Six static people while the camera turns `yaw` per frame from frame 10
+/// on (every person moves by `-yaw` in longitude), none of it reported.
+fn unreported_turn(yaw: f64) -> Vec<Vec<Detection>> {
+    let k = W / std::f64::consts::TAU;
+    (0..40)
+        .map(|f| {
+            let turned = yaw * (f as f64 - 9.0).max(0.0);
+            (0..6)
+                .map(|p| {
+                    let xc = (200.0 + 300.0 * p as f64 - turned * k).rem_euclid(W);
+                    det(xc - 10.0, 150.0 + 10.0 * p as f64, 20.0, 60.0, 0.9).with_depth(3.0 + p as f64)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn outputs_with_original_ids(config: TrackerConfig, frames: &[Vec<Detection>]) -> usize {
+    let mut t = tracker(config);
+    run(&mut t, frames).iter().flat_map(|s| &s.tracks).filter(|tr| tr.id <= 6).count()
+}
+
+#[test]
+fn the_gated_preset_estimates_an_unreported_turn_from_the_detections() {
+    // 0.08 rad (26 px) per frame (2.4 rad/s) against 20 px wide boxes: from
+    // the first frame of the turn the predictions miss their people.
+    let frames = unreported_turn(0.08);
+    assert_eq!(outputs_with_original_ids(Preset::Gated.config(), &frames), 6 * 40);
+    let without = TrackerConfig { estimate_turn: false, recovery_gate: None, ..Preset::Gated.config() };
+    let kept = outputs_with_original_ids(without, &frames);
+    assert!(kept < 6 * 40 / 2, "without the estimate the turn costs ids: {kept} kept");
+}
+
+#[test]
+fn the_turn_estimate_leaves_people_who_move_on_their_own_alone() {
+    // Two of six walk fast one way, the rest stand: no shift is taken out
+    // (a shift would move the four standing tracks off their people).
+    let k = W / std::f64::consts::TAU;
+    let frames: Vec<Vec<Detection>> = (0..40)
+        .map(|f| {
+            (0..6)
+                .map(|p| {
+                    let walked = if p < 2 { 0.01 * f as f64 * k } else { 0.0 };
+                    let xc = 200.0 + 300.0 * p as f64 + walked;
+                    det(xc - 10.0, 150.0, 20.0, 60.0, 0.9).with_depth(3.0 + p as f64)
+                })
+                .collect()
+        })
+        .collect();
+    let mut t = tracker(Preset::Gated.config());
+    let out = run(&mut t, &frames);
+    assert_eq!(ids(&out).len(), 6, "every person keeps one id");
+    let last = out.last().unwrap();
+    for tr in last.tracks.iter().filter(|tr| tr.id > 2) {
+        let standing = 200.0 + 300.0 * (tr.id - 1) as f64;
+        assert!((tr.bbox.x_center() - standing).abs() < 1.0, "track {} at {}", tr.id, tr.bbox.x_center());
+    }
+}
+
+#[test]
+fn the_recovery_stage_takes_a_jump_within_the_prediction_gate_and_not_beyond_it() {
+    // One person, seen every frame at 2 px/frame, jumps 30 px once (a box
+    // 20 px wide: no overlap with the prediction); far off, another person
+    // appears 200 px away in the same frame.
+    let walk = |jump_at: u64, jump: f64| -> Vec<Vec<Detection>> {
+        (0..30)
+            .map(|f| {
+                let x = 500.0 + 2.0 * f as f64 + if f >= jump_at { jump } else { 0.0 };
+                vec![det(x, 150.0, 20.0, 60.0, 0.9).with_depth(4.0)]
+            })
+            .collect()
+    };
+    let gated = |gate: f64| TrackerConfig { recovery_gate: Some(gate), estimate_turn: false, ..Preset::Gated.config() };
+    let frames = walk(15, 30.0);
+    let mut t = tracker(gated(8.0));
+    assert_eq!(ids(&run(&mut t, &frames)).len(), 1, "within 8 sigma: one identity");
+    let mut t = tracker(TrackerConfig { recovery_gate: None, ..gated(8.0) });
+    assert_eq!(ids(&run(&mut t, &frames)).len(), 2, "without recovery the jump starts a new track");
+    let far = walk(15, 200.0);
+    let mut t = tracker(gated(8.0));
+    assert_eq!(ids(&run(&mut t, &far)).len(), 2, "beyond the gate: a new identity");
+    // At a different depth the same jump is someone else.
+    let mut other_depth = walk(15, 30.0);
+    for dets in other_depth.iter_mut().skip(15) {
+        dets[0] = dets[0].clone().with_depth(9.0);
+    }
+    let mut t = tracker(gated(8.0));
+    assert_eq!(ids(&run(&mut t, &other_depth)).len(), 2, "the depth gate refuses the jump");
+}
+
+/// The seam walker as a detector without seam padding reports it: while
+/// its box runs over the seam, two truncated boxes, one at each edge.
+fn split_seam_walker(frames: u64, speed: f64) -> Vec<Vec<Detection>> {
+    seam_walker(frames, speed)
+        .into_iter()
+        .map(|dets| {
+            let d = &dets[0];
+            let b = d.bbox;
+            let (x, end) = if b.x < 0.0 { (b.x + W, b.x + b.w) } else { (b.x, b.x + b.w - W) };
+            if b.x >= 0.0 && b.x + b.w <= W {
+                return dets;
+            }
+            vec![
+                det(x, b.y, W - x, b.h, d.score).with_depth(4.0),
+                det(0.0, b.y, end, b.h, d.score * 0.95).with_depth(4.1),
+            ]
+        })
+        .collect()
+}
+
+#[test]
+fn the_gated_preset_joins_the_two_pieces_of_a_box_split_at_the_seam() {
+    let input = split_seam_walker(60, 8.0);
+    assert!(input.iter().any(|d| d.len() == 2), "the walker is split in some frames");
+    let mut t = tracker(Preset::Gated.config());
+    let out = run(&mut t, &input);
+    assert_eq!(ids(&out), [1].into_iter().collect(), "one identity across the seam");
+    assert!(out.iter().all(|s| s.tracks.len() == 1), "and never a second track for the other piece");
+    let mut t = tracker(TrackerConfig { join_seam_splits: false, ..Preset::Gated.config() });
+    assert!(ids(&run(&mut t, &input)).len() >= 2, "unjoined, the second piece starts a track");
+}
+
+#[test]
+fn two_people_each_touching_an_edge_are_not_joined() {
+    let frames: Vec<Vec<Detection>> = (0..30)
+        .map(|_| {
+            vec![
+                det(0.0, 150.0, 20.0, 60.0, 0.9).with_depth(4.0),
+                det(W - 20.0, 150.0, 20.0, 60.0, 0.9).with_depth(4.0),
+            ]
+        })
+        .collect();
+    let mut t = tracker(Preset::Gated.config());
+    let out = run(&mut t, &frames);
+    assert_eq!(ids(&out).len(), 2);
+    assert!(out.iter().all(|s| s.tracks.len() == 2 && s.tracks.iter().all(|tr| (tr.bbox.w - 20.0).abs() < 1.0)));
+}

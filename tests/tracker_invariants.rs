@@ -73,6 +73,13 @@ fn config(which: usize) -> TrackerConfig {
             .config()
             .with_overrides(["lambda_a=0.5", "motion_q_scale=1000", "depth_q_scale=1000", "embedding_momentum=0.5"])
             .unwrap(),
+        // The gated preset's stages (recovery, turn estimate, seam joins),
+        // with the gated depth cost and gates at both extremes.
+        5 => Preset::Gated.config(),
+        6 => Preset::Gated
+            .config()
+            .with_overrides(["depth_gate=0.000001", "recovery_gate=1000000", "recovery_frames=1000000", "lambda_a=0.5"])
+            .unwrap(),
         // Every setting the filters read at its largest accepted value.
         _ => Preset::Cylindtrack
             .config()
@@ -99,7 +106,7 @@ proptest! {
 
     #[test]
     fn every_accepted_frame_leaves_a_finite_storable_state(
-        which in 0usize..5,
+        which in 0usize..7,
         fps in prop_oneof![Just(0.01), Just(10_000.0), 1.0f64..120.0],
         frames in prop::collection::vec(frame_step(), 1..40),
     ) {

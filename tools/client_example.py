@@ -287,7 +287,7 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, required=True, help="frame width in pixels")
     p.add_argument("--height", type=int, required=True, help="frame height in pixels")
     p.add_argument("--fps", type=float, default=30.0)
-    p.add_argument("--preset", default="cylindtrack", help="cylindtrack, bytetrack, deptr, ablation_N:M")
+    p.add_argument("--preset", default="", help="gated, cylindtrack, bytetrack, deptr, ablation_N:M (default: the server's, gated)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="setting override (repeatable)")
     p.add_argument("--session", default=f"client-example/{os.getpid()}-{int(time.time())}", help="session id")
     p.add_argument("--out", help="tracks file (default: stdout)")

@@ -222,8 +222,18 @@ impl DepthKalman {
         state.set_covariance(&p);
     }
 
+    /// `P_d + R_d` with R at the predicted depth: the variance of the next
+    /// observation about the prediction.
+    pub fn innovation_variance(&self, state: &DepthState) -> f64 {
+        (state.covariance_upper[0] + self.measurement_variance(state.mean[0])).max(MIN_INNOVATION_VARIANCE)
+    }
+
+    fn measurement_variance(&self, depth: f64) -> f64 {
+        (self.std_weight_position * depth.abs()).max(1e-2).powi(2) * self.r_scale
+    }
+
     pub fn update(&self, state: &mut DepthState, depth: f64) {
-        let r = (self.std_weight_position * depth.abs()).max(1e-2).powi(2) * self.r_scale;
+        let r = self.measurement_variance(depth);
         let p = state.covariance();
         let s = (p[(0, 0)] + r).max(MIN_INNOVATION_VARIANCE);
         let gain = p.column(0) / s;

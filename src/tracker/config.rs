@@ -85,6 +85,32 @@ pub struct TrackerConfig {
     pub depth_r_scale: f64,
     /// Subtract a frame's ego yaw change from every track before predicting.
     pub ego_compensation: bool,
+    /// Gated depth (not in the paper; docs/method.md §11): in the first stage
+    /// a pair whose depth differs from the track's DTM prediction by more
+    /// than this many innovation standard deviations cannot match, and the
+    /// pairs that pass add `lambda_z (z / depth_gate)^2` to their overlap
+    /// cost, where the paper mixes in a depth term normalised by the frame's
+    /// largest difference. Unset: the paper's cost.
+    pub depth_gate: Option<f64>,
+    /// Recovery stage (not in the paper; docs/method.md §11): after the
+    /// second stage, tracks still unmatched may take a leftover high
+    /// detection without overlap when its longitude, vertical centre,
+    /// height and depth each lie within this many standard deviations of
+    /// the track's prediction (the Kalman and DTM innovation covariances).
+    /// Unset: no such stage.
+    pub recovery_gate: Option<f64>,
+    /// Recovery stage: only tracks matched within this many frames take
+    /// part (a long-lost track's covariance is wide enough to take anyone).
+    pub recovery_frames: u32,
+    /// Estimate the camera's turn from the detections when a frame comes
+    /// without an applied yaw change (not in the paper; docs/method.md §11):
+    /// the shift of longitude that most Tracked tracks agree on is taken
+    /// out before association, as ego-yaw compensation would.
+    pub estimate_turn: bool,
+    /// Join the two truncated boxes a detector without seam padding gives
+    /// for a person on the seam into one box over the seam (not in the
+    /// paper; docs/method.md §11).
+    pub join_seam_splits: bool,
 }
 
 impl Default for TrackerConfig {
@@ -114,6 +140,11 @@ impl Default for TrackerConfig {
             depth_q_scale: 1.0,
             depth_r_scale: 1.0,
             ego_compensation: true,
+            depth_gate: None,
+            recovery_gate: None,
+            recovery_frames: 1,
+            estimate_turn: false,
+            join_seam_splits: false,
         }
     }
 }
@@ -128,16 +159,27 @@ pub enum Preset {
     Bytetrack,
     /// DepTR-MOT's association: planar, raw depth, `0.8 IoU-dist + 0.2 |dd|/250`.
     Deptr,
+    /// CylindTrack's state and overlap with gates instead of diluting
+    /// terms: depth gated in the filter's own uncertainty, no angle term in
+    /// the first stage, a DTM that smooths, and a gated recovery stage for
+    /// matches without overlap (docs/method.md §11).
+    Gated,
 }
 
 impl Preset {
-    pub const ALL: [Preset; 3] = [Preset::Cylindtrack, Preset::Bytetrack, Preset::Deptr];
+    /// What new sessions, `track` and `stream` run when no preset is named:
+    /// `gated` beat the paper's on held-out seeds in every scenario
+    /// (docs/accuracy.md, "Beyond the paper"); `cylindtrack` is one word away.
+    pub const DEFAULT: Preset = Preset::Gated;
+
+    pub const ALL: [Preset; 4] = [Preset::Cylindtrack, Preset::Bytetrack, Preset::Deptr, Preset::Gated];
 
     pub fn name(self) -> &'static str {
         match self {
             Preset::Cylindtrack => "cylindtrack",
             Preset::Bytetrack => "bytetrack",
             Preset::Deptr => "deptr",
+            Preset::Gated => "gated",
         }
     }
 
@@ -164,9 +206,41 @@ impl Preset {
                 ego_compensation: false,
                 ..TrackerConfig::default()
             },
+            Preset::Gated => TrackerConfig {
+                lambda_theta: GATED_LAMBDA_THETA,
+                depth_q_scale: GATED_DEPTH_Q_SCALE,
+                depth_r_scale: GATED_DEPTH_R_SCALE,
+                recovery_gate: Some(GATED_RECOVERY_GATE),
+                recovery_frames: 1,
+                estimate_turn: true,
+                join_seam_splits: true,
+                track_buffer: GATED_TRACK_BUFFER,
+                ..TrackerConfig::default()
+            },
         }
     }
+
+    /// Every preset's name, for help texts and error messages.
+    pub fn names() -> String {
+        Preset::ALL.map(Preset::name).join(", ")
+    }
 }
+
+// The `gated` preset's settings, chosen on the suite's seeds 1-3 only and
+// checked on 101-106 and reported on 201-206 (docs/accuracy.md, "Beyond the
+// paper").
+// The angle term stays as a tie-breaker: at 0.02 it scales the overlap
+// cost by 0.98, where the paper's 0.1 opened the gate to pairs without
+// overlap; at 0 the seam at 10 fps lost IDF1.
+const GATED_LAMBDA_THETA: f64 = 0.02;
+// A DTM that smooths: process noise 0.5 d sqrt(0.003) = 2.7 % of the depth
+// per frame against a measurement noise of 0.5 d sqrt(0.04) = 10 %.
+const GATED_DEPTH_Q_SCALE: f64 = 0.003;
+const GATED_DEPTH_R_SCALE: f64 = 0.04;
+const GATED_RECOVERY_GATE: f64 = 2.0;
+// Two seconds: the recovery stage and the turn estimate re-find tracks
+// that ByteTrack's one second would have dropped.
+const GATED_TRACK_BUFFER: u32 = 60;
 
 impl std::str::FromStr for Preset {
     type Err = Error;
@@ -175,7 +249,7 @@ impl std::str::FromStr for Preset {
         Preset::ALL
             .into_iter()
             .find(|p| p.name() == s)
-            .ok_or_else(|| Error::Config(format!("unknown preset {s:?}; known: cylindtrack, bytetrack, deptr")))
+            .ok_or_else(|| Error::Config(format!("unknown preset {s:?}; known: {}", Preset::names())))
     }
 }
 
@@ -253,8 +327,9 @@ impl TrackerConfig {
         }
         ablation_rows().into_iter().find(|r| r.name == name).map(|r| r.config).ok_or_else(|| {
             Error::Config(format!(
-                "unknown preset {}; known: cylindtrack, bytetrack, deptr, or an ablation row such as ablation_5:1",
-                crate::error::echo(name)
+                "unknown preset {}; known: {}, or an ablation row such as ablation_5:1",
+                crate::error::echo(name),
+                Preset::names()
             ))
         })
     }
@@ -350,6 +425,13 @@ impl TrackerConfig {
         {
             return Err(Error::Config(format!("depth_cost_scale must be in (0, {MAX_SETTING}], got {s}")));
         }
+        for (name, gate) in [("depth_gate", self.depth_gate), ("recovery_gate", self.recovery_gate)] {
+            if let Some(g) = gate
+                && !(g.is_finite() && g > 0.0 && g <= MAX_SETTING)
+            {
+                return Err(Error::Config(format!("{name} must be in (0, {MAX_SETTING}] or null, got {g}")));
+            }
+        }
         if self.tau_low > self.tau_high {
             return Err(Error::Config(format!("tau_low {} is above tau_high {}", self.tau_low, self.tau_high)));
         }
@@ -391,6 +473,26 @@ mod tests {
             assert_eq!(TrackerConfig::named(&r.name).unwrap(), r.config);
         }
         assert_eq!(TrackerConfig::named("ablation_5:9").unwrap(), TrackerConfig::default());
-        assert!(TrackerConfig::named("nope").is_err());
+        let err = TrackerConfig::named("nope").unwrap_err().to_string();
+        for p in Preset::ALL {
+            assert!(err.contains(p.name()), "{err} lists {}", p.name());
+        }
+    }
+
+    #[test]
+    fn the_papers_preset_has_none_of_the_gated_additions() {
+        let paper = Preset::Cylindtrack.config();
+        assert_eq!((paper.depth_gate, paper.recovery_gate), (None, None));
+        assert!(!paper.estimate_turn && !paper.join_seam_splits);
+        assert_eq!(paper.track_buffer, 30);
+        let gated = Preset::Gated.config();
+        assert_eq!(gated.motion, paper.motion);
+        assert_eq!(gated.overlap, paper.overlap);
+        assert!(gated.recovery_gate.is_some() && gated.estimate_turn && gated.join_seam_splits);
+        assert_eq!(Preset::DEFAULT, Preset::Gated);
+        assert!(TrackerConfig::default().with_overrides(["recovery_gate=0"]).is_err());
+        assert!(TrackerConfig::default().with_overrides(["depth_gate=-1"]).is_err());
+        let c = TrackerConfig::default().with_overrides(["recovery_gate=2.5", "depth_gate=null"]).unwrap();
+        assert_eq!((c.recovery_gate, c.depth_gate), (Some(2.5), None));
     }
 }

@@ -33,6 +33,10 @@ pub(crate) struct Party<'a> {
     /// Longitude, wrapped to `[-pi, pi)`.
     pub theta: f64,
     pub depth: Option<f64>,
+    /// A track's predicted depth innovation standard deviation,
+    /// `sqrt(P_d + R_d)` of its DTM filter; the gated depth cost measures
+    /// depth differences in it. `None` on detections.
+    pub depth_sd: Option<f64>,
     pub score: f64,
     pub embedding: Option<&'a [f32]>,
 }
@@ -52,6 +56,9 @@ pub(crate) struct CostModel {
     pub lambda_theta: f64,
     pub lambda_a: f64,
     pub depth_cost_scale: Option<f64>,
+    /// `depth_gate`: depth as a gate in innovation standard deviations and
+    /// an additive tie-breaker, instead of the paper's normalised mixture.
+    pub depth_gate: Option<f64>,
     pub fuse_score: bool,
 }
 
@@ -59,12 +66,20 @@ pub(crate) struct CostModel {
 struct Matrix {
     kind: CostKind,
     depth_norm: Option<f64>,
+    /// The gate of the gated depth cost, when it is live in this matrix.
+    depth_gate: Option<f64>,
 }
 
 impl CostModel {
     fn prepare(&self, kind: CostKind, rows: &[Party], cols: &[Party]) -> Matrix {
-        if kind == CostKind::OverlapOnly || self.lambda_z == 0.0 {
-            return Matrix { kind, depth_norm: None };
+        if kind == CostKind::OverlapOnly {
+            return Matrix { kind, depth_norm: None, depth_gate: None };
+        }
+        if self.depth_gate.is_some() {
+            return Matrix { kind, depth_norm: None, depth_gate: self.depth_gate };
+        }
+        if self.lambda_z == 0.0 {
+            return Matrix { kind, depth_norm: None, depth_gate: None };
         }
         let range = |side: &[Party]| {
             side.iter()
@@ -79,7 +94,7 @@ impl CostModel {
             }),
             _ => None,
         };
-        Matrix { kind, depth_norm }
+        Matrix { kind, depth_norm, depth_gate: None }
     }
 
     #[cfg(test)]
@@ -93,7 +108,7 @@ impl CostModel {
     #[inline]
     fn pair_with_iou(&self, m: &Matrix, r: &Party, c: &Party, iou: f64, angle_apart: f64) -> f64 {
         let embeddings = r.embedding.zip(c.embedding);
-        self.combine(m, 1.0 - iou, r.depth, c.depth, angle_apart, embeddings, c.score)
+        self.combine(m, 1.0 - iou, (r.depth, r.depth_sd), c.depth, angle_apart, embeddings, c.score)
     }
 
     /// The cost from its terms, in the order of the module's formulas (the
@@ -104,7 +119,7 @@ impl CostModel {
         &self,
         m: &Matrix,
         c_hp: f64,
-        row_depth: Option<f64>,
+        (row_depth, row_depth_sd): (Option<f64>, Option<f64>),
         col_depth: Option<f64>,
         angle_apart: f64,
         embeddings: Option<(&[f32], &[f32])>,
@@ -116,6 +131,15 @@ impl CostModel {
         let mut cost = c_hp;
         if let (Some(norm), Some(dr), Some(dc)) = (m.depth_norm, row_depth, col_depth) {
             cost = (1.0 - self.lambda_z) * cost + self.lambda_z * (dr - dc).abs() / norm;
+        }
+        if let (Some(gate), Some(dr), Some(sd), Some(dc)) = (m.depth_gate, row_depth, row_depth_sd, col_depth) {
+            // Added, not mixed: a depth that agrees never lowers the overlap
+            // cost, so the gate tau stays where overlap alone puts it.
+            let z = (dr - dc).abs() / sd;
+            if z > gate {
+                return f64::INFINITY;
+            }
+            cost += self.lambda_z * (z / gate) * (z / gate);
         }
         if self.lambda_theta > 0.0 {
             cost = (1.0 - self.lambda_theta) * cost + self.lambda_theta * angle_apart / PI;
@@ -225,7 +249,15 @@ impl CostModel {
                     } else {
                         1.0
                     };
-                    let cost = self.combine(&m, c_hp, row.depth, column.depth, angle_apart, None, column.score);
+                    let cost = self.combine(
+                        &m,
+                        c_hp,
+                        (row.depth, row.depth_sd),
+                        column.depth,
+                        angle_apart,
+                        None,
+                        column.score,
+                    );
                     if cost <= tau {
                         edges.push(Edge { row: r, col: column.index, cost });
                     }
@@ -288,7 +320,7 @@ struct SortedColumn {
 }
 
 /// The one or two closed longitude ranges within `reach < pi` of `center`.
-fn circular_window(center: f64, reach: f64) -> impl Iterator<Item = (f64, f64)> {
+pub(crate) fn circular_window(center: f64, reach: f64) -> impl Iterator<Item = (f64, f64)> {
     let (lo, hi) = (center - reach, center + reach);
     let (first, second) = if lo < -PI {
         ((-PI, hi), Some((lo + 2.0 * PI, PI)))
@@ -312,6 +344,7 @@ mod tests {
             footprint: m.footprint(&b),
             theta: wrap(m.frame.theta_of_x(b.x_center())),
             depth,
+            depth_sd: None,
             score,
             embedding: None,
         }
@@ -325,6 +358,7 @@ mod tests {
             lambda_theta,
             lambda_a: 0.0,
             depth_cost_scale: None,
+            depth_gate: None,
             fuse_score: true,
         }
     }
@@ -363,12 +397,40 @@ mod tests {
     }
 
     #[test]
+    fn gated_depth_refuses_beyond_the_gate_and_only_adds_within_it() {
+        let m = CostModel { lambda_z: 0.05, depth_gate: Some(3.0), ..model(Overlap::Hpv, 0.0, 0.0) };
+        let b = BBox::new(100.0, 100.0, 50.0, 100.0);
+        let shifted = BBox::new(110.0, 100.0, 50.0, 100.0);
+        // Innovation sd 0.5 m: 1.0 m apart is z = 2 (inside), 2.0 m is z = 4.
+        let track = |d: f64| Party { depth_sd: Some(0.5), ..party(&m.measure, b, Some(d), 1.0) };
+        let rows = [track(5.0), track(6.0)];
+        // A far-off detection does not change the other pairs' cost, as the
+        // paper's normalisation by the largest difference would.
+        let cols = [party(&m.measure, shifted, Some(4.0), 0.9), party(&m.measure, b, Some(40.0), 0.9)];
+        let dense = m.dense(CostKind::Fused, &rows, &cols);
+        let iou = m.measure.iou_of(&rows[0].footprint, &cols[0].footprint);
+        let expected = 1.0 - (1.0 - ((1.0 - iou) + 0.05 * (2.0 / 3.0) * (2.0 / 3.0))) * 0.9;
+        assert!((dense[0] - expected).abs() < 1e-12, "{} vs {expected}", dense[0]);
+        assert_eq!(dense[2], f64::INFINITY, "z = 4 is beyond the gate of 3");
+        assert_eq!(dense[1], f64::INFINITY);
+        // Depth that agrees exactly costs what overlap alone costs: the
+        // gate tau is not loosened.
+        let same = [party(&m.measure, shifted, Some(5.0), 0.9)];
+        let alone = CostModel { depth_gate: None, lambda_z: 0.0, ..m };
+        assert_eq!(m.dense(CostKind::Fused, &rows[..1], &same), alone.dense(CostKind::Fused, &rows[..1], &same));
+        // A track without a known depth spread is not gated.
+        let unknown = [party(&m.measure, b, Some(5.0), 1.0)];
+        assert!(m.dense(CostKind::Fused, &unknown, &cols[1..])[0].is_finite());
+    }
+
+    #[test]
     fn windowed_search_finds_exactly_the_dense_feasible_pairs() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for trial in 0..60 {
             let kind = [Overlap::Img, Overlap::Hpv, Overlap::Cyl, Overlap::Sph][trial % 4];
             let (lz, lt) = [(0.0, 0.0), (0.2, 0.1), (0.5, 0.05), (0.2, 0.0), (0.0, 0.3)][trial % 5];
-            let m = model(kind, lz, lt);
+            let gate = (trial % 7 < 3).then_some(2.5);
+            let m = CostModel { depth_gate: gate, ..model(kind, lz, lt) };
             let with_depth = trial % 3 != 0;
             let mk = |rng: &mut ChaCha8Rng| {
                 let w = rng.random_range(5.0..200.0);
@@ -381,7 +443,12 @@ mod tests {
                 let d = with_depth.then(|| rng.random_range(1.0..20.0));
                 party(&m.measure, b, d, rng.random_range(0.3..1.0))
             };
-            let rows: Vec<Party> = (0..rng.random_range(0..120)).map(|_| mk(&mut rng)).collect();
+            let rows: Vec<Party> = (0..rng.random_range(0..120))
+                .map(|_| {
+                    let sd = rng.random_range(0.2..3.0);
+                    Party { depth_sd: Some(sd), ..mk(&mut rng) }
+                })
+                .collect();
             let cols: Vec<Party> = (0..rng.random_range(0..120)).map(|_| mk(&mut rng)).collect();
             for (kind, tau) in [(CostKind::Fused, 0.8), (CostKind::OverlapOnly, 0.5), (CostKind::Fused, 0.7)] {
                 let dense = m.dense(kind, &rows, &cols);

@@ -20,6 +20,36 @@ pub const MAX_FRAME_INDEX: u64 = i64::MAX as u64;
 /// in the lost-track buffer) loses meaning; above, no camera streams.
 pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 0.01..=10_000.0;
 
+/// A box within this many pixels of an edge touches it (`join_seam_splits`).
+const SEAM_EDGE_PX: f64 = 1.0;
+/// How far the width of two joined pieces may be from the width of the
+/// track that runs over the seam there, as a fraction of the latter.
+const SEAM_JOIN_WIDTH_TOLERANCE: f64 = 0.4;
+
+/// One box from the piece at the left edge and the piece at the right edge:
+/// it starts where the right piece starts and ends past the seam where the
+/// left piece ends, centre kept in `[0, W)`.
+fn seam_joined(left: &Detection, right: &Detection, width: f64) -> Detection {
+    let (x, end) = (right.bbox.x, width + left.bbox.x + left.bbox.w);
+    let (y, bottom) = (left.bbox.y.min(right.bbox.y), (left.bbox.y + left.bbox.h).max(right.bbox.y + right.bbox.h));
+    let x = if x + (end - x) / 2.0 >= width { x - width } else { x };
+    let larger = if left.bbox.w >= right.bbox.w { left } else { right };
+    Detection {
+        bbox: BBox::new(x, y, end - right.bbox.x, bottom - y),
+        score: left.score.max(right.score),
+        depth: larger.depth,
+        class: larger.class,
+        embedding: larger.embedding.clone(),
+    }
+}
+
+/// Tracks `estimate_turn` looks at, at most.
+const TURN_ESTIMATE_SAMPLE: usize = 64;
+
+/// The fastest turn `estimate_turn` looks for, radians per second: a
+/// wheeled or legged robot turning in place stays well under it.
+const MAX_ESTIMATED_TURN_RATE: f64 = 4.0;
+
 /// The largest camera turn between two frames, radians (one full turn).
 pub const MAX_EGO_YAW: f64 = std::f64::consts::TAU;
 
@@ -227,7 +257,6 @@ impl Tracker {
 
         let mut arena = self.take_tracks();
         self.compensate_ego_motion(&mut arena, ego_yaw);
-        let (high, low) = self.split_by_score(detections);
         let (unconfirmed, pool) = self.unconfirmed_and_pool(&arena);
         // A track unseen for longer than the lost buffer is removed this frame
         // unless it matches now, so extrapolating farther has no meaning; and
@@ -236,6 +265,14 @@ impl Tracker {
         // finite). Up to the buffer, every gap is predicted in full.
         let prediction_frames = frames_elapsed.min(self.config.lost_buffer(self.fps).saturating_add(1));
         self.predict(&mut arena, &pool, prediction_frames);
+        let ego_applied = ego_yaw.is_some() && self.config.ego_compensation;
+        if self.config.estimate_turn && !ego_applied {
+            let (high, _) = self.split_by_score(detections);
+            self.take_out_estimated_turn(&mut arena, &pool, detections, &high);
+        }
+        let joined = if self.config.join_seam_splits { self.join_seam_splits(&arena, &pool, detections) } else { None };
+        let detections = joined.as_deref().unwrap_or(detections);
+        let (high, low) = self.split_by_score(detections);
 
         let mut activated = Vec::with_capacity(arena.tracks.len() + detections.len());
         let mut refound = Vec::with_capacity(arena.tracks.len() - arena.tracked_before);
@@ -249,12 +286,28 @@ impl Tracker {
         // overlap alone; whoever stays unmatched is Lost.
         let remaining: Vec<usize> = collect_within(
             unmatched_pool.len(),
-            unmatched_pool.into_iter().filter(|&i| arena.tracks[i].state == TrackState::Tracked),
+            unmatched_pool.iter().copied().filter(|&i| arena.tracks[i].state == TrackState::Tracked),
         );
         let (matches, still_unmatched, _) =
             self.associate(&arena, &remaining, detections, &low, CostKind::OverlapOnly, self.config.tau_second);
         self.apply_matches(&mut arena, detections, frame, &matches, &mut activated, &mut refound);
-        let newly_lost: Vec<usize> = still_unmatched;
+
+        // Recovery (gated preset): whoever is still unmatched, Tracked or
+        // Lost, may take a leftover high detection that overlaps too little
+        // for stage 1 but lies within the gate of its prediction.
+        let (newly_lost, leftover_high) = match self.config.recovery_gate {
+            Some(gate) => {
+                let lost_unmatched =
+                    unmatched_pool.iter().copied().filter(|&i| arena.tracks[i].state != TrackState::Tracked);
+                let recent = |i: &usize| frame - arena.tracks[*i].last_frame <= u64::from(self.config.recovery_frames);
+                let rows: Vec<usize> = still_unmatched.iter().copied().chain(lost_unmatched).filter(recent).collect();
+                let (matches, _, leftover_high) = self.recover(&arena, &rows, detections, &leftover_high, gate);
+                self.apply_matches(&mut arena, detections, frame, &matches, &mut activated, &mut refound);
+                let recovered: HashSet<usize> = matches.iter().map(|&(i, _)| i).collect();
+                (still_unmatched.into_iter().filter(|i| !recovered.contains(i)).collect(), leftover_high)
+            }
+            None => (still_unmatched, leftover_high),
+        };
         for &i in &newly_lost {
             arena.tracks[i].state = TrackState::Lost;
         }
@@ -340,6 +393,190 @@ impl Tracker {
         }
     }
 
+    /// The camera's turn since the last frame, as the shift of longitude
+    /// between the Tracked tracks' predictions and the high detections that
+    /// most tracks agree on, taken out of every track. A turn moves every
+    /// object by the same angle on the cylinder, while people walk each their
+    /// own way; so the mode of the offsets over tracks, not their mean,
+    /// and only when more than half the tracks (at least three) support it.
+    fn take_out_estimated_turn(&self, arena: &mut Arena, pool: &[usize], detections: &[Detection], high: &[usize]) {
+        let to_theta = |x: f64| match self.config.motion {
+            MotionModel::Cylindrical => x,
+            MotionModel::Planar => self.frame.theta_of_x(x),
+        };
+        let tracked: Vec<usize> =
+            collect_within(pool.len(), pool.iter().copied().filter(|&i| arena.tracks[i].state == TrackState::Tracked));
+        // A turn moves everyone: an even sample of the tracks finds it as
+        // well as all of them, at a cost that does not grow with the crowd.
+        let stride = tracked.len().div_ceil(TURN_ESTIMATE_SAMPLE).max(1);
+        let tracks: Vec<usize> = tracked.into_iter().step_by(stride).collect();
+        if tracks.len() < 3 || high.is_empty() {
+            return;
+        }
+        let reach = (MAX_ESTIMATED_TURN_RATE / self.fps).min(std::f64::consts::PI);
+        let k = self.frame.radians_per_pixel();
+        // High detections by longitude, so that each track looks only at
+        // those within the reach of a turn (the scan stays linear in the
+        // pairs that can agree, not in tracks x detections).
+        let mut by_theta: Vec<(f64, usize)> =
+            high.iter().map(|&j| (wrap(self.frame.theta_of_x(detections[j].bbox.x_center())), j)).collect();
+        by_theta.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let mut offsets: Vec<(f64, usize)> = Vec::with_capacity(2 * tracks.len());
+        let mut widths: Vec<f64> = Vec::with_capacity(tracks.len());
+        for (n, &i) in tracks.iter().enumerate() {
+            let m = &arena.tracks[i].motion.mean;
+            let (theta, y, h) = (wrap(to_theta(m[0])), m[1], m[3]);
+            widths.push(m[2] * h * k);
+            let spans = if reach >= std::f64::consts::PI {
+                [(-std::f64::consts::PI, std::f64::consts::PI), (1.0, 0.0)]
+            } else {
+                let mut spans = [(1.0, 0.0); 2];
+                for (span, window) in spans.iter_mut().zip(cost::circular_window(theta, reach)) {
+                    *span = window;
+                }
+                spans
+            };
+            for (lo, hi) in spans {
+                let start = by_theta.partition_point(|c| c.0 < lo);
+                for &(det_theta, j) in by_theta[start..].iter().take_while(|c| c.0 <= hi) {
+                    let b = &detections[j].bbox;
+                    let ratio = b.h / h;
+                    if (0.75..=1.0 / 0.75).contains(&ratio) && (b.y_center() - y).abs() <= 0.5 * h {
+                        offsets.push((wrap(det_theta - theta), n));
+                    }
+                }
+            }
+        }
+        widths.sort_unstable_by(f64::total_cmp);
+        // Offsets within a third of a typical box of each other agree.
+        let tolerance = widths[widths.len() / 2] / 3.0;
+        offsets.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        // The window of width 2 tolerance over the sorted offsets that holds
+        // the most distinct tracks, kept as counts per track while it slides.
+        let mut in_window = vec![0u32; tracks.len()];
+        let (mut support, mut start) = (0usize, 0usize);
+        let mut best: Option<(usize, usize, usize)> = None;
+        for end in 0..offsets.len() {
+            let n = offsets[end].1;
+            in_window[n] += 1;
+            if in_window[n] == 1 {
+                support += 1;
+            }
+            while offsets[end].0 - offsets[start].0 > 2.0 * tolerance {
+                let gone = offsets[start].1;
+                in_window[gone] -= 1;
+                if in_window[gone] == 0 {
+                    support -= 1;
+                }
+                start += 1;
+            }
+            if best.is_none_or(|(s, _, _)| support > s) {
+                best = Some((support, start, end));
+            }
+        }
+        let Some((support, start, end)) = best else { return };
+        let turn = offsets[start + (end - start) / 2].0;
+        if support < 3 || 2 * support <= tracks.len() || turn.abs() <= tolerance {
+            return;
+        }
+        let shift = match self.config.motion {
+            MotionModel::Cylindrical => turn,
+            MotionModel::Planar => turn / k,
+        };
+        for t in &mut arena.tracks {
+            t.motion.mean[0] += shift;
+        }
+    }
+
+    /// A detector without seam padding reports a person on the seam as two
+    /// truncated boxes, one touching each edge. Such a pair becomes the one
+    /// box a padded detector would give, running over the seam, with the
+    /// higher score and the larger piece's depth, class and embedding, when
+    /// a track's prediction runs over the seam, overlaps both pieces and is
+    /// about as wide as the two together (two people who each touch an edge
+    /// make a box twice as wide as either's track), their rows overlap by half or more, and their depths
+    /// are within a quarter of each other where both have depth. `None`
+    /// when there is nothing to join.
+    fn join_seam_splits(&self, arena: &Arena, pool: &[usize], detections: &[Detection]) -> Option<Vec<Detection>> {
+        let w = self.frame.width;
+        // Each over-the-seam prediction as (its end past the left edge, its
+        // start before the right edge, its rows, its width).
+        let over_seam: Vec<(f64, f64, f64, f64, f64)> = pool
+            .iter()
+            .map(|&i| self.track_box(&arena.tracks[i]))
+            .filter_map(|b| {
+                let (left_end, right_start) = if b.x < 0.0 {
+                    (b.x + b.w, w + b.x)
+                } else if b.x + b.w > w {
+                    (b.x + b.w - w, b.x)
+                } else {
+                    return None;
+                };
+                Some((left_end, right_start, b.y, b.y + b.h, b.w))
+            })
+            .collect();
+        if over_seam.is_empty() {
+            return None;
+        }
+        let rows_meet = |d: &Detection, top: f64, bottom: f64| d.bbox.y < bottom && d.bbox.y + d.bbox.h > top;
+        let predicted_whole = |left: &Detection, right: &Detection| {
+            let joined_width = w - right.bbox.x + left.bbox.x + left.bbox.w;
+            over_seam.iter().any(|&(left_end, right_start, top, bottom, width)| {
+                left.bbox.x < left_end
+                    && right.bbox.x + right.bbox.w > right_start
+                    && (joined_width - width).abs() <= SEAM_JOIN_WIDTH_TOLERANCE * width
+                    && rows_meet(left, top, bottom)
+                    && rows_meet(right, top, bottom)
+            })
+        };
+        // Truncated at an edge, not running over it: a padded detector's
+        // box on the seam is already whole.
+        let at_left = |d: &Detection| d.bbox.x.abs() <= SEAM_EDGE_PX && d.bbox.x + d.bbox.w < w - SEAM_EDGE_PX;
+        let at_right = |d: &Detection| (d.bbox.x + d.bbox.w - w).abs() <= SEAM_EDGE_PX && d.bbox.x > SEAM_EDGE_PX;
+        let lefts: Vec<usize> = (0..detections.len()).filter(|&i| at_left(&detections[i])).collect();
+        if lefts.is_empty() {
+            return None;
+        }
+        let rights: Vec<usize> = (0..detections.len()).filter(|&i| at_right(&detections[i])).collect();
+        let mut edges = Vec::new();
+        for (r, &i) in lefts.iter().enumerate() {
+            for (c, &j) in rights.iter().enumerate() {
+                let (a, b) = (&detections[i], &detections[j]);
+                let top = a.bbox.y.max(b.bbox.y);
+                let bottom = (a.bbox.y + a.bbox.h).min(b.bbox.y + b.bbox.h);
+                let union = (a.bbox.y + a.bbox.h).max(b.bbox.y + b.bbox.h) - a.bbox.y.min(b.bbox.y);
+                let rows_overlap = (bottom - top).max(0.0) / union;
+                let depths_agree = match (a.depth, b.depth) {
+                    (Some(p), Some(q)) => (p - q).abs() <= 0.25 * p.abs().max(q.abs()),
+                    _ => true,
+                };
+                if rows_overlap >= 0.5 && depths_agree && predicted_whole(a, b) {
+                    edges.push(assign::Edge { row: r, col: c, cost: 1.0 - rows_overlap });
+                }
+            }
+        }
+        let pairs = assign::assign_sparse(lefts.len(), rights.len(), &edges, 0.5);
+        if pairs.is_empty() {
+            return None;
+        }
+        // The joined box takes the left piece's place; the right piece goes.
+        let mut right_piece_of: Vec<Option<usize>> = vec![None; detections.len()];
+        let mut joined_away = vec![false; detections.len()];
+        for &(r, c) in &pairs {
+            right_piece_of[lefts[r]] = Some(rights[c]);
+            joined_away[rights[c]] = true;
+        }
+        let mut out = Vec::with_capacity(detections.len() - pairs.len());
+        for (i, d) in detections.iter().enumerate() {
+            match right_piece_of[i] {
+                Some(j) => out.push(seam_joined(d, &detections[j], w)),
+                None if !joined_away[i] => out.push(d.clone()),
+                None => {}
+            }
+        }
+        Some(out)
+    }
+
     /// High `s >= tau_h` and low `tau_l < s < tau_h`, in detection order.
     fn split_by_score(&self, detections: &[Detection]) -> (Vec<usize>, Vec<usize>) {
         let (tau_h, tau_l) = (self.config.tau_high, self.config.tau_low);
@@ -417,6 +654,90 @@ impl Tracker {
         let unmatched_cols =
             collect_within(cols.len() - local_len, (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]));
         (matches, unmatched_rows, unmatched_cols)
+    }
+
+    /// The recovery stage's matching: every component of the innovation
+    /// (longitude, vertical centre, height, and depth where both sides have
+    /// it) within `gate` standard deviations of the track's predicted
+    /// innovation covariance; the cost is the squared Mahalanobis distance
+    /// over `gate^2` per component, so a track unseen for longer (a wider
+    /// covariance) may match farther.
+    #[allow(clippy::type_complexity)]
+    fn recover(
+        &self,
+        arena: &Arena,
+        rows: &[usize],
+        detections: &[Detection],
+        cols: &[usize],
+        gate: f64,
+    ) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
+        if rows.is_empty() || cols.is_empty() {
+            return (Vec::new(), rows.to_vec(), cols.to_vec());
+        }
+        let kf = self.box_filter();
+        let projected: Vec<_> = rows.iter().map(|&i| kf.project(&arena.tracks[i].motion)).collect();
+        let measured: Vec<_> = cols.iter().map(|&j| self.measurement(&detections[j].bbox)).collect();
+        let mut edges = Vec::new();
+        for (r, &i) in rows.iter().enumerate() {
+            let (mean, s) = &projected[r];
+            let track_depth = self.track_depth_innovation(&arena.tracks[i]);
+            'col: for (c, &j) in cols.iter().enumerate() {
+                let z = &measured[c];
+                let horizontal = match self.config.motion {
+                    MotionModel::Cylindrical => wrap(z[0] - mean[0]),
+                    MotionModel::Planar => z[0] - mean[0],
+                };
+                let mut distance = 0.0;
+                let mut terms = 0.0;
+                for (innovation, variance) in
+                    [(horizontal, s[(0, 0)]), (z[1] - mean[1], s[(1, 1)]), (z[3] - mean[3], s[(3, 3)])]
+                {
+                    let k = innovation.abs() / variance.sqrt();
+                    if k > gate {
+                        continue 'col;
+                    }
+                    distance += k * k;
+                    terms += 1.0;
+                }
+                if let (Some((predicted, sd)), Some(d)) = (track_depth, detections[j].depth) {
+                    let k = (d - predicted).abs() / sd;
+                    if k > gate {
+                        continue;
+                    }
+                    distance += k * k;
+                    terms += 1.0;
+                }
+                edges.push(assign::Edge { row: r, col: c, cost: distance / (terms * gate * gate) });
+            }
+        }
+        let local = assign::assign_sparse(rows.len(), cols.len(), &edges, 1.0);
+        let mut row_used = vec![false; rows.len()];
+        let mut col_used = vec![false; cols.len()];
+        let matches: Vec<(usize, usize)> = local
+            .into_iter()
+            .map(|(r, c)| {
+                row_used[r] = true;
+                col_used[c] = true;
+                (rows[r], cols[c])
+            })
+            .collect();
+        let unmatched_rows = (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]).collect();
+        let unmatched_cols = (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]).collect();
+        (matches, unmatched_rows, unmatched_cols)
+    }
+
+    /// A track's depth for association and the standard deviation of its
+    /// depth innovation, `sqrt(P_d + R_d)` at the predicted depth.
+    fn track_depth_innovation(&self, t: &Track) -> Option<(f64, f64)> {
+        if self.config.depth == DepthMode::Off {
+            return None;
+        }
+        let d = t.depth.as_ref()?;
+        let depth = match self.config.depth {
+            DepthMode::Raw => d.observed,
+            _ => d.filter.depth(),
+        };
+        Some((depth, self.depth_filter().innovation_variance(&d.filter).sqrt()))
     }
 
     /// A Tracked track is updated (and confirmed); a Lost one is re-found.
@@ -660,7 +981,18 @@ impl Tracker {
             DepthMode::Raw => t.depth.as_ref().map(|d| d.observed),
             DepthMode::Dtm => t.depth.as_ref().map(|d| d.filter.depth()),
         };
-        Party { footprint: measure.footprint(&b), theta, depth, score: t.score, embedding: t.embedding.as_deref() }
+        let depth_sd = match self.config.depth_gate {
+            Some(_) => self.track_depth_innovation(t).map(|(_, sd)| sd),
+            None => None,
+        };
+        Party {
+            footprint: measure.footprint(&b),
+            theta,
+            depth,
+            depth_sd,
+            score: t.score,
+            embedding: t.embedding.as_deref(),
+        }
     }
 
     fn detection_party<'a>(&self, d: &'a Detection) -> Party<'a> {
@@ -669,6 +1001,7 @@ impl Tracker {
             footprint: measure.footprint(&d.bbox),
             theta: wrap(self.frame.theta_of_x(d.bbox.x_center())),
             depth: if self.config.depth == DepthMode::Off { None } else { d.depth },
+            depth_sd: None,
             score: d.score,
             embedding: d.embedding.as_deref(),
         }
@@ -685,6 +1018,7 @@ impl Tracker {
             lambda_theta: self.config.lambda_theta,
             lambda_a: self.config.lambda_a,
             depth_cost_scale: self.config.depth_cost_scale,
+            depth_gate: self.config.depth_gate,
             fuse_score: self.config.fuse_score,
         }
     }

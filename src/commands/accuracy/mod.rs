@@ -12,6 +12,7 @@
 //! each number is what `simulate`, `track` and `eval` give on files.
 
 pub mod diagnostic;
+pub mod robustness;
 pub mod sweep;
 
 use crate::eval::mot::{RawSequence, TrackRow};
@@ -76,6 +77,7 @@ pub fn rows() -> Result<Vec<Row>> {
         ("cylindtrack", "full TBD tracker (C T / HPV / A, DTM)"),
         ("bytetrack", "official ByteTrack"),
         ("deptr", "DepTR-MOT association"),
+        ("gated", "not in the paper: gated depth, no angle term, gated recovery"),
     ] {
         out.push(Row { name: name.into(), label: label.into(), group: "presets", config: TrackerConfig::named(name)? });
     }
@@ -433,7 +435,7 @@ pub struct AccuracyArgs {
     /// The depth-only diagnostic (raw adjacent-frame Acc against recursive DTM IDF1_diag).
     #[arg(long)]
     pub depth_diagnostic: bool,
-    /// Frames per sequence (default 450; the published table uses the default).
+    /// Frames per sequence (default 450, 15 s; the published tables use the default).
     #[arg(long)]
     pub frames: Option<u64>,
     /// Frame rate of the simulated suite (default 30; sequences keep 15 s).
@@ -442,6 +444,22 @@ pub struct AccuracyArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// A candidate preset against a baseline on held-out seeds, every
+    /// scenario under each deployment condition (robustness.md/.json).
+    #[arg(long)]
+    pub robustness: bool,
+    /// `--robustness`: the candidate preset.
+    #[arg(long, default_value = "gated")]
+    pub candidate: String,
+    /// `--robustness`: the baseline preset.
+    #[arg(long, default_value = "cylindtrack")]
+    pub baseline: String,
+    /// `--robustness`: `key=value` settings over the candidate preset (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
+    /// `--robustness`: comma-separated seeds (default: the held-out seeds 201-206).
+    #[arg(long)]
+    pub seeds: Option<String>,
 }
 
 fn write(out: Option<&Path>, name: &str, text: &str, written: &mut Vec<PathBuf>) -> Result<()> {
@@ -485,6 +503,27 @@ pub fn run(args: &AccuracyArgs) -> Result<(String, Vec<PathBuf>)> {
         write(out, "depth_diagnostic.md", &md, &mut written)?;
         write(out, "depth_diagnostic.json", &diagnostic::json_report(&report).to_string(), &mut written)?;
         printed.push_str(&md);
+    }
+    if args.robustness {
+        let seeds = match &args.seeds {
+            Some(text) => robustness::parse_seeds(text)?,
+            None => robustness::HELD_OUT_SEEDS.to_vec(),
+        };
+        let candidate =
+            TrackerConfig::named(&args.candidate)?.with_overrides(args.overrides.iter().map(String::as_str))?;
+        let baseline = TrackerConfig::named(&args.baseline)?;
+        let mut name = args.candidate.clone();
+        for o in &args.overrides {
+            name.push_str(&format!(" --set {o}"));
+        }
+        eprintln!("{name} against {} on seeds {seeds:?}", args.baseline);
+        let report = robustness::run((&name, &candidate), (&args.baseline, &baseline), &seeds, args.frames, threads)?;
+        let md = robustness::markdown(&report);
+        write(out, "robustness.md", &md, &mut written)?;
+        let json = serde_json::to_string_pretty(&robustness::json_report(&report)).expect("report serializes");
+        write(out, "robustness.json", &json, &mut written)?;
+        printed.push_str(&md);
+        return Ok((printed, written));
     }
     if !args.sweep && !args.depth_diagnostic {
         let rows = rows()?;

@@ -1,11 +1,13 @@
 //! `bench accuracy --sweep`: the one-factor parameter sweeps of the
 //! paper's `tables/params_analysis.tex` (lambda_z, the depth filter's
 //! noise scales, tau_m, [tau_l, tau_h], lambda_theta), `cylindtrack`
-//! against `deptr` at each value, over the whole suite; and the BCIC
-//! window sweep of its `fig:params` (f).
+//! against `deptr` at each value, over the whole suite, with the `gated`
+//! preset (not in the paper) beside them; and the BCIC window sweep of its
+//! `fig:params` (f).
 //!
-//! Each value is applied to both trackers as a setting override, as the
-//! paper's table reports both at every value. `deptr` associates on raw
+//! Each value is applied to every tracker as a setting override, as the
+//! paper's table reports both of its trackers at every value (for `gated`
+//! the value replaces its own setting, e.g. its smoother depth filter). `deptr` associates on raw
 //! depth, so the depth filter's noise scales cannot change it: its column
 //! is constant there by construction.
 
@@ -55,22 +57,23 @@ pub fn params() -> Vec<Param> {
     ]
 }
 
-/// Both trackers at one value.
+/// Every tracker at one value.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Point {
     pub value: String,
     pub cylindtrack: Headline,
     pub deptr: Headline,
+    pub gated: Headline,
 }
 
 #[derive(Debug, Clone)]
 pub struct SweepReport {
     pub params: Vec<(Param, Vec<Point>)>,
-    /// `(Delta, cylindtrack BCIC, deptr BCIC)` at the default settings.
-    pub bcic_window: Vec<(u64, Option<f64>, Option<f64>)>,
+    /// `(Delta, BCIC of each of TRACKERS)` at their own settings.
+    pub bcic_window: Vec<(u64, [Option<f64>; 3])>,
 }
 
-const TRACKERS: [&str; 2] = ["cylindtrack", "deptr"];
+const TRACKERS: [&str; 3] = ["cylindtrack", "deptr", "gated"];
 
 pub fn run(
     suite: &[SimSequence],
@@ -107,8 +110,9 @@ pub fn run(
                 value: label.clone(),
                 cylindtrack: Headline::of(&combined[k]),
                 deptr: Headline::of(&combined[k + 1]),
+                gated: Headline::of(&combined[k + 2]),
             });
-            k += 2;
+            k += TRACKERS.len();
         }
         out.push((p, points));
     }
@@ -119,27 +123,27 @@ pub fn run(
         let all = parallel(suite.iter().collect(), threads, |s| super::evaluate(&config, s, &window_options))?;
         window.push(eval::combine("all", &all).bcic_sweep);
     }
-    let bcic_window = window[0]
-        .iter()
-        .zip(&window[1])
-        .map(|((d, c), (_, p))| (*d, c.value().map(|v| 100.0 * v), p.value().map(|v| 100.0 * v)))
+    let pct = |b: &bcic::Bcic| b.value().map(|v| 100.0 * v);
+    let bcic_window = (0..window[0].len())
+        .map(|k| (window[0][k].0, [pct(&window[0][k].1), pct(&window[1][k].1), pct(&window[2][k].1)]))
         .collect();
     Ok(SweepReport { params: out, bcic_window })
 }
 
-/// The paper's table layout: each cell `cylindtrack / deptr`.
+/// The paper's table layout: each cell `cylindtrack / deptr`, then `gated`.
 pub fn markdown(report: &SweepReport) -> String {
     let mut out = String::from(
-        "## One-factor parameter sweeps (cylindtrack / deptr, whole suite)\n\n\
-         | param | value | HOTA | IDF1 | AssA | BCIC |\n|---|---|---|---|---|---|\n",
+        "## One-factor parameter sweeps (cylindtrack / deptr, and gated, whole suite)\n\n\
+         | param | value | HOTA | IDF1 | AssA | BCIC | gated HOTA | gated IDF1 | gated BCIC |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
     );
     let b = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
     for (p, points) in &report.params {
         for pt in points {
-            let (c, d) = (&pt.cylindtrack, &pt.deptr);
+            let (c, d, g) = (&pt.cylindtrack, &pt.deptr, &pt.gated);
             let _ = writeln!(
                 out,
-                "| {} | {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} / {:.2} | {} / {} |",
+                "| {} | {} | {:.2} / {:.2} | {:.2} / {:.2} | {:.2} / {:.2} | {} / {} | {:.2} | {:.2} | {} |",
                 p.key,
                 pt.value,
                 c.hota,
@@ -149,19 +153,23 @@ pub fn markdown(report: &SweepReport) -> String {
                 c.ass_a,
                 d.ass_a,
                 b(c.bcic),
-                b(d.bcic)
+                b(d.bcic),
+                g.hota,
+                g.idf1,
+                b(g.bcic),
             );
         }
     }
     out.push_str(
-        "\n### BCIC by window (L = 2 Delta + 1)\n\n| Delta | L | cylindtrack | deptr | gain |\n|---|---|---|---|---|\n",
+        "\n### BCIC by window (L = 2 Delta + 1)\n\n\
+         | Delta | L | cylindtrack | deptr | gain | gated |\n|---|---|---|---|---|---|\n",
     );
-    for (d, c, p) in &report.bcic_window {
+    for (d, [c, p, g]) in &report.bcic_window {
         let gain = match (c, p) {
             (Some(c), Some(p)) => format!("{:+.2}", c - p),
             _ => "-".into(),
         };
-        let _ = writeln!(out, "| {d} | {} | {} | {} | {gain} |", 2 * d + 1, b(*c), b(*p));
+        let _ = writeln!(out, "| {d} | {} | {} | {} | {gain} | {} |", 2 * d + 1, b(*c), b(*p), b(*g));
     }
     out
 }
@@ -169,13 +177,18 @@ pub fn markdown(report: &SweepReport) -> String {
 pub fn json_report(report: &SweepReport) -> Value {
     json!({
         "params": report.params.iter().map(|(p, points)| json!({"param": p.key, "points": points})).collect::<Vec<_>>(),
-        "bcic_window": report.bcic_window.iter().map(|(d, c, p)| json!({"delta": d, "cylindtrack": c, "deptr": p})).collect::<Vec<_>>(),
+        "bcic_window": report
+            .bcic_window
+            .iter()
+            .map(|(d, [c, p, g])| json!({"delta": d, "cylindtrack": c, "deptr": p, "gated": g}))
+            .collect::<Vec<_>>(),
     })
 }
 
 /// A figure like the paper's `fig:params`: panels (a)-(e) draw
 /// cylindtrack's HOTA, IDF1 and AssA over each sweep with bars for the
-/// IDF1 difference to deptr; panel (f) the BCIC window sweep.
+/// IDF1 difference to deptr, and gated's IDF1 dashed; panel (f) the BCIC
+/// window sweep.
 pub fn plot(report: &SweepReport, path: &Path) -> Result<()> {
     params_figure(report, path).map_err(|e| Error::Internal(format!("plot: {e}")))
 }
@@ -193,8 +206,9 @@ fn params_figure(report: &SweepReport, path: &Path) -> Result<()> {
             let values: Vec<[f64; 3]> =
                 points.iter().map(|p| [p.cylindtrack.hota, p.cylindtrack.idf1, p.cylindtrack.ass_a]).collect();
             let gaps: Vec<f64> = points.iter().map(|p| p.cylindtrack.idf1 - p.deptr.idf1).collect();
-            let lo = values.iter().flatten().copied().fold(f64::INFINITY, f64::min).min(0.0);
-            let hi = values.iter().flatten().copied().fold(f64::NEG_INFINITY, f64::max);
+            let gated: Vec<f64> = points.iter().map(|p| p.gated.idf1).collect();
+            let lo = values.iter().flatten().chain(&gated).copied().fold(f64::INFINITY, f64::min).min(0.0);
+            let hi = values.iter().flatten().chain(&gated).copied().fold(f64::NEG_INFINITY, f64::max);
             let gap_lo = gaps.iter().copied().fold(0.0, f64::min);
             let gap_hi = gaps.iter().copied().fold(0.0, f64::max).max(1.0);
             let labels: Vec<String> =
@@ -247,6 +261,13 @@ fn params_figure(report: &SweepReport, path: &Path) -> Result<()> {
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2)));
                 chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, colour.filled()))).map_err(err)?;
             }
+            let gated_line: Vec<(f64, f64)> = gated.iter().enumerate().map(|(i, &v)| (i as f64, v)).collect();
+            let gated_colour = RGBColor(148, 103, 189);
+            chart
+                .draw_series(DashedLineSeries::new(gated_line, 6, 4, gated_colour.stroke_width(2)))
+                .map_err(err)?
+                .label("gated IDF1")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], gated_colour.stroke_width(2)));
             chart
                 .configure_series_labels()
                 .position(SeriesLabelPosition::LowerRight)
@@ -258,8 +279,8 @@ fn params_figure(report: &SweepReport, path: &Path) -> Result<()> {
         }
         // (f) BCIC against the window length L = 2 Delta + 1
         let w = &report.bcic_window;
-        let ls: Vec<f64> = w.iter().map(|(d, _, _)| (2 * d + 1) as f64).collect();
-        let top = w.iter().flat_map(|(_, c, p)| [c.unwrap_or(0.0), p.unwrap_or(0.0)]).fold(0.0, f64::max);
+        let ls: Vec<f64> = w.iter().map(|(d, _)| (2 * d + 1) as f64).collect();
+        let top = w.iter().flat_map(|(_, v)| v.map(|b| b.unwrap_or(0.0))).fold(0.0, f64::max);
         let mut chart = ChartBuilder::on(&areas[5])
             .caption("(f) BCIC by window length L", ("sans-serif", 18))
             .margin(10)
@@ -277,9 +298,9 @@ fn params_figure(report: &SweepReport, path: &Path) -> Result<()> {
             .light_line_style(RGBColor(240, 240, 240))
             .draw()
             .map_err(err)?;
-        for (k, (name, colour)) in [("cylindtrack", colours[0]), ("deptr", colours[1])].into_iter().enumerate() {
-            let line: Vec<(f64, f64)> =
-                w.iter().zip(&ls).filter_map(|((_, c, p), &l)| if k == 0 { *c } else { *p }.map(|v| (l, v))).collect();
+        let trackers = [("cylindtrack", colours[0]), ("deptr", colours[1]), ("gated", RGBColor(148, 103, 189))];
+        for (k, (name, colour)) in trackers.into_iter().enumerate() {
+            let line: Vec<(f64, f64)> = w.iter().zip(&ls).filter_map(|((_, v), &l)| v[k].map(|b| (l, b))).collect();
             chart
                 .draw_series(LineSeries::new(line.clone(), colour.stroke_width(2)))
                 .map_err(err)?

@@ -27,13 +27,14 @@ pub struct SpeedReport {
 /// pass (the least disturbed by the rest of the machine).
 pub fn speed(
     preset: &str,
+    overrides: &[String],
     scene: &str,
     objects: usize,
     frames: usize,
     seed: u64,
     repeats: usize,
 ) -> Result<SpeedReport> {
-    let config = TrackerConfig::named(preset)?;
+    let config = TrackerConfig::named(preset)?.with_overrides(overrides.iter().map(String::as_str))?;
     let (erp, sequence) = match scene {
         "bench" => {
             let s = bench_scene(objects, frames, seed);
@@ -59,7 +60,10 @@ pub fn speed(
     }
     let total: usize = sequence.iter().map(Vec::len).sum();
     Ok(SpeedReport {
-        preset: preset.to_string(),
+        preset: std::iter::once(preset.to_string())
+            .chain(overrides.iter().map(|o| format!("--set {o}")))
+            .collect::<Vec<_>>()
+            .join(" "),
         objects,
         frames,
         detections_per_frame: total as f64 / frames as f64,

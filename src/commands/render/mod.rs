@@ -177,7 +177,7 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Presets side by side in the space-time plot; the first also draws the other pictures.
-    #[arg(long, value_delimiter = ',', default_value = "cylindtrack,bytetrack")]
+    #[arg(long, value_delimiter = ',', default_value = "gated,cylindtrack,bytetrack")]
     pub presets: Vec<String>,
     /// Frame for the boxes picture (default: the first with a box on the seam).
     #[arg(long)]
