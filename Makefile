@@ -90,9 +90,11 @@ bench-accuracy: build
 	./target/release/cylindtrack render --scenario seam --seed 1 --out docs/img
 
 # `track` as a whole process against its tracker's steps, and official
-# ByteTrack as a whole process, on the benchmark scene (N = 20, 100, 500).
+# ByteTrack as a whole process, on the benchmark scene (N = 20, 100, 500);
+# then `eval` against TrackEval, in the same run.
 bench-offline: build python-env
 	.venv/bin/python tools/bench_offline.py --objects 20,100,500
+	.venv-eval/bin/python tools/eval_benchmark.py
 
 # cylindtrack eval against TrackEval on the same files.
 bench-eval: build python-env

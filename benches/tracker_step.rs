@@ -19,7 +19,7 @@ fn step(c: &mut Criterion) {
     for n in [20usize, 100, 500, 1000] {
         let scene = bench_scene(n, 1000, 1);
         group.throughput(Throughput::Elements(1));
-        for preset in [Preset::Cylindtrack, Preset::Bytetrack] {
+        for preset in [Preset::Cylindtrack, Preset::Gated, Preset::Bytetrack] {
             group.bench_with_input(BenchmarkId::new(preset.name(), n), &scene, |b, scene| {
                 let mut tracker = Tracker::new(preset.config(), scene.frame, 30.0).unwrap();
                 let mut next = 0usize;
@@ -53,25 +53,27 @@ fn service_stream(c: &mut Criterion) {
     let frames: Vec<_> = (1..=1000u64).map(|f| synthetic_detections(f, 20, 2048, 480)).collect();
     let erp = ErpFrame::new(2048.0, 480.0).unwrap();
     group.throughput(Throughput::Elements(1));
-    group.bench_function("cylindtrack/20", |b| {
-        let mut tracker = Tracker::new(Preset::Cylindtrack.config(), erp, 30.0).unwrap();
-        let mut next = 0usize;
-        b.iter_custom(|iters| {
-            let mut total = Duration::ZERO;
-            for _ in 0..iters {
-                if next == frames.len() {
-                    tracker = Tracker::new(Preset::Cylindtrack.config(), erp, 30.0).unwrap();
-                    next = 0;
+    for preset in [Preset::Cylindtrack, Preset::Gated] {
+        group.bench_function(format!("{}/20", preset.name()), |b| {
+            let mut tracker = Tracker::new(preset.config(), erp, 30.0).unwrap();
+            let mut next = 0usize;
+            b.iter_custom(|iters| {
+                let mut total = Duration::ZERO;
+                for _ in 0..iters {
+                    if next == frames.len() {
+                        tracker = Tracker::new(preset.config(), erp, 30.0).unwrap();
+                        next = 0;
+                    }
+                    let start = Instant::now();
+                    let out = tracker.step(next as u64 + 1, &frames[next], None).unwrap();
+                    total += start.elapsed();
+                    std::hint::black_box(out);
+                    next += 1;
                 }
-                let start = Instant::now();
-                let out = tracker.step(next as u64 + 1, &frames[next], None).unwrap();
-                total += start.elapsed();
-                std::hint::black_box(out);
-                next += 1;
-            }
-            total
+                total
+            });
         });
-    });
+    }
     group.finish();
 }
 

@@ -108,3 +108,49 @@ fn directory_mode_tracks_every_sequence_with_its_seqinfo_and_ego() {
         assert_eq!(text.lines().count(), 90);
     }
 }
+
+fn track(det: &Path, out: &Path) -> std::process::Output {
+    cylindtrack()
+        .args(["track", "--detections", det.to_str().unwrap(), "--width", "2048", "--height", "480"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_file_with_frames_out_of_order_tracks_as_the_same_rows_in_order() {
+    // `track` steps while it reads when frames come in order; a file whose
+    // frames come back (here: every frame's rows split in two blocks, the
+    // second half of the file repeating the frames) is grouped whole first.
+    let dir = tempfile::tempdir().unwrap();
+    let (ordered, shuffled) = (dir.path().join("ordered.txt"), dir.path().join("shuffled.txt"));
+    write_detections(&ordered);
+    let text = std::fs::read_to_string(&ordered).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let (mut first, mut second) = (String::new(), String::new());
+    for frame in lines.chunks(3) {
+        first.push_str(&format!("{}\n{}\n", frame[0], frame[1]));
+        second.push_str(&format!("{}\n", frame[2]));
+    }
+    std::fs::write(&shuffled, first + &second).unwrap();
+    let (a, b) = (dir.path().join("a.txt"), dir.path().join("b.txt"));
+    assert!(track(&ordered, &a).status.success());
+    assert!(track(&shuffled, &b).status.success());
+    assert_eq!(std::fs::read_to_string(a).unwrap(), std::fs::read_to_string(b).unwrap());
+}
+
+#[test]
+fn a_bad_line_late_in_a_file_is_the_error_even_after_frames_were_tracked() {
+    let dir = tempfile::tempdir().unwrap();
+    let det = dir.path().join("det.txt");
+    write_detections(&det);
+    let mut text = std::fs::read_to_string(&det).unwrap();
+    text.push_str("31,-1,10,10,40,oops,0.9\n");
+    std::fs::write(&det, text).unwrap();
+    let out = dir.path().join("tracks.txt");
+    let run = track(&det, &out);
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("det.txt:91") && err.contains("h"), "{err}");
+    assert!(!out.exists(), "nothing is written");
+}

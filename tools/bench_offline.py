@@ -43,6 +43,7 @@ def main():
     p.add_argument("--frames", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--no-bytetrack", action="store_true", help="skip the official ByteTrack process")
+    p.add_argument("--preset", default="cylindtrack", help="the preset both `track` and `bench speed` run")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as work:
         for n in [int(x) for x in args.objects.split(",")]:
@@ -51,13 +52,16 @@ def main():
             subprocess.run([args.bin, "bench", "scene", "--objects", str(n), "--frames", str(args.frames), "--out", scene],
                            check=True, capture_output=True)
             track_s = best_process_seconds(
-                [args.bin, "track", "--detections", scene, "--width", "3840", "--height", "1920", "--out", out],
+                [args.bin, "track", "--preset", args.preset, "--detections", scene, "--width", "3840", "--height", "1920",
+                 "--out", out],
                 args.repeats)
             speed = json.loads(subprocess.run(
-                [args.bin, "bench", "speed", "--objects", str(n), "--frames", str(args.frames), "--repeats", "3"],
+                [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames", str(args.frames),
+                 "--repeats", "3"],
                 check=True, capture_output=True, text=True).stdout)
             steps_s = speed["us_per_frame"] * args.frames / 1e6
             row = {
+                "preset": args.preset,
                 "objects": n,
                 "detections_per_frame": speed["detections_per_frame"],
                 "track_process_seconds": round(track_s, 4),

@@ -48,14 +48,7 @@ pub fn track_sequence(
     // formatting costs about half as much as the steps (docs/benchmarks.md,
     // offline tracking), and the frames' outputs are independent.
     std::thread::scope(|scope| {
-        let (outputs, formatter_inbox) = std::sync::mpsc::sync_channel::<StepOutput>(256);
-        let formatter = scope.spawn(move || {
-            let mut out = String::with_capacity(capacity);
-            for step in formatter_inbox {
-                io::format_tracks(&mut out, &step);
-            }
-            out
-        });
+        let (outputs, formatter) = spawn_formatter(scope, capacity);
         let empty = Vec::new();
         let stepped = (first..=last).try_for_each(|f| {
             let dets = detections.get(&f).unwrap_or(&empty);
@@ -68,6 +61,23 @@ pub fn track_sequence(
         let text = formatter.join().expect("formatting does not panic");
         stepped.map(|()| text)
     })
+}
+
+/// A thread that writes each step's rows as they come; the text is the
+/// thread's result once the sender is dropped.
+fn spawn_formatter<'scope>(
+    scope: &'scope std::thread::Scope<'scope, '_>,
+    capacity: usize,
+) -> (std::sync::mpsc::SyncSender<StepOutput>, std::thread::ScopedJoinHandle<'scope, String>) {
+    let (outputs, inbox) = std::sync::mpsc::sync_channel::<StepOutput>(256);
+    let formatter = scope.spawn(move || {
+        let mut out = String::with_capacity(capacity);
+        for step in inbox {
+            io::format_tracks(&mut out, &step);
+        }
+        out
+    });
+    (outputs, formatter)
 }
 
 fn progress_bar(label: String) -> ProgressBar {
@@ -85,14 +95,71 @@ pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOpt
         return Err(Error::invalid("--width/--height", "required when --detections is a file"));
     };
     let frame = ErpFrame::new(w, h)?;
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let dets = io::read_detections_parallel(detections, &frame, cores)?;
+    let input = io::read_text(detections)?;
     let ego = ego.map(io::read_ego).transpose()?.unwrap_or_default();
     let bar = progress_bar(detections.display().to_string());
-    let text = track_sequence(config, frame, options.fps, &dets, &ego, None, &bar)?;
+    let text = match track_streamed(config.clone(), frame, options.fps, &input, detections, &ego, &bar)? {
+        Some(text) => text,
+        // Frames out of order: the whole file as a map, then the steps.
+        None => {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let dets = io::parse_detections_parallel(&input, detections, &frame, cores)?;
+            track_sequence(config, frame, options.fps, &dets, &ego, None, &bar)?
+        }
+    };
     bar.finish_and_clear();
     io::write_atomically(out, &text)?;
     Ok(vec![out.to_path_buf()])
+}
+
+/// [`track_sequence`] while the file is still being read: one thread parses
+/// and hands each frame over as soon as the next one starts, the tracker
+/// steps, and a third formats (reading costs about three quarters of the
+/// steps at 100 objects, docs/benchmarks.md, offline tracking). `None` when
+/// the file's frames are not in increasing order, which only a read of the
+/// whole file can group. A bad line is reported as the sequential read
+/// reports it, ahead of any error the steps before it met.
+fn track_streamed(
+    config: TrackerConfig,
+    frame: ErpFrame,
+    fps: f64,
+    text: &str,
+    path: &Path,
+    ego: &BTreeMap<u64, f64>,
+    progress: &ProgressBar,
+) -> Result<Option<String>> {
+    let mut tracker = Tracker::new(config, frame, fps)?;
+    progress.set_length(io::last_frame_hint(text).unwrap_or(0));
+    let capacity = io::tracks_text_capacity(text.len() / io::DETECTION_ROW_BYTES_HINT);
+    std::thread::scope(|scope| {
+        let (runs, parsed) = std::sync::mpsc::sync_channel::<io::FrameRun>(64);
+        let parser = scope.spawn(move || io::stream_detections(text, path, &frame, |run| runs.send(run).is_ok()));
+        let (outputs, formatter) = spawn_formatter(scope, capacity);
+        let mut next: Option<u64> = None;
+        let mut stepped: Result<()> = Ok(());
+        let empty = Vec::new();
+        for (f, dets) in parsed {
+            if stepped.is_err() {
+                // Keep reading: a bad line later in the file is the error.
+                continue;
+            }
+            let first = next.unwrap_or(f.min(1));
+            stepped = (first..=f).try_for_each(|g| {
+                let frame_dets = if g == f { &dets } else { &empty };
+                let step = tracker.step(g, frame_dets, ego.get(&g).copied())?;
+                progress.inc(1);
+                outputs.send(step).expect("the formatter runs until the last output");
+                Ok(())
+            });
+            next = Some(f + 1);
+        }
+        drop(outputs);
+        let text = formatter.join().expect("formatting does not panic");
+        match parser.join().expect("the parser does not panic")? {
+            io::Streamed::Unordered => Ok(None),
+            io::Streamed::Whole => stepped.map(|()| Some(text)),
+        }
+    })
 }
 
 fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option<usize>) -> Result<Vec<PathBuf>> {

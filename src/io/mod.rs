@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 /// Detections grouped by frame index.
 pub type FrameDetections = BTreeMap<u64, Vec<Detection>>;
 
-fn read_text(path: &Path) -> Result<String> {
+/// A whole text file, its path in the error.
+pub fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
 }
 
@@ -85,10 +86,14 @@ const PARALLEL_READ_BYTES: usize = 1 << 18;
 /// thread, so that the error is the one a sequential read reports (the first
 /// bad line, and a detection's index within its whole frame).
 pub fn read_detections_parallel(path: &Path, frame: &ErpFrame, parts: usize) -> Result<FrameDetections> {
-    let text = read_text(path)?;
-    let pieces = split_at_lines(&text, if text.len() < PARALLEL_READ_BYTES { 1 } else { parts });
+    parse_detections_parallel(&read_text(path)?, path, frame, parts)
+}
+
+/// [`read_detections_parallel`] on text already read; `path` names it in errors.
+pub fn parse_detections_parallel(text: &str, path: &Path, frame: &ErpFrame, parts: usize) -> Result<FrameDetections> {
+    let pieces = split_at_lines(text, if text.len() < PARALLEL_READ_BYTES { 1 } else { parts });
     if pieces.len() < 2 {
-        return parse_detections(&text, path, frame);
+        return parse_detections(text, path, frame);
     }
     let runs: Vec<Option<Vec<FrameRun>>> = std::thread::scope(|scope| {
         let readers: Vec<_> =
@@ -96,7 +101,7 @@ pub fn read_detections_parallel(path: &Path, frame: &ErpFrame, parts: usize) -> 
         readers.into_iter().map(|r| r.join().expect("a reader does not panic")).collect()
     });
     if runs.iter().any(Option::is_none) {
-        return parse_detections(&text, path, frame);
+        return parse_detections(text, path, frame);
     }
     let mut frames = FrameDetections::new();
     for (f, list) in runs.into_iter().flatten().flatten() {
@@ -110,8 +115,77 @@ pub fn read_detections_parallel(path: &Path, frame: &ErpFrame, parts: usize) -> 
     Ok(frames)
 }
 
+/// About the bytes of one detection row of a MOTChallenge file, to size
+/// an output buffer before the rows are counted.
+pub const DETECTION_ROW_BYTES_HINT: usize = 48;
+
+/// The frame of the text's last row, when it reads as one (a progress bar's
+/// length; nothing depends on it being right).
+pub fn last_frame_hint(text: &str) -> Option<u64> {
+    let last = text.lines().rev().map(str::trim).find(|l| !l.is_empty() && !l.starts_with('#'))?;
+    last.split(',').next()?.trim().parse().ok()
+}
+
 /// Consecutive rows of one frame.
-type FrameRun = (u64, Vec<Detection>);
+pub type FrameRun = (u64, Vec<Detection>);
+
+/// How [`stream_detections`] ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Streamed {
+    /// Every row was delivered, each frame's rows together, frames in
+    /// increasing order: the runs are exactly [`parse_detections`]' map.
+    Whole,
+    /// A frame came back after a later one (or the receiver stopped): the
+    /// runs delivered are not the file's frames; read it as a map instead.
+    Unordered,
+}
+
+/// The rows of `text` as frame runs handed to `deliver` while they are
+/// read, for a consumer that works on frame `f` while `f + 1` is parsed.
+/// Errors are those of [`parse_detections`] (the first bad line) as long as
+/// the frames come in order; once they do not, reading stops with
+/// [`Streamed::Unordered`] and the caller reads the whole text again.
+pub fn stream_detections(
+    text: &str,
+    path: &Path,
+    frame: &ErpFrame,
+    mut deliver: impl FnMut(FrameRun) -> bool,
+) -> Result<Streamed> {
+    let mut current: Option<FrameRun> = None;
+    let mut last_delivered: Option<u64> = None;
+    let mut unordered = false;
+    let read = each_record(text, |line, cols| {
+        let (f, det) = detection_row(path, line, cols)?;
+        if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
+            let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
+            if let Some(run) = current.take() {
+                last_delivered = Some(run.0);
+                if !deliver(run) {
+                    unordered = true;
+                }
+            }
+            if unordered || last_delivered.is_some_and(|l| f <= l) {
+                unordered = true;
+                return Err(Error::Internal("unordered".into()));
+            }
+            current = Some((f, Vec::with_capacity(capacity)));
+        }
+        let (_, list) = current.as_mut().expect("set above");
+        det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
+        list.push(det);
+        Ok(())
+    });
+    if unordered {
+        return Ok(Streamed::Unordered);
+    }
+    read?;
+    if let Some(run) = current
+        && !deliver(run)
+    {
+        return Ok(Streamed::Unordered);
+    }
+    Ok(Streamed::Whole)
+}
 
 /// The rows of `text` as runs of one frame each, in file order.
 fn frame_runs(text: &str, path: &Path, frame: &ErpFrame) -> Result<Vec<FrameRun>> {
@@ -303,6 +377,40 @@ mod tests {
         let want = read_detections(&only_late, &frame).unwrap_err().to_string();
         assert!(want.contains("score"), "{want}");
         assert_eq!(read_detections_parallel(&only_late, &frame, 4).unwrap_err().to_string(), want);
+    }
+
+    #[test]
+    fn a_streamed_read_delivers_the_map_in_order_or_says_it_cannot() {
+        let frame = ErpFrame::new(2048.0, 480.0).unwrap();
+        let path = Path::new("det.txt");
+        let mut text = String::from("# header\n");
+        for f in [0u64, 1, 2, 5, 9] {
+            for k in 0..(f % 3 + 1) {
+                text.push_str(&format!("{f},-1,{}.5,100,40,90,0.9\n", 10 * k));
+            }
+        }
+        let mut runs = Vec::new();
+        let streamed = stream_detections(&text, path, &frame, |run| {
+            runs.push(run);
+            true
+        })
+        .unwrap();
+        assert_eq!(streamed, Streamed::Whole);
+        let map: FrameDetections = runs.into_iter().collect();
+        assert_eq!(map, parse_detections(&text, path, &frame).unwrap());
+        // Frame 2 again after 9: the stream stops and says so.
+        let unordered = text.clone() + "2,-1,500,100,40,90,0.9\n";
+        let streamed = stream_detections(&unordered, path, &frame, |_| true).unwrap();
+        assert_eq!(streamed, Streamed::Unordered);
+        // A bad line is the sequential read's error, word for word.
+        let bad = text.replacen("5,-1,", "5,-1,x", 1);
+        assert_eq!(
+            stream_detections(&bad, path, &frame, |_| true).unwrap_err().to_string(),
+            parse_detections(&bad, path, &frame).unwrap_err().to_string()
+        );
+        // A receiver that stops early leaves the read unordered, not whole.
+        assert_eq!(stream_detections(&text, path, &frame, |_| false).unwrap(), Streamed::Unordered);
+        assert_eq!(last_frame_hint(&text), Some(9));
     }
 
     #[test]

@@ -146,6 +146,33 @@ fn collect_within<T>(capacity: usize, items: impl Iterator<Item = T>) -> Vec<T> 
     out
 }
 
+/// An assignment between positions in `rows` and `cols`, as matched track
+/// and detection indices and the unmatched ones, each in ascending order of
+/// position.
+#[allow(clippy::type_complexity)]
+fn in_arena_terms(
+    rows: &[usize],
+    cols: &[usize],
+    local: Vec<(usize, usize)>,
+) -> (Vec<(usize, usize)>, Vec<usize>, Vec<usize>) {
+    let mut row_used = vec![false; rows.len()];
+    let mut col_used = vec![false; cols.len()];
+    let local_len = local.len();
+    let matches = local
+        .into_iter()
+        .map(|(r, c)| {
+            row_used[r] = true;
+            col_used[c] = true;
+            (rows[r], cols[c])
+        })
+        .collect();
+    let unmatched_rows =
+        collect_within(rows.len() - local_len, (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]));
+    let unmatched_cols =
+        collect_within(cols.len() - local_len, (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]));
+    (matches, unmatched_rows, unmatched_cols)
+}
+
 /// The tracks of one step, addressed by index while the stages run.
 struct Arena {
     tracks: Vec<Track>,
@@ -637,23 +664,7 @@ impl Tracker {
         let row_parties: Vec<Party> = rows.iter().map(|&i| self.track_party(&arena.tracks[i])).collect();
         let col_parties: Vec<Party> = cols.iter().map(|&j| self.detection_party(&detections[j])).collect();
         let edges = model.feasible_edges(kind, &row_parties, &col_parties, tau);
-        let local = assign::assign_sparse(rows.len(), cols.len(), &edges, tau);
-        let mut row_used = vec![false; rows.len()];
-        let mut col_used = vec![false; cols.len()];
-        let local_len = local.len();
-        let matches = local
-            .into_iter()
-            .map(|(r, c)| {
-                row_used[r] = true;
-                col_used[c] = true;
-                (rows[r], cols[c])
-            })
-            .collect();
-        let unmatched_rows =
-            collect_within(rows.len() - local_len, (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]));
-        let unmatched_cols =
-            collect_within(cols.len() - local_len, (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]));
-        (matches, unmatched_rows, unmatched_cols)
+        in_arena_terms(rows, cols, assign::assign_sparse(rows.len(), cols.len(), &edges, tau))
     }
 
     /// The recovery stage's matching: every component of the innovation
@@ -710,20 +721,7 @@ impl Tracker {
                 edges.push(assign::Edge { row: r, col: c, cost: distance / (terms * gate * gate) });
             }
         }
-        let local = assign::assign_sparse(rows.len(), cols.len(), &edges, 1.0);
-        let mut row_used = vec![false; rows.len()];
-        let mut col_used = vec![false; cols.len()];
-        let matches: Vec<(usize, usize)> = local
-            .into_iter()
-            .map(|(r, c)| {
-                row_used[r] = true;
-                col_used[c] = true;
-                (rows[r], cols[c])
-            })
-            .collect();
-        let unmatched_rows = (0..rows.len()).filter(|&r| !row_used[r]).map(|r| rows[r]).collect();
-        let unmatched_cols = (0..cols.len()).filter(|&c| !col_used[c]).map(|c| cols[c]).collect();
-        (matches, unmatched_rows, unmatched_cols)
+        in_arena_terms(rows, cols, assign::assign_sparse(rows.len(), cols.len(), &edges, 1.0))
     }
 
     /// A track's depth for association and the standard deviation of its

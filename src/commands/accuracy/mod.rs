@@ -77,7 +77,7 @@ pub fn rows() -> Result<Vec<Row>> {
         ("cylindtrack", "full TBD tracker (C T / HPV / A, DTM)"),
         ("bytetrack", "official ByteTrack"),
         ("deptr", "DepTR-MOT association"),
-        ("gated", "not in the paper: gated depth, no angle term, gated recovery"),
+        ("gated", "not in the paper: gated recovery, turn estimate, seam splits joined (method §11)"),
     ] {
         out.push(Row { name: name.into(), label: label.into(), group: "presets", config: TrackerConfig::named(name)? });
     }
@@ -305,6 +305,19 @@ pub fn criteria(results: &[RowResult]) -> Vec<Criterion> {
             measured: format!("{:.2} on vs {:.2} off ({:+.2})", on.idf1, off.idf1, on.idf1 - off.idf1),
             holds: on.idf1 > off.idf1,
         });
+    }
+    if let (Some(g), Some(c)) = (find(results, "gated"), find(results, "cylindtrack")) {
+        let picks = std::iter::once(("suite", &g.all, &c.all))
+            .chain(sim::SCENARIOS.iter().map(|s| (*s, &g.scenarios[*s], &c.scenarios[*s])));
+        for (what, gm, cm) in picks {
+            let (a, b) = (Headline::of(gm), Headline::of(cm));
+            let (ab, bb) = (a.bcic.unwrap_or(0.0), b.bcic.unwrap_or(0.0));
+            out.push(Criterion {
+                claim: format!("{what}: gated above cylindtrack on IDF1 and BCIC (tuning seeds)"),
+                measured: format!("IDF1 {:.2} vs {:.2}, BCIC {ab:.2} vs {bb:.2}", a.idf1, b.idf1),
+                holds: a.idf1 > b.idf1 && ab > bb,
+            });
+        }
     }
     let all = |name: &str| find(results, name).map(|r| Headline::of(&r.all));
     for (with, without, what) in [
