@@ -80,16 +80,11 @@ fn detection_row(path: &Path, line: usize, cols: &[&str]) -> Result<(u64, Detect
 /// more than they save.
 const PARALLEL_READ_BYTES: usize = 1 << 18;
 
-/// [`read_detections`] with the text split at line boundaries into up to
+/// [`parse_detections`] with the text split at line boundaries into up to
 /// `parts` pieces read at once. The result is the same map: each piece's rows
-/// are appended in file order. On any error the file is read again on one
+/// are appended in file order. On any error the text is read again on one
 /// thread, so that the error is the one a sequential read reports (the first
 /// bad line, and a detection's index within its whole frame).
-pub fn read_detections_parallel(path: &Path, frame: &ErpFrame, parts: usize) -> Result<FrameDetections> {
-    parse_detections_parallel(&read_text(path)?, path, frame, parts)
-}
-
-/// [`read_detections_parallel`] on text already read; `path` names it in errors.
 pub fn parse_detections_parallel(text: &str, path: &Path, frame: &ErpFrame, parts: usize) -> Result<FrameDetections> {
     let pieces = split_at_lines(text, if text.len() < PARALLEL_READ_BYTES { 1 } else { parts });
     if pieces.len() < 2 {
@@ -359,9 +354,10 @@ mod tests {
         }
         assert!(text.len() > PARALLEL_READ_BYTES, "the file must be large enough to be split");
         let good = write(dir.path(), "det.txt", &text);
+        let parallel = |path: &Path, parts| parse_detections_parallel(&read_text(path).unwrap(), path, &frame, parts);
         let sequential = read_detections(&good, &frame).unwrap();
         for parts in [2, 3, 7, 64] {
-            assert_eq!(read_detections_parallel(&good, &frame, parts).unwrap(), sequential, "{parts} parts");
+            assert_eq!(parallel(&good, parts).unwrap(), sequential, "{parts} parts");
         }
         // A detection out of bounds in frame 7's second run, and a bad line
         // before it: the first in file order is reported.
@@ -371,12 +367,12 @@ mod tests {
         let want = read_detections(&bad, &frame).unwrap_err().to_string();
         assert!(want.contains(&format!(":{bad_line}:")), "the first bad line ({bad_line}) is reported: {want}");
         for parts in [2, 5] {
-            assert_eq!(read_detections_parallel(&bad, &frame, parts).unwrap_err().to_string(), want);
+            assert_eq!(parallel(&bad, parts).unwrap_err().to_string(), want);
         }
         let only_late = write(dir.path(), "late.txt", &(text + "7,-1,10,10,40,90,1.5\n"));
         let want = read_detections(&only_late, &frame).unwrap_err().to_string();
         assert!(want.contains("score"), "{want}");
-        assert_eq!(read_detections_parallel(&only_late, &frame, 4).unwrap_err().to_string(), want);
+        assert_eq!(parallel(&only_late, 4).unwrap_err().to_string(), want);
     }
 
     #[test]

@@ -44,8 +44,7 @@ pub fn suite_at(frames: Option<u64>, fps: Option<f64>) -> Result<Vec<SimSequence
             if !(fps.is_finite() && fps > 0.0) {
                 return Err(Error::invalid("--fps", format!("must be a positive number, got {fps}")));
             }
-            config.frames = (config.frames as f64 * fps / config.fps).round().max(1.0) as u64;
-            config.fps = fps;
+            at_fps(&mut config, fps);
         }
         if let Some(n) = frames {
             config.frames = n;
@@ -56,6 +55,12 @@ pub fn suite_at(frames: Option<u64>, fps: Option<f64>) -> Result<Vec<SimSequence
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
+}
+
+/// The scenario at another frame rate over the same seconds.
+pub(crate) fn at_fps(config: &mut sim::ScenarioConfig, fps: f64) {
+    config.frames = (config.frames as f64 * fps / config.fps).round().max(1.0) as u64;
+    config.fps = fps;
 }
 
 /// One configuration the benchmark runs.

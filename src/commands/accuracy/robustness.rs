@@ -37,9 +37,10 @@ pub struct Variant {
     pub ego_input: bool,
 }
 
-fn at_fps(config: &mut ScenarioConfig, fps: f64) {
-    config.frames = (config.frames as f64 * fps / config.fps).round().max(1.0) as u64;
-    config.fps = fps;
+/// Bouts of turning in place at 1.2-2.0 rad/s.
+fn fast_turns(config: &mut ScenarioConfig) {
+    config.robot =
+        sim::world::RobotMotion::Turning { rate: (1.2, 2.0), bout: (1.0, 2.5), pause: (1.0, 3.0), accel: 4.0 };
 }
 
 /// The conditions, each on its own against the scenario as published.
@@ -47,7 +48,7 @@ pub fn variants() -> Vec<Variant> {
     fn same(_: &mut ScenarioConfig) {}
     vec![
         Variant { name: "as published", what: "the scenario as in the suite, 30 fps", apply: same, ego_input: true },
-        Variant { name: "10 fps", what: "the same 15 s at 10 fps", apply: |c| at_fps(c, 10.0), ego_input: true },
+        Variant { name: "10 fps", what: "the same 15 s at 10 fps", apply: |c| super::at_fps(c, 10.0), ego_input: true },
         Variant {
             name: "noisy boxes",
             what: "box jitter 3 % -> 6 % of the box size",
@@ -81,14 +82,7 @@ pub fn variants() -> Vec<Variant> {
         Variant {
             name: "fast turns",
             what: "the robot turns in bouts at 1.2-2.0 rad/s in every scenario",
-            apply: |c| {
-                c.robot = sim::world::RobotMotion::Turning {
-                    rate: (1.2, 2.0),
-                    bout: (1.0, 2.5),
-                    pause: (1.0, 3.0),
-                    accel: 4.0,
-                }
-            },
+            apply: fast_turns,
             ego_input: true,
         },
         Variant {
@@ -100,14 +94,7 @@ pub fn variants() -> Vec<Variant> {
         Variant {
             name: "fast turns, no ego",
             what: "fast turns and no yaw change given",
-            apply: |c| {
-                c.robot = sim::world::RobotMotion::Turning {
-                    rate: (1.2, 2.0),
-                    bout: (1.0, 2.5),
-                    pause: (1.0, 3.0),
-                    accel: 4.0,
-                }
-            },
+            apply: fast_turns,
             ego_input: false,
         },
         Variant {
