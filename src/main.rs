@@ -163,6 +163,24 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Map-frame positions of tracks against the simulator's (simulated
+    /// detections, and the reference detector on rendered frames).
+    Map {
+        #[arg(long, value_delimiter = ',', default_value = "turning,mixed,seam,crowd")]
+        scenarios: Vec<String>,
+        #[arg(long, default_value_t = 201)]
+        seed: u64,
+        #[arg(long, default_value_t = 300)]
+        frames: u64,
+        #[arg(long, default_value = "gated")]
+        preset: String,
+        /// The reference detector; `none` for simulated detections only.
+        #[arg(long, default_value = "models/reference/detector.onnx")]
+        model: String,
+        /// Also write the table here (Markdown) and its JSON beside it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
     /// Write the synthetic benchmark scene as MOTChallenge detections.
     Scene {
         #[arg(long)]
@@ -444,6 +462,24 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
         Command::Render(args) => {
             for path in render::run(&args)? {
                 eprintln!("wrote {}", path.display());
+            }
+        }
+        Command::Bench { command: BenchCommand::Map { scenarios, seed, frames, preset, model, markdown } } => {
+            use cylindtrack::commands::map_accuracy;
+            let args = map_accuracy::MapBenchArgs {
+                scenarios,
+                seed,
+                frames,
+                preset,
+                model: (model != "none").then(|| PathBuf::from(model)),
+            };
+            let rows = map_accuracy::run(&args)?;
+            let table = map_accuracy::markdown(&args, &rows);
+            print!("{table}");
+            if let Some(path) = markdown {
+                cylindtrack::io::write_atomically(&path, &table)?;
+                let json = serde_json::to_string_pretty(&rows).expect("rows serialize");
+                cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
             }
         }
         Command::Bench { command: BenchCommand::Accuracy(args) } => {

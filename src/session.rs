@@ -52,6 +52,10 @@ pub struct SessionSpec {
     pub preset: String,
     pub settings: BTreeMap<String, String>,
     pub input: InputKind,
+    /// Where the camera sits on the robot, for map-frame positions; absent
+    /// means at the robot's origin facing forward.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mounting: Option<crate::map::Mounting>,
 }
 
 impl SessionSpec {
@@ -78,6 +82,9 @@ impl SessionSpec {
         }
         if self.height == 0 {
             return Err(Error::invalid("height", "must be > 0 to create a session"));
+        }
+        if let Some(m) = &self.mounting {
+            m.validate("mounting")?;
         }
         let overrides: Vec<String> = self.settings.iter().map(|(k, v)| format!("{k}={v}")).collect();
         let config = TrackerConfig::named(&self.preset)?.with_overrides(overrides.iter().map(String::as_str))?;
@@ -108,6 +115,12 @@ impl SessionSpec {
                 "session {id:?} exists with preset {:?}; the request asks for {}",
                 self.preset,
                 crate::error::echo(&requested.preset)
+            )));
+        }
+        if requested.mounting.is_some() && requested.mounting != self.mounting {
+            return Err(Error::FailedPrecondition(format!(
+                "session {id:?} exists with mounting {:?}; the request asks for {:?}; leave mounting out to attach",
+                self.mounting, requested.mounting
             )));
         }
         if !requested.settings.is_empty() && requested.settings != self.settings {
@@ -159,6 +172,12 @@ pub struct SessionInfo {
     pub created_unix: f64,
     pub idle_seconds: f64,
     pub resumed_from_frame: Option<u64>,
+    /// The robot's pose at the last frame, when it had one.
+    pub pose: Option<crate::map::Pose>,
+    /// Frames per second over the last few seconds (0 for a stored session).
+    pub frame_rate: f64,
+    /// Server time of the last frame, µs.
+    pub latency_us: u64,
 }
 
 #[cfg(test)]
@@ -173,6 +192,7 @@ mod tests {
             preset: String::new(),
             settings: BTreeMap::new(),
             input: InputKind::Detections,
+            mounting: None,
         }
     }
 
@@ -203,6 +223,10 @@ mod tests {
             (asked("bytetrack", &[], 0.0), "preset"),
             (asked("", &[("lambda_z", "0.4")], 0.0), "settings"),
             (asked("", &[], 10.0), "fps"),
+            (
+                SessionSpec { mounting: Some(crate::map::Mounting { yaw: 0.1, x: 0.0, y: 0.0 }), ..spec(0, 0) },
+                "mounting",
+            ),
         ] {
             let e = live.check_attach("a", &request).unwrap_err();
             assert_eq!(e.code_name(), "FAILED_PRECONDITION", "{what}");
@@ -227,6 +251,9 @@ mod tests {
         let mut s = spec(2048, 480);
         s.settings.insert("not_a_key".into(), "1".into());
         assert_eq!(s.tracker().unwrap_err().code_name(), "INVALID_ARGUMENT");
+        let mut s = spec(2048, 480);
+        s.mounting = Some(crate::map::Mounting { yaw: f64::NAN, x: 0.0, y: 0.0 });
+        assert!(s.tracker().unwrap_err().to_string().contains("mounting.yaw"));
         assert!(spec(2048, 480).tracker().is_ok());
     }
 }

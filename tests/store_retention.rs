@@ -19,6 +19,7 @@ fn spec() -> SessionSpec {
         preset: "cylindtrack".into(),
         settings: Default::default(),
         input: InputKind::Detections,
+        mounting: None,
     }
 }
 

@@ -156,6 +156,7 @@ pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: 
         timestamp: None,
         ego_yaw: None,
         input: Some(pb::frame::Input::Detections(pb::Detections { items })),
+        pose: None,
     }
 }
 

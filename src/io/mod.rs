@@ -443,6 +443,7 @@ mod tests {
                 state: TrackState::Tracked,
                 age: 1,
                 hits: 1,
+                map: None,
             }
         };
         for frame in 1..2000u64 {

@@ -35,6 +35,10 @@ pub struct ServiceConfig {
     pub auth: super::auth::AuthSettings,
     /// TLS on both listeners.
     pub tls: super::tls::TlsSettings,
+    /// The event streams (`/v1/sessions/{id}/events`, `/v1/events`).
+    pub events: super::events::EventSettings,
+    /// Publishing the same events to NATS JetStream (off without `nats.url`).
+    pub nats: super::nats::NatsSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -103,6 +107,8 @@ impl Default for ServiceConfig {
             detector: DetectorSettings::default(),
             auth: Default::default(),
             tls: Default::default(),
+            events: Default::default(),
+            nats: Default::default(),
         }
     }
 }
@@ -226,6 +232,8 @@ impl ServiceConfig {
         }
         self.store.validate()?;
         self.tls.validate()?;
+        self.events.validate()?;
+        self.nats.validate()?;
         self.detector.validate()
     }
 

@@ -7,6 +7,7 @@
 use super::layers::Caller;
 use super::sessions::{Session, SessionManager, SessionState};
 use crate::detector::ImageInput;
+use crate::map::{CameraInMap, Pose};
 use crate::session::InputKind;
 use crate::store::{Checkpoint, Durability};
 use crate::tracker::{Detection, StepOutput};
@@ -20,6 +21,8 @@ use std::time::Instant;
 pub struct FrameInput {
     pub frame_index: u64,
     pub ego_yaw: Option<f64>,
+    /// The robot's pose in the map frame (`crate::map`).
+    pub pose: Option<Pose>,
     pub payload: FramePayload,
 }
 
@@ -66,6 +69,8 @@ pub struct FrameResult {
     pub sync_seq: Option<u64>,
     /// Image frames: the detector's part.
     pub detector: Option<DetectorTiming>,
+    /// The frame's pose (a replay: the replayed frame's).
+    pub pose: Option<Pose>,
 }
 
 impl FrameResult {
@@ -120,12 +125,14 @@ impl SessionManager {
         .await;
         match result {
             Ok(mut r) => {
-                if !r.replayed {
-                    self.metrics.frames.inc();
-                }
                 let took = received.elapsed();
                 self.metrics.frame_seconds.observe(took.as_secs_f64());
                 r.server_us = took.as_micros() as u64;
+                if !r.replayed {
+                    self.metrics.frames.inc();
+                    session.note_latency(r.server_us);
+                    self.publish(session, &r);
+                }
                 Ok(r)
             }
             Err(e) => {
@@ -147,6 +154,8 @@ impl SessionManager {
         };
         session.note_input(InputKind::Images);
         let _in_order = session.frame_gate.lock().await;
+        // Only a watched session keeps its latest image, for `/image`.
+        let kept = self.frame_watched(session).then(|| image.clone());
         let detected = match self.detect(session, frame.frame_index, image).await? {
             ImageStep::Detected(detected) => detected,
             ImageStep::Replayed(replay) => return Ok(*replay),
@@ -161,6 +170,9 @@ impl SessionManager {
         let input = FrameInput { payload: FramePayload::Detections(detected.detections), ..frame };
         let mut result = self.track(session, input)?;
         result.detector = Some(timing);
+        if let Some(image) = kept {
+            session.keep_image(result.step.frame, image);
+        }
         Ok(result)
     }
 
@@ -179,22 +191,38 @@ impl SessionManager {
                 detections.len()
             )));
         }
+        if let Some(pose) = &frame.pose {
+            pose.validate("frame.pose")?;
+        }
         let mut state = session.state.lock().expect("session lock");
         check_live(session, &state)?;
         state.last_active = Instant::now();
-        if let Some(replay) = replay_or_reject(&state, frame.frame_index)? {
+        if let Some(replay) = replay_or_reject(session, &state, frame.frame_index)? {
             return Ok(replay);
         }
         self.metrics.detections.observe(detections.len() as f64);
+        let fps = session.spec.fps;
+        let mounting = session.spec.mounting.unwrap_or_default();
+        let camera =
+            frame.pose.map(|pose| CameraInMap::new(frame.frame_index, pose, &mounting, state.camera.as_ref(), fps));
+        // An explicit ego yaw wins over the poses' (odometry is smooth
+        // where a localiser may jump).
+        let ego_yaw = frame.ego_yaw.or_else(|| camera.and_then(|c| c.ego_yaw_since(state.camera.as_ref())));
         let start = Instant::now();
-        let step = Arc::new(state.tracker.step(frame.frame_index, &detections, frame.ego_yaw)?);
+        let mut step = state.tracker.step(frame.frame_index, &detections, ego_yaw)?;
         let elapsed = start.elapsed();
+        if let Some(camera) = &camera {
+            camera.place_all(&mut step, fps);
+        }
+        state.camera = camera;
+        state.rate.tick(Instant::now());
+        let step = Arc::new(step);
         self.metrics.tracker_step_seconds.observe(elapsed.as_secs_f64());
         let tracker_us = elapsed.as_micros() as u64;
         state.last_tracker_us = tracker_us;
         state.frames += 1;
         let sync_seq = self.persist(session, &mut state, &step, tracker_us);
-        Ok(FrameResult { step, tracker_us, server_us: 0, replayed: false, sync_seq, detector: None })
+        Ok(FrameResult { step, tracker_us, server_us: 0, replayed: false, sync_seq, detector: None, pose: frame.pose })
     }
 
     /// The history row of a stepped frame and, every `checkpoint_every`
@@ -212,7 +240,7 @@ impl SessionManager {
         state.since_checkpoint += 1;
         if state.since_checkpoint >= store.settings().checkpoint_every {
             state.since_checkpoint = 0;
-            match Checkpoint::encode(&state.tracker, state.frames, tracker_us) {
+            match Checkpoint::encode(&state.tracker, state.frames, tracker_us, state.camera.as_ref()) {
                 Ok(encoded) => store.checkpoint(lease, step.frame, Some(encoded), "periodic", None),
                 Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
             }
@@ -248,12 +276,39 @@ impl SessionManager {
         {
             let state = session.state.lock().expect("session lock");
             check_live(session, &state)?;
-            if let Some(replay) = replay_or_reject(&state, frame_index)? {
+            if let Some(replay) = replay_or_reject(session, &state, frame_index)? {
                 return Ok(ImageStep::Replayed(Box::new(replay)));
             }
         }
         let _slot = self.acquire_inflight()?;
         pool.detect(image, (session.spec.width, session.spec.height)).await.map(ImageStep::Detected)
+    }
+
+    /// Whether anyone reads this session's frames now (its own stream, the
+    /// tenant's frames stream); the bus does not keep images.
+    fn frame_watched(&self, session: &Session) -> bool {
+        session.events.watched() || self.events.tenant_frames_wanted()
+    }
+
+    /// A tracked frame to its subscribers, the tenant stream and the bus;
+    /// nothing is built when none of them wants it.
+    fn publish(&self, session: &Session, r: &FrameResult) {
+        let watched = session.events.watched();
+        let tenant = self.events.tenant_frames_wanted();
+        let bus = self.events.bus.as_ref().filter(|b| b.wants_frames());
+        if !(watched || tenant || bus.is_some()) {
+            return;
+        }
+        let event = Arc::new(session.frame_event(r.step.clone(), r.timings(), r.pose, r.detector.is_some()));
+        if watched {
+            session.events.send(super::events::SessionEvent::Frame(event.clone()));
+        }
+        if tenant {
+            self.events.send_tenant_frame(&event);
+        }
+        if let Some(bus) = bus {
+            bus.offer(super::nats::BusEvent::Frame(event));
+        }
     }
 
     fn acquire_inflight(&self) -> Result<InflightSlot<'_>> {
@@ -283,12 +338,22 @@ fn check_live(session: &Session, state: &SessionState) -> Result<()> {
     Ok(())
 }
 
+/// The session's last answer, rebuilt from the tracker and the camera's
+/// place at that frame (an idle session holds no copy of it).
+pub(super) fn last_answer(session: &Session, state: &SessionState) -> Option<StepOutput> {
+    let mut step = state.tracker.last_output()?;
+    if let Some(camera) = &state.camera {
+        camera.place_all(&mut step, session.spec.fps);
+    }
+    Some(step)
+}
+
 /// The frame-index rules: the last frame again is answered from the
 /// tracker (`Some`), a lower one is refused.
-fn replay_or_reject(state: &SessionState, frame_index: u64) -> Result<Option<FrameResult>> {
+fn replay_or_reject(session: &Session, state: &SessionState, frame_index: u64) -> Result<Option<FrameResult>> {
     let Some(last) = state.tracker.last_frame() else { return Ok(None) };
     if frame_index == last {
-        let step = Arc::new(state.tracker.last_output().expect("a last frame has an output"));
+        let step = Arc::new(last_answer(session, state).expect("a last frame has an output"));
         return Ok(Some(FrameResult {
             step,
             tracker_us: state.last_tracker_us,
@@ -296,6 +361,7 @@ fn replay_or_reject(state: &SessionState, frame_index: u64) -> Result<Option<Fra
             replayed: true,
             sync_seq: None,
             detector: None,
+            pose: state.camera.map(|c| c.pose),
         }));
     }
     if frame_index < last {

@@ -174,6 +174,9 @@ pub fn router(state: HttpState) -> axum::Router {
         .routes(routes!(post_frame))
         .routes(routes!(post_image))
         .routes(routes!(get_tracks))
+        .routes(routes!(session_events))
+        .routes(routes!(tenant_events))
+        .routes(routes!(get_image))
         .with_state(state)
         .split_for_parts();
     let spec = with_security(api).to_pretty_json().expect("openapi serializes");
@@ -182,6 +185,7 @@ pub fn router(state: HttpState) -> axum::Router {
             "/openapi.json",
             axum::routing::get(move || async move { ([("content-type", "application/json")], spec) }),
         )
+        .merge(super::ui::router())
         .fallback(|uri: axum::http::Uri| async move {
             ApiError(Error::NotFound(format!("no route {}; the API is described at /openapi.json", uri.path())))
         })
@@ -399,6 +403,25 @@ struct ImageQuery {
     /// Raw RGB8 (`content-type: application/octet-stream`) only: pixels.
     width: Option<u32>,
     height: Option<u32>,
+    /// The robot's pose in the map frame (all three or none): metres, radians.
+    pose_x: Option<f64>,
+    pose_y: Option<f64>,
+    pose_yaw: Option<f64>,
+}
+
+impl ImageQuery {
+    /// A pose needs all three; a part of one counts as none sent, which
+    /// `frame.pose` validation then reports.
+    fn pose(&self) -> Option<crate::map::Pose> {
+        match (self.pose_x, self.pose_y, self.pose_yaw) {
+            (None, None, None) => None,
+            (x, y, yaw) => Some(crate::map::Pose {
+                x: x.unwrap_or(f64::NAN),
+                y: y.unwrap_or(f64::NAN),
+                yaw: yaw.unwrap_or(f64::NAN),
+            }),
+        }
+    }
 }
 
 fn image_format(headers: &axum::http::HeaderMap) -> Result<ImageFormat, Error> {
@@ -438,6 +461,7 @@ async fn post_image(
     let frame = image_format(&headers).map(|format| FrameInput {
         frame_index: query.frame_index,
         ego_yaw: query.ego_yaw,
+        pose: query.pose(),
         payload: FramePayload::Image(ImageInput { format, data: body, width: query.width, height: query.height }),
     });
     track(&state, &caller, id, frame, received).await
@@ -473,4 +497,103 @@ async fn get_tracks(
     let (frames, next_from_frame) =
         state.manager.history(&key(&caller, &id)?, q.from_frame, q.to_frame, q.limit).await?;
     Ok(Json(TracksJson { session_id: id, frames, next_from_frame }))
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+struct TenantEventsQuery {
+    /// Also every frame of every session of the tenant (a fleet map).
+    #[serde(default)]
+    frames: bool,
+}
+
+fn sse_response<S>(state: &HttpState, stream: S) -> Response
+where
+    S: futures_util::Stream<Item = Result<axum::response::sse::Event, std::convert::Infallible>> + Send + 'static,
+{
+    let every = std::time::Duration::from_secs_f64(state.manager.events().settings().keepalive_secs);
+    let mut response = axum::response::sse::Sse::new(stream)
+        .keep_alive(axum::response::sse::KeepAlive::new().interval(every))
+        .into_response();
+    // Proxies that buffer (nginx) would hold the frames back.
+    response.headers_mut().insert("x-accel-buffering", axum::http::HeaderValue::from_static("no"));
+    response.headers_mut().insert("cache-control", axum::http::HeaderValue::from_static("no-cache"));
+    response
+}
+
+/// One session's answered frames as server-sent events, whoever feeds it:
+/// `frame` (id: the frame index; the latest frame first), `skipped` (this
+/// subscriber fell `events.buffer` frames behind and lost some), `closed`.
+#[utoipa::path(get, path = "/v1/sessions/{id}/events",
+    params(("id" = String, Path, description = "session id, percent-encoded")),
+    responses((status = 200, description = "an event stream (text/event-stream) of frame events", content_type = "text/event-stream", body = String),
+        (status = 404, description = "no such session in memory here", body = ErrorBody),
+        (status = 429, description = "events.max_subscribers reached", body = ErrorBody)))]
+async fn session_events(
+    State(state): State<HttpState>,
+    Extension(caller): Extension<Caller>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let session = state.manager.get(&key(&caller, &id)?)?;
+    let (place, rx) = session.subscribe(state.manager.events())?;
+    let first = session.latest_event();
+    Ok(sse_response(&state, super::events::sse::session_stream(place, rx, id, first)))
+}
+
+/// The tenant's session changes as server-sent events (`session`: opened,
+/// closed, evicted, lost), and with `frames=true` every frame of every
+/// session of the tenant (`frame`).
+#[utoipa::path(get, path = "/v1/events", params(TenantEventsQuery),
+    responses((status = 200, description = "an event stream (text/event-stream)", content_type = "text/event-stream", body = String),
+        (status = 429, description = "events.max_subscribers reached", body = ErrorBody)))]
+async fn tenant_events(
+    State(state): State<HttpState>,
+    Extension(caller): Extension<Caller>,
+    Query(q): Query<TenantEventsQuery>,
+) -> Result<Response, ApiError> {
+    let (place, receivers) = state.manager.events().subscribe_tenant(&caller.tenant, q.frames)?;
+    Ok(sse_response(&state, super::events::sse::tenant_stream(place, receivers)))
+}
+
+/// The latest image of a session fed images while someone watches it (an
+/// event subscriber): JPEG or PNG as sent; raw RGB8 frames as PNG.
+#[utoipa::path(get, path = "/v1/sessions/{id}/image",
+    params(("id" = String, Path, description = "session id, percent-encoded")),
+    responses((status = 200, description = "the image, with its frame index in x-frame-index", content_type = "image/jpeg", body = ImageBody),
+        (status = 404, description = "no such session, or no image kept", body = ErrorBody)))]
+async fn get_image(
+    State(state): State<HttpState>,
+    Extension(caller): Extension<Caller>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let session = state.manager.get(&key(&caller, &id)?)?;
+    let Some((frame, image)) = session.last_image() else {
+        return Err(ApiError(Error::NotFound(format!(
+            "session {id:?} has no image kept: images are kept for sessions fed images while an event stream watches them"
+        ))));
+    };
+    let (content_type, bytes) = match image.format {
+        ImageFormat::Jpeg => ("image/jpeg", image.data),
+        ImageFormat::Png => ("image/png", image.data),
+        ImageFormat::Rgb8 => {
+            let data = tokio::task::spawn_blocking(move || rgb8_as_png(&image))
+                .await
+                .map_err(|e| ApiError(Error::Internal(e.to_string())))??;
+            ("image/png", data)
+        }
+    };
+    Ok(([("content-type", content_type.to_string()), ("x-frame-index", frame.to_string())], bytes).into_response())
+}
+
+fn rgb8_as_png(image: &ImageInput) -> Result<Vec<u8>, ApiError> {
+    let (Some(w), Some(h)) = (image.width, image.height) else {
+        return Err(ApiError(Error::Internal("a kept RGB8 image without its size".into())));
+    };
+    let buffer = image::RgbImage::from_raw(w, h, image.data.clone())
+        .ok_or_else(|| ApiError(Error::Internal("a kept RGB8 image of the wrong length".into())))?;
+    let mut out = std::io::Cursor::new(Vec::new());
+    buffer
+        .write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| ApiError(Error::Internal(format!("PNG encoding: {e}"))))?;
+    Ok(out.into_inner())
 }

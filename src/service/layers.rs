@@ -68,9 +68,21 @@ pub fn grpc_access(path: &str, auth: &Authenticator) -> Access {
 pub fn http_access(method: &http::Method, route: Option<&str>, auth: &Authenticator) -> Access {
     use http::Method;
     match (method, route) {
-        (&Method::GET, Some("/healthz" | "/readyz" | "/openapi.json")) => Access::Open,
+        // The page itself holds no data; what it shows comes through the
+        // read routes with the viewer's credentials.
+        (&Method::GET, Some("/healthz" | "/readyz" | "/openapi.json" | "/ui" | "/ui/{asset}")) => Access::Open,
         (&Method::GET, Some("/metrics")) => Access::Exposed(auth.settings().metrics),
-        (&Method::GET, Some("/v1/sessions" | "/v1/sessions/{id}" | "/v1/sessions/{id}/tracks")) => Access::Read,
+        (
+            &Method::GET,
+            Some(
+                "/v1/sessions"
+                | "/v1/sessions/{id}"
+                | "/v1/sessions/{id}/tracks"
+                | "/v1/sessions/{id}/events"
+                | "/v1/sessions/{id}/image"
+                | "/v1/events",
+            ),
+        ) => Access::Read,
         (&Method::POST, Some("/v1/sessions" | "/v1/sessions/{id}/frames" | "/v1/sessions/{id}/images")) => {
             Access::Write
         }

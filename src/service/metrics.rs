@@ -41,6 +41,18 @@ pub struct Metrics {
     pub detector_queue_depth: IntGauge,
     /// 1 for the provider and model that run.
     pub detector_info: IntGaugeVec,
+    /// Event-stream subscribers connected now (session and tenant streams).
+    pub event_subscribers: IntGauge,
+    /// Frames a slow subscriber skipped (its buffer was full): the robot's
+    /// stream never waits for a subscriber.
+    pub event_frames_skipped: IntCounter,
+    /// NATS JetStream: messages acknowledged, re-sent after a failure, and
+    /// dropped because the bounded queue was full (the bus was down longer
+    /// than it holds).
+    pub nats_published: IntCounter,
+    pub nats_retries: IntCounter,
+    pub nats_dropped: IntCounter,
+    pub nats_queue_depth: IntGauge,
 }
 
 /// Microseconds to seconds: the tracker step sits at 10 us - 2 ms.
@@ -138,6 +150,18 @@ impl Metrics {
                 "Image frames admitted to the detector and not yet taken by a worker",
             ),
             detector_info,
+            event_subscribers: gauge("cylindtrack_event_subscribers", "Event-stream subscribers connected now"),
+            event_frames_skipped: counter(
+                "cylindtrack_event_frames_skipped_total",
+                "Frames skipped by event subscribers that fell behind their buffer",
+            ),
+            nats_published: counter("cylindtrack_nats_published_total", "Events acknowledged by NATS JetStream"),
+            nats_retries: counter("cylindtrack_nats_retries_total", "NATS publishes sent again after a failure"),
+            nats_dropped: counter(
+                "cylindtrack_nats_dropped_total",
+                "Events dropped because the NATS queue was full (the bus was unreachable for longer than it holds)",
+            ),
+            nats_queue_depth: gauge("cylindtrack_nats_queue_depth", "Events waiting for NATS"),
             frames: counter("cylindtrack_frames_total", "Frames tracked"),
             frame_errors,
             active_sessions: gauge("cylindtrack_active_sessions", "Sessions held in memory"),

@@ -5,14 +5,17 @@
 pub mod auth;
 pub mod config;
 pub mod doors;
+pub mod events;
 pub mod frames;
 pub mod grpc;
 pub mod http;
 pub mod layers;
 pub mod metrics;
+pub mod nats;
 pub mod proto;
 pub mod sessions;
 pub mod tls;
+pub mod ui;
 pub mod wire;
 
 use crate::detector::DetectorSettings;
@@ -66,8 +69,19 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
     let metrics = Arc::new(Metrics::new());
     let detector = start_detector(&config.detector, &metrics).await?;
     let store = crate::store::Store::open(&config.store, metrics.store()).await?;
-    let store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
-    let manager = Arc::new(SessionManager::with_store(config.clone(), metrics.clone(), store).with_detector(detector));
+    let mut store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
+    let mut hub = events::EventHub::new(config.events.clone(), metrics.clone());
+    if config.nats.enabled() {
+        let (bus, task) = nats::NatsPublisher::start(&config.nats, metrics.clone())?;
+        hub.bus = Some(bus);
+        store_tasks.push(task);
+    }
+    let hub = Arc::new(hub);
+    let manager = Arc::new(
+        SessionManager::with_store(config.clone(), metrics.clone(), store)
+            .with_detector(detector)
+            .with_events(hub.clone()),
+    );
     let drain_expired = CancellationToken::new();
     let stop_listeners = CancellationToken::new();
     let streams = TaskTracker::new();
@@ -219,6 +233,9 @@ impl Server {
         self.drain_expired.cancel();
         // Give closing streams a moment to flush their last status.
         let _ = tokio::time::timeout(Duration::from_secs(2), self.streams.wait()).await;
+        // Event streams never end by themselves: end them before the HTTP
+        // door's graceful shutdown waits for its connections.
+        self.manager.events().shutdown.cancel();
         self.stop_listeners.cancel();
         self.sweeper.abort();
         if let Some(store) = self.manager.store() {

@@ -3,15 +3,17 @@
 //! to a session is in `frames`.
 
 use super::config::ServiceConfig;
+use super::events::{EventHub, FrameEvent, SessionEvent, SessionEvents};
 use super::layers::Caller;
 use super::metrics::Metrics;
-use crate::detector::DetectorPool;
+use crate::detector::{DetectorPool, ImageInput};
+use crate::map::{CameraInMap, Pose};
 use crate::session::{InputKind, SessionInfo, SessionKey, SessionSpec, SessionStatus};
 use crate::store::{Checkpoint, Lease, Release, Store, StoredSession};
 use crate::tracker::Tracker;
 use crate::{Error, Result};
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -20,6 +22,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 struct SessionCounters {
     frames: u64,
     last_tracker_us: u64,
+    camera: Option<CameraInMap>,
 }
 
 /// Where a session being inserted comes from.
@@ -44,6 +47,55 @@ pub(super) struct SessionState {
     pub(super) closed: bool,
     /// Frames stepped since the last queued checkpoint.
     pub(super) since_checkpoint: u64,
+    /// The camera in the map at the last frame, when it had a pose: the
+    /// previous pose for the next frame's ego yaw and camera velocity.
+    pub(super) camera: Option<CameraInMap>,
+    pub(super) rate: RateMeter,
+}
+
+/// Frames per second over windows of about two seconds, for listings.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct RateMeter {
+    window_start: Instant,
+    in_window: u32,
+    last_rate: f64,
+}
+
+impl RateMeter {
+    const WINDOW: Duration = Duration::from_secs(2);
+
+    fn new() -> Self {
+        Self { window_start: Instant::now(), in_window: 0, last_rate: 0.0 }
+    }
+
+    pub(super) fn tick(&mut self, now: Instant) {
+        self.in_window += 1;
+        let elapsed = now.saturating_duration_since(self.window_start);
+        if elapsed >= Self::WINDOW {
+            self.last_rate = self.in_window as f64 / elapsed.as_secs_f64();
+            self.window_start = now;
+            self.in_window = 0;
+        }
+    }
+
+    /// The last full window's rate; a session that stopped reads 0 after
+    /// two windows without a frame.
+    fn rate(&self, now: Instant) -> f64 {
+        let elapsed = now.saturating_duration_since(self.window_start);
+        if elapsed >= Self::WINDOW * 2 {
+            return 0.0;
+        }
+        if self.last_rate == 0.0 && elapsed.as_secs_f64() > 0.2 {
+            return self.in_window as f64 / elapsed.as_secs_f64();
+        }
+        self.last_rate
+    }
+}
+
+/// The latest image of a watched session fed images.
+pub struct LastImage {
+    pub frame: u64,
+    pub image: ImageInput,
 }
 
 pub struct Session {
@@ -66,6 +118,11 @@ pub struct Session {
     /// its tracker step, so that a session's frames reach the tracker in
     /// order while other sessions' frames share the detector.
     pub(super) frame_gate: tokio::sync::Mutex<()>,
+    /// Its subscribers' ring (made on the first).
+    pub(super) events: SessionEvents,
+    pub(super) last_image: Mutex<Option<LastImage>>,
+    /// Server time of the last frame, µs.
+    latency_us: AtomicU64,
 }
 
 fn unix_secs(t: SystemTime) -> f64 {
@@ -87,7 +144,62 @@ impl Session {
             created_unix: unix_secs(self.created),
             idle_seconds: state.last_active.elapsed().as_secs_f64(),
             resumed_from_frame: self.resumed_from,
+            pose: state.camera.map(|c| c.pose),
+            frame_rate: state.rate.rate(Instant::now()),
+            latency_us: self.latency_us.load(Ordering::Relaxed),
         }
+    }
+
+    pub(super) fn note_latency(&self, us: u64) {
+        self.latency_us.store(us, Ordering::Relaxed);
+    }
+
+    pub(super) fn keep_image(&self, frame: u64, image: ImageInput) {
+        *self.last_image.lock().expect("image lock") = Some(LastImage { frame, image });
+    }
+
+    /// The latest image kept for `/image`, if any.
+    pub fn last_image(&self) -> Option<(u64, ImageInput)> {
+        self.last_image.lock().expect("image lock").as_ref().map(|l| (l.frame, l.image.clone()))
+    }
+
+    /// A frame event of this session.
+    pub(super) fn frame_event(
+        &self,
+        step: Arc<crate::tracker::StepOutput>,
+        timings: super::frames::Timings,
+        pose: Option<Pose>,
+        has_image: bool,
+    ) -> FrameEvent {
+        FrameEvent::new(
+            self.key.tenant.as_str().into(),
+            self.key.id.clone(),
+            super::events::unix_ms(self.created),
+            step,
+            timings,
+            pose,
+            has_image,
+            (self.spec.width, self.spec.height),
+        )
+    }
+
+    /// The session's latest frame as an event, for a new subscriber.
+    pub fn latest_event(&self) -> Option<Arc<FrameEvent>> {
+        let state = self.state.lock().expect("session lock");
+        let step = super::frames::last_answer(self, &state)?;
+        let has_image = self.last_image.lock().expect("image lock").as_ref().is_some_and(|l| l.frame == step.frame);
+        let timings = super::frames::Timings { tracker_us: state.last_tracker_us, ..Default::default() };
+        let pose = state.camera.map(|c| c.pose);
+        drop(state);
+        Some(Arc::new(self.frame_event(Arc::new(step), timings, pose, has_image)))
+    }
+
+    /// A subscriber to this session's frames.
+    pub fn subscribe(
+        &self,
+        hub: &Arc<EventHub>,
+    ) -> Result<(super::events::Subscription, tokio::sync::broadcast::Receiver<SessionEvent>)> {
+        hub.subscribe_session(&self.events)
     }
 
     /// The kind of frames the session was fed last, or its declared kind.
@@ -122,6 +234,7 @@ fn stored_info(s: &StoredSession) -> SessionInfo {
         preset: String::new(),
         settings: Default::default(),
         input: InputKind::Detections,
+        mounting: None,
     });
     SessionInfo {
         tenant: s.key.tenant.clone(),
@@ -135,6 +248,9 @@ fn stored_info(s: &StoredSession) -> SessionInfo {
         created_unix: s.created_ms as f64 / 1000.0,
         idle_seconds: 0.0,
         resumed_from_frame: None,
+        pose: None,
+        frame_rate: 0.0,
+        latency_us: 0,
     }
 }
 
@@ -160,6 +276,7 @@ pub struct SessionManager {
     /// second claim of the same session would make the first one's epoch stale.
     attach_lock: tokio::sync::Mutex<()>,
     pub(super) detector: DetectorState,
+    pub(super) events: Arc<EventHub>,
 }
 
 /// The detector as the sessions see it.
@@ -175,14 +292,24 @@ impl SessionManager {
     pub fn new(config: ServiceConfig, metrics: Arc<Metrics>) -> Self {
         Self {
             sessions: RwLock::new(HashMap::new()),
-            config,
-            metrics,
             draining: AtomicBool::new(false),
             inflight: AtomicUsize::new(0),
             store: None,
             attach_lock: tokio::sync::Mutex::new(()),
             detector: DetectorState::Off,
+            events: Arc::new(EventHub::new(config.events.clone(), metrics.clone())),
+            config,
+            metrics,
         }
+    }
+
+    /// The same manager with its event hub (the bus set) replaced.
+    pub fn with_events(self, events: Arc<EventHub>) -> Self {
+        Self { events, ..self }
+    }
+
+    pub fn events(&self) -> &Arc<EventHub> {
+        &self.events
     }
 
     /// The same manager with image frames served by `detector`.
@@ -327,9 +454,11 @@ impl SessionManager {
             Err(e) => return Err(e),
         };
         let (tracker, resumed, counters) = match claim.restored {
-            Some((frame, c)) => {
-                (c.tracker, Some(frame), SessionCounters { frames: c.frames, last_tracker_us: c.last_tracker_us })
-            }
+            Some((frame, c)) => (
+                c.tracker,
+                Some(frame),
+                SessionCounters { frames: c.frames, last_tracker_us: c.last_tracker_us, camera: c.camera },
+            ),
             None if claim.spec == spec => (fresh?, None, SessionCounters::default()),
             None => (claim.spec.tracker()?, None, SessionCounters::default()),
         };
@@ -387,6 +516,8 @@ impl SessionManager {
                 last_active: Instant::now(),
                 closed: false,
                 since_checkpoint: 0,
+                camera: counters.camera,
+                rate: RateMeter::new(),
             }),
             streams: AtomicUsize::new(0),
             last_input: AtomicU8::new(0),
@@ -394,9 +525,14 @@ impl SessionManager {
             resumed_from,
             opened_by,
             frame_gate: tokio::sync::Mutex::new(()),
+            events: SessionEvents::default(),
+            last_image: Mutex::new(None),
+            latency_us: AtomicU64::new(0),
         });
-        sessions.insert(key, session.clone());
+        sessions.insert(key.clone(), session.clone());
         self.metrics.active_sessions.set(sessions.len() as i64);
+        drop(sessions);
+        self.events.session_changed("opened", &key.tenant, &key.id);
         Ok((session, false))
     }
 
@@ -447,6 +583,7 @@ impl SessionManager {
                     state.closed = true;
                     self.final_checkpoint(&session, &state, "close", Release::Closed);
                 }
+                self.gone(&session, "closed");
                 if let (true, Some(store)) = (purge, store) {
                     store.close_stored(key, true).await?;
                 }
@@ -464,7 +601,16 @@ impl SessionManager {
         if sessions.get(&session.key).is_some_and(|s| std::ptr::eq(Arc::as_ptr(s), session)) {
             sessions.remove(&session.key);
             self.metrics.active_sessions.set(sessions.len() as i64);
+            drop(sessions);
+            self.gone(session, "lost");
         }
+    }
+
+    /// A session left this replica: its subscribers' streams end, the
+    /// tenant stream and the bus hear why.
+    fn gone(&self, session: &Session, reason: &'static str) {
+        session.events.send(SessionEvent::Closed(reason));
+        self.events.session_changed(reason, &session.key.tenant, &session.key.id);
     }
 
     /// Queues a session's last checkpoint and the release of its lease.
@@ -474,10 +620,12 @@ impl SessionManager {
             return;
         }
         match state.tracker.last_frame() {
-            Some(frame) => match Checkpoint::encode(&state.tracker, state.frames, state.last_tracker_us) {
-                Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
-                Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
-            },
+            Some(frame) => {
+                match Checkpoint::encode(&state.tracker, state.frames, state.last_tracker_us, state.camera.as_ref()) {
+                    Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
+                    Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
+                }
+            }
             None => store.checkpoint(lease, 0, None, reason, Some(release)),
         }
     }
@@ -497,12 +645,16 @@ impl SessionManager {
         let limit = Duration::from_secs_f64(self.config.sessions.idle_timeout_secs);
         let mut sessions = self.sessions.write().expect("sessions lock");
         let before = sessions.len();
+        let mut evicted_now = Vec::new();
         sessions.retain(|_, s| {
             let keep = s.streams.load(Ordering::SeqCst) > 0
                 || s.state.lock().map(|st| st.last_active.elapsed() < limit).unwrap_or(true);
-            if !keep && let Ok(st) = s.state.lock() {
-                // An evicted session is restored from this on its next attach.
-                self.final_checkpoint(s, &st, "evict", Release::Evicted);
+            if !keep {
+                if let Ok(st) = s.state.lock() {
+                    // An evicted session is restored from this on its next attach.
+                    self.final_checkpoint(s, &st, "evict", Release::Evicted);
+                }
+                evicted_now.push(s.clone());
             }
             keep
         });
@@ -510,6 +662,9 @@ impl SessionManager {
         self.metrics.active_sessions.set(sessions.len() as i64);
         self.metrics.sessions_evicted.inc_by(evicted as u64);
         drop(sessions);
+        for s in evicted_now {
+            self.gone(&s, "evicted");
+        }
         self.compact_idle_for(limit / 10);
         evicted
     }

@@ -3,9 +3,11 @@
 //! the database twenty inserts per frame at the benchmark's load; one packed
 //! row keeps the write rate at the frame rate.
 //!
-//! Layout: a version byte (1), then per track: id u64, state u8, then f32
+//! Layout: a version byte (2), then per track: id u64, state u8, then f32
 //! box x, y, w, h, theta, theta_velocity, y, a, h, depth (NaN when the track
-//! has none), score. Single precision is sub-millipixel for panoramas up to
+//! has none), score, then the map position and velocity x, y, vx, vy (NaN
+//! when the frame had no pose or the track no depth). Version 1 rows (no
+//! map fields) stay readable. Single precision is sub-millipixel for panoramas up to
 //! 8K wide, which is all a history reader needs; the live answer and the
 //! checkpoints stay in double precision.
 
@@ -13,8 +15,18 @@ use crate::tracker::{TrackOutput, TrackState};
 use crate::{Error, Result};
 use serde::Serialize;
 
-const VERSION: u8 = 1;
-const RECORD: usize = 8 + 1 + 11 * 4;
+const VERSION: u8 = 2;
+const RECORD_V1: usize = 8 + 1 + 11 * 4;
+const RECORD: usize = RECORD_V1 + 4 * 4;
+
+/// A stored map position (metres) and velocity (metres per second).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct HistoryMap {
+    pub x: f32,
+    pub y: f32,
+    pub vx: f32,
+    pub vy: f32,
+}
 
 /// A stored box, pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
@@ -42,6 +54,7 @@ pub struct HistoryTrack {
     pub height: f32,
     pub depth: Option<f32>,
     pub score: f32,
+    pub map: Option<HistoryMap>,
 }
 
 /// One stored frame.
@@ -73,6 +86,10 @@ pub fn encode(tracks: &[TrackOutput]) -> Vec<u8> {
             t.h,
             t.depth.unwrap_or(f64::NAN),
             t.score,
+            t.map.map_or(f64::NAN, |m| m.x),
+            t.map.map_or(f64::NAN, |m| m.y),
+            t.map.map_or(f64::NAN, |m| m.vx),
+            t.map.map_or(f64::NAN, |m| m.vy),
         ] {
             out.extend_from_slice(&(v as f32).to_le_bytes());
         }
@@ -83,14 +100,16 @@ pub fn encode(tracks: &[TrackOutput]) -> Vec<u8> {
 pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
     let corrupt = |why: &str| Error::Internal(format!("track history of frame {frame_index} is unreadable: {why}"));
     let (&version, body) = bytes.split_first().ok_or_else(|| corrupt("empty row"))?;
-    if version != VERSION {
-        return Err(corrupt(&format!("format version {version}, this build reads {VERSION}")));
-    }
-    if body.len() % RECORD != 0 {
-        return Err(corrupt(&format!("{} bytes is not a whole number of {RECORD}-byte records", body.len())));
+    let record = match version {
+        1 => RECORD_V1,
+        VERSION => RECORD,
+        _ => return Err(corrupt(&format!("format version {version}, this build reads 1 and {VERSION}"))),
+    };
+    if body.len() % record != 0 {
+        return Err(corrupt(&format!("{} bytes is not a whole number of {record}-byte records", body.len())));
     }
     let tracks = body
-        .chunks_exact(RECORD)
+        .chunks_exact(record)
         .map(|r| {
             let f = |i: usize| f32::from_le_bytes(r[9 + 4 * i..13 + 4 * i].try_into().expect("4 bytes"));
             let depth = f(9);
@@ -109,6 +128,12 @@ pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
                 height: f(8),
                 depth: (!depth.is_nan()).then_some(depth),
                 score: f(10),
+                map: (record == RECORD && !f(11).is_nan()).then(|| HistoryMap {
+                    x: f(11),
+                    y: f(12),
+                    vx: f(13),
+                    vy: f(14),
+                }),
             }
         })
         .collect();
@@ -141,9 +166,14 @@ mod tests {
             state: TrackState::Lost,
             age: 3,
             hits: 2,
+            map: None,
         };
-        let with_depth = TrackOutput { id: 8, depth: Some(3.5), state: TrackState::Tracked, ..t.clone() };
-        let frame = decode(12, &encode(&[t, with_depth])).unwrap();
+        let placed = crate::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };
+        let with_depth =
+            TrackOutput { id: 8, depth: Some(3.5), state: TrackState::Tracked, map: Some(placed), ..t.clone() };
+        let frame = decode(12, &encode(&[t.clone(), with_depth])).unwrap();
+        assert_eq!(frame.tracks[0].map, None);
+        assert_eq!(frame.tracks[1].map, Some(HistoryMap { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 }));
         assert_eq!(frame.frame_index, 12);
         assert_eq!(frame.tracks.len(), 2);
         assert_eq!((frame.tracks[0].id, frame.tracks[0].state, frame.tracks[0].depth), (7, TrackState::Lost, None));
@@ -152,5 +182,11 @@ mod tests {
         assert!(decode(1, &[]).is_err());
         assert!(decode(1, &[9]).unwrap_err().to_string().contains("version 9"));
         assert!(decode(1, &[1, 0, 0]).is_err());
+        // A row written before the map fields: the same record without them.
+        let v2 = encode(std::slice::from_ref(&t));
+        let mut v1 = vec![1u8];
+        v1.extend_from_slice(&v2[1..1 + RECORD_V1]);
+        let old = decode(3, &v1).unwrap();
+        assert_eq!((old.tracks[0].id, old.tracks[0].bbox.x, old.tracks[0].map), (7, 2040.5, None));
     }
 }

@@ -69,6 +69,10 @@ pub struct Checkpoint {
     pub tracker: Tracker,
     pub frames: u64,
     pub last_tracker_us: u64,
+    /// The camera in the map at the checkpoint's frame, so that the next
+    /// frame's ego yaw and map velocities continue as without a restart.
+    #[serde(default)]
+    pub camera: Option<crate::map::CameraInMap>,
 }
 
 impl Checkpoint {
@@ -78,19 +82,32 @@ impl Checkpoint {
             crate::Error::invalid("checkpoint", crate::error::truncate(crate::error::in_api_terms(&e.to_string()), 256))
         })?;
         checkpoint.tracker.check_restored()?;
+        if let Some(c) = &checkpoint.camera {
+            c.pose.validate("checkpoint.camera.pose")?;
+            if ![c.x, c.y, c.heading, c.vx, c.vy].iter().all(|v| v.is_finite()) {
+                return Err(crate::Error::invalid("checkpoint.camera", "holds a value that is not finite"));
+            }
+        }
         Ok(checkpoint)
     }
 
     /// The stored form, written from borrowed parts so that the frame path
     /// does not clone the tracker.
-    pub fn encode(tracker: &Tracker, frames: u64, last_tracker_us: u64) -> Result<String> {
+    pub fn encode(
+        tracker: &Tracker,
+        frames: u64,
+        last_tracker_us: u64,
+        camera: Option<&crate::map::CameraInMap>,
+    ) -> Result<String> {
         #[derive(Serialize)]
         struct Parts<'a> {
             tracker: &'a Tracker,
             frames: u64,
             last_tracker_us: u64,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            camera: Option<&'a crate::map::CameraInMap>,
         }
-        serde_json::to_string(&Parts { tracker, frames, last_tracker_us })
+        serde_json::to_string(&Parts { tracker, frames, last_tracker_us, camera })
             .map_err(|e| Error::Internal(format!("checkpoint does not serialize: {e}")))
     }
 }

@@ -90,6 +90,11 @@ pub struct TrackOutput {
     /// Frames since the track started.
     pub age: u64,
     pub hits: u64,
+    /// Position and velocity in the fleet's map frame: set by the session
+    /// when its frames carry the robot's pose (`crate::map`), never by the
+    /// tracker.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::map::MapMotion>,
 }
 
 impl TrackOutput {
@@ -944,6 +949,7 @@ impl Tracker {
             state: t.state,
             age: frame - t.start_frame,
             hits: t.hits as u64,
+            map: None,
         }
     }
 

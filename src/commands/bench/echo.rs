@@ -68,6 +68,7 @@ fn echo_track(
         hits: frame_index,
         ground_x: d.depth.map(|r| r * theta.sin()),
         ground_z: d.depth.map(|r| r * theta.cos()),
+        map: None,
     }
 }
 

@@ -302,6 +302,7 @@ pub fn memory(sessions: usize, tracks: usize) -> Result<MemoryReport> {
         preset: "cylindtrack".into(),
         settings: Default::default(),
         input: InputKind::Detections,
+        mounting: None,
     };
     let frame = |f: u64| -> Vec<Detection> {
         (0..tracks)
@@ -320,6 +321,7 @@ pub fn memory(sessions: usize, tracks: usize) -> Result<MemoryReport> {
             let input = FrameInput {
                 frame_index: f as u64 + 1,
                 ego_yaw: None,
+                pose: None,
                 payload: FramePayload::Detections(dets.clone()),
             };
             manager.track(&session, input)?;

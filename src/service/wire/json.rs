@@ -2,6 +2,7 @@
 
 use crate::Error;
 use crate::geometry::BBox;
+use crate::map::{MapMotion, Mounting, Pose};
 use crate::service::frames::{FrameInput, FramePayload, FrameResult};
 use crate::session::{InputKind, SessionInfo, SessionSpec};
 use crate::store::history::HistoryFrame;
@@ -52,6 +53,13 @@ pub struct SessionJson {
     pub created_unix: f64,
     pub idle_seconds: f64,
     pub resumed_from_frame: Option<u64>,
+    pub mounting: Option<Mounting>,
+    /// The robot's pose at the last frame, when it had one.
+    pub pose: Option<Pose>,
+    /// Frames per second over the last few seconds.
+    pub frame_rate: f64,
+    /// Server time of the last frame, µs.
+    pub latency_us: u64,
 }
 
 impl From<SessionInfo> for SessionJson {
@@ -72,6 +80,10 @@ impl From<SessionInfo> for SessionJson {
             created_unix: s.created_unix,
             idle_seconds: s.idle_seconds,
             resumed_from_frame: s.resumed_from_frame,
+            mounting: s.spec.mounting,
+            pose: s.pose,
+            frame_rate: s.frame_rate,
+            latency_us: s.latency_us,
         }
     }
 }
@@ -96,6 +108,9 @@ pub struct CreateSessionJson {
     #[serde(default)]
     #[schema(value_type = Option<String>)]
     pub input: InputKind,
+    /// Where the camera sits on the robot (map-frame positions).
+    #[serde(default)]
+    pub mounting: Option<Mounting>,
 }
 
 impl From<CreateSessionJson> for SessionSpec {
@@ -107,6 +122,7 @@ impl From<CreateSessionJson> for SessionSpec {
             preset: body.preset,
             settings: body.settings,
             input: body.input,
+            mounting: body.mounting,
         }
     }
 }
@@ -135,6 +151,10 @@ pub struct FrameJson {
     pub ego_yaw: Option<f64>,
     #[serde(default)]
     pub detections: Vec<DetectionJson>,
+    /// The robot's pose in the map frame; an explicit `ego_yaw` wins over
+    /// the one two poses give.
+    #[serde(default)]
+    pub pose: Option<Pose>,
 }
 
 impl From<FrameJson> for FrameInput {
@@ -153,6 +173,7 @@ impl From<FrameJson> for FrameInput {
         FrameInput {
             frame_index: body.frame_index,
             ego_yaw: body.ego_yaw,
+            pose: body.pose,
             payload: FramePayload::Detections(detections),
         }
     }
@@ -184,6 +205,8 @@ pub struct TrackJson {
     pub hits: u64,
     pub ground_x: Option<f64>,
     pub ground_z: Option<f64>,
+    /// In the fleet's map frame: metres and metres per second.
+    pub map: Option<MapMotion>,
 }
 
 impl From<&TrackOutput> for TrackJson {
@@ -210,6 +233,7 @@ impl From<&TrackOutput> for TrackJson {
             hits: t.hits,
             ground_x: ground.map(|g| g.0),
             ground_z: ground.map(|g| g.1),
+            map: t.map,
         }
     }
 }
@@ -227,6 +251,24 @@ pub struct TrackResponseJson {
     pub timings: TimingsJson,
     pub replayed: bool,
     pub resumed_from_frame: Option<u64>,
+    /// The frame's pose, as sent.
+    pub pose: Option<Pose>,
+}
+
+/// A `frame` event of the event streams (and a NATS frame message): the
+/// frame answer's fields, the frame size and whether
+/// `/v1/sessions/{id}/image` holds this frame's image.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct FrameEventJson<'a> {
+    pub session_id: &'a str,
+    pub frame_index: u64,
+    pub tracks: Vec<TrackJson>,
+    pub removed: &'a [u64],
+    pub timings: TimingsJson,
+    pub pose: Option<Pose>,
+    pub has_image: bool,
+    pub width: u32,
+    pub height: u32,
 }
 
 pub fn response_from_result(session_id: String, r: &FrameResult, resumed_from_frame: Option<u64>) -> TrackResponseJson {
@@ -238,6 +280,7 @@ pub fn response_from_result(session_id: String, r: &FrameResult, resumed_from_fr
         timings: r.timings(),
         replayed: r.replayed,
         resumed_from_frame,
+        pose: r.pose,
     }
 }
 

@@ -20,7 +20,16 @@ pub fn spec_from_open(open: &pb::SessionOpen) -> SessionSpec {
             pb::InputKind::Images => InputKind::Images,
             _ => InputKind::Detections,
         },
+        mounting: open.mounting.map(|m| crate::map::Mounting { yaw: m.yaw, x: m.x, y: m.y }),
     }
+}
+
+fn pose_to_proto(p: crate::map::Pose) -> pb::Pose {
+    pb::Pose { x: p.x, y: p.y, yaw: p.yaw }
+}
+
+fn map_to_proto(m: crate::map::MapMotion) -> pb::MapMotion {
+    pb::MapMotion { x: m.x, y: m.y, vx: m.vx, vy: m.vy }
 }
 
 pub fn frame_from_proto(frame: pb::Frame) -> Result<FrameInput> {
@@ -31,7 +40,8 @@ pub fn frame_from_proto(frame: pb::Frame) -> Result<FrameInput> {
         ),
         None => FramePayload::Detections(Vec::new()),
     };
-    Ok(FrameInput { frame_index: frame.frame_index, ego_yaw: frame.ego_yaw, payload })
+    let pose = frame.pose.map(|p| crate::map::Pose { x: p.x, y: p.y, yaw: p.yaw });
+    Ok(FrameInput { frame_index: frame.frame_index, ego_yaw: frame.ego_yaw, pose, payload })
 }
 
 fn image_from_proto(image: pb::Image) -> Result<ImageInput> {
@@ -92,6 +102,7 @@ fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
         hits: t.hits,
         ground_x: ground.map(|g| g.0),
         ground_z: ground.map(|g| g.1),
+        map: t.map.map(map_to_proto),
     }
 }
 
@@ -114,6 +125,7 @@ pub fn response_from_result(session_id: &str, r: &FrameResult) -> pb::TrackRespo
         replayed: r.replayed,
         session_id: session_id.to_string(),
         resumed_from_frame: None,
+        pose: r.pose.map(pose_to_proto),
     }
 }
 
@@ -150,6 +162,10 @@ pub fn session_to_proto(s: &SessionInfo) -> pb::Session {
             SessionStatus::Active => pb::SessionStatus::Active,
             SessionStatus::Stored => pb::SessionStatus::Stored,
         } as i32,
+        mounting: s.spec.mounting.map(|m| pb::Mounting { yaw: m.yaw, x: m.x, y: m.y }),
+        pose: s.pose.map(pose_to_proto),
+        frame_rate: s.frame_rate,
+        latency_us: s.latency_us,
     }
 }
 
@@ -177,6 +193,12 @@ pub fn history_to_proto(frames: Vec<HistoryFrame>, next: Option<u64>) -> pb::Tra
                     height: t.height,
                     depth: t.depth,
                     score: t.score,
+                    map: t.map.map(|m| pb::MapMotion {
+                        x: f64::from(m.x),
+                        y: f64::from(m.y),
+                        vx: f64::from(m.vx),
+                        vy: f64::from(m.vy),
+                    }),
                 })
                 .collect(),
         })

@@ -1,0 +1,403 @@
+//! Event streams: every answered frame of a session, to any number of
+//! subscribers, whoever feeds the session; and a tenant-wide stream of
+//! session opens and closes (optionally with every frame of every session,
+//! for a map of the whole fleet).
+//!
+//! Each subscriber reads from a bounded ring (`tokio::sync::broadcast`, of
+//! `events.buffer` frames): the frame path only puts the event in the ring
+//! and never waits; a subscriber that falls a whole ring behind skips the
+//! frames it missed, which is counted and marked in its stream. An event is
+//! serialized once, by the first subscriber (or the bus) that needs it, not
+//! on the frame path. Nothing is allocated for a session nobody watches.
+//!
+//! Server-sent events rather than WebSockets: the stream is one-way, SSE is
+//! plain HTTP (through the same request layer, credentials and proxies as
+//! every other route), `id:` carries the frame index for a client that
+//! reconnects, and it needs no extra protocol crate.
+
+use crate::map::Pose;
+use crate::service::frames::Timings;
+use crate::service::metrics::Metrics;
+use crate::service::wire::json::{FrameEventJson, TrackJson};
+use crate::tracker::StepOutput;
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EventSettings {
+    /// Frames a subscriber may fall behind before it skips (about two
+    /// seconds of a 30 fps session).
+    pub buffer: usize,
+    /// Seconds between keep-alive comments on a quiet stream.
+    pub keepalive_secs: f64,
+    /// Subscribers held at once, all streams together.
+    pub max_subscribers: usize,
+}
+
+impl Default for EventSettings {
+    fn default() -> Self {
+        Self { buffer: 64, keepalive_secs: 15.0, max_subscribers: 4096 }
+    }
+}
+
+impl EventSettings {
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=65_536).contains(&self.buffer) {
+            return Err(Error::Config(format!("events.buffer must be 1-65536 frames, got {}", self.buffer)));
+        }
+        if !(self.keepalive_secs.is_finite() && self.keepalive_secs > 0.0) {
+            return Err(Error::Config(format!(
+                "events.keepalive_secs must be a positive number of seconds, got {}",
+                self.keepalive_secs
+            )));
+        }
+        if self.max_subscribers == 0 {
+            return Err(Error::Config("events.max_subscribers must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// One answered frame as subscribers and the bus see it.
+pub struct FrameEvent {
+    pub tenant: Arc<str>,
+    pub session_id: String,
+    /// When the session was opened on this replica, Unix ms: with the frame
+    /// index, the bus's de-duplication key (a reopened id starts again).
+    pub opened_ms: u64,
+    pub step: Arc<StepOutput>,
+    pub timings: Timings,
+    pub pose: Option<Pose>,
+    pub has_image: bool,
+    pub width: u32,
+    pub height: u32,
+    json: OnceLock<String>,
+}
+
+impl FrameEvent {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        tenant: Arc<str>,
+        session_id: String,
+        opened_ms: u64,
+        step: Arc<StepOutput>,
+        timings: Timings,
+        pose: Option<Pose>,
+        has_image: bool,
+        (width, height): (u32, u32),
+    ) -> Self {
+        Self { tenant, session_id, opened_ms, step, timings, pose, has_image, width, height, json: OnceLock::new() }
+    }
+
+    /// The JSON of the event (the HTTP frame answer's fields, with the
+    /// frame size and whether `/image` has this frame), made once.
+    pub fn json(&self) -> &str {
+        self.json.get_or_init(|| {
+            let body = FrameEventJson {
+                session_id: &self.session_id,
+                frame_index: self.step.frame,
+                tracks: self.step.tracks.iter().map(TrackJson::from).collect(),
+                removed: &self.step.removed,
+                timings: self.timings,
+                pose: self.pose,
+                has_image: self.has_image,
+                width: self.width,
+                height: self.height,
+            };
+            serde_json::to_string(&body).expect("a frame event serializes")
+        })
+    }
+}
+
+/// A session opened, closed, evicted or lost to another replica.
+#[derive(Debug, Clone, Serialize)]
+pub struct SessionChange {
+    pub kind: &'static str,
+    pub tenant: String,
+    pub session_id: String,
+    pub unix_ms: u64,
+}
+
+impl SessionChange {
+    pub fn json(&self) -> String {
+        serde_json::to_string(self).expect("a session change serializes")
+    }
+}
+
+/// What a session's subscribers get.
+#[derive(Clone)]
+pub enum SessionEvent {
+    Frame(Arc<FrameEvent>),
+    /// The session is gone from this replica (closed, evicted, lost): the
+    /// stream ends after this.
+    Closed(&'static str),
+}
+
+/// A session's ring, made on its first subscriber.
+#[derive(Default)]
+pub struct SessionEvents(OnceLock<broadcast::Sender<SessionEvent>>);
+
+impl SessionEvents {
+    /// True when someone reads this session's frames now.
+    pub fn watched(&self) -> bool {
+        self.0.get().is_some_and(|tx| tx.receiver_count() > 0)
+    }
+
+    pub fn send(&self, event: SessionEvent) {
+        if let Some(tx) = self.0.get() {
+            // An error only says nobody listens.
+            let _ = tx.send(event);
+        }
+    }
+
+    fn subscribe(&self, buffer: usize) -> broadcast::Receiver<SessionEvent> {
+        self.0.get_or_init(|| broadcast::channel(buffer).0).subscribe()
+    }
+}
+
+/// A tenant's two rings: session changes (every tenant subscriber) and
+/// frames (only the subscribers that asked for them).
+struct TenantChannels {
+    changes: broadcast::Sender<Arc<SessionChange>>,
+    frames: broadcast::Sender<Arc<FrameEvent>>,
+}
+
+/// The service's event hub: tenant rings, subscriber accounting, the bus.
+pub struct EventHub {
+    settings: EventSettings,
+    metrics: Arc<Metrics>,
+    tenants: Mutex<HashMap<Arc<str>, TenantChannels>>,
+    /// Tenant subscribers that want frames: the frame path looks at the
+    /// tenant map only when there are any.
+    frame_subscribers: AtomicUsize,
+    subscribers: AtomicUsize,
+    /// Ends every stream at shutdown (SSE streams never end by themselves).
+    pub shutdown: CancellationToken,
+    pub bus: Option<super::nats::NatsPublisher>,
+}
+
+/// Holds one subscriber's place until its stream is dropped.
+pub struct Subscription {
+    hub: Arc<EventHub>,
+    wants_frames: bool,
+}
+
+impl Drop for Subscription {
+    fn drop(&mut self) {
+        self.hub.subscribers.fetch_sub(1, Ordering::SeqCst);
+        if self.wants_frames {
+            self.hub.frame_subscribers.fetch_sub(1, Ordering::SeqCst);
+        }
+        self.hub.metrics.event_subscribers.dec();
+    }
+}
+
+/// A tenant subscriber's receivers.
+pub struct TenantReceivers {
+    pub changes: broadcast::Receiver<Arc<SessionChange>>,
+    pub frames: Option<broadcast::Receiver<Arc<FrameEvent>>>,
+}
+
+impl EventHub {
+    pub fn new(settings: EventSettings, metrics: Arc<Metrics>) -> Self {
+        Self {
+            settings,
+            metrics,
+            tenants: Mutex::new(HashMap::new()),
+            frame_subscribers: AtomicUsize::new(0),
+            subscribers: AtomicUsize::new(0),
+            shutdown: CancellationToken::new(),
+            bus: None,
+        }
+    }
+
+    pub fn settings(&self) -> &EventSettings {
+        &self.settings
+    }
+
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
+    }
+
+    fn admit(self: &Arc<Self>, wants_frames: bool) -> Result<Subscription> {
+        let max = self.settings.max_subscribers;
+        if self.subscribers.fetch_add(1, Ordering::SeqCst) >= max {
+            self.subscribers.fetch_sub(1, Ordering::SeqCst);
+            return Err(Error::ResourceExhausted(format!("events.max_subscribers ({max}) reached")));
+        }
+        if wants_frames {
+            self.frame_subscribers.fetch_add(1, Ordering::SeqCst);
+        }
+        self.metrics.event_subscribers.inc();
+        Ok(Subscription { hub: self.clone(), wants_frames })
+    }
+
+    /// A subscriber to one session's frames.
+    pub fn subscribe_session(
+        self: &Arc<Self>,
+        events: &SessionEvents,
+    ) -> Result<(Subscription, broadcast::Receiver<SessionEvent>)> {
+        let place = self.admit(false)?;
+        Ok((place, events.subscribe(self.settings.buffer)))
+    }
+
+    /// A subscriber to a tenant's session changes, and its frames if asked.
+    pub fn subscribe_tenant(self: &Arc<Self>, tenant: &str, frames: bool) -> Result<(Subscription, TenantReceivers)> {
+        let place = self.admit(frames)?;
+        let mut tenants = self.tenants.lock().expect("tenants lock");
+        let channels = tenants.entry(tenant.into()).or_insert_with(|| TenantChannels {
+            changes: broadcast::channel(self.settings.buffer).0,
+            frames: broadcast::channel(self.settings.buffer).0,
+        });
+        let receivers = TenantReceivers {
+            changes: channels.changes.subscribe(),
+            frames: frames.then(|| channels.frames.subscribe()),
+        };
+        Ok((place, receivers))
+    }
+
+    /// Whether a frame event must be built for the tenant stream.
+    pub fn tenant_frames_wanted(&self) -> bool {
+        self.frame_subscribers.load(Ordering::Relaxed) > 0
+    }
+
+    pub fn send_tenant_frame(&self, event: &Arc<FrameEvent>) {
+        let tenants = self.tenants.lock().expect("tenants lock");
+        if let Some(c) = tenants.get(&event.tenant) {
+            let _ = c.frames.send(event.clone());
+        }
+    }
+
+    /// A session change to the tenant's subscribers and the bus.
+    pub fn session_changed(&self, kind: &'static str, tenant: &str, session_id: &str) {
+        let change = Arc::new(SessionChange {
+            kind,
+            tenant: tenant.to_string(),
+            session_id: session_id.to_string(),
+            unix_ms: unix_ms(std::time::SystemTime::now()),
+        });
+        {
+            let mut tenants = self.tenants.lock().expect("tenants lock");
+            if let Some(c) = tenants.get(tenant) {
+                let _ = c.changes.send(change.clone());
+                // A tenant nobody watches any more gives its rings back.
+                if c.changes.receiver_count() == 0 && c.frames.receiver_count() == 0 {
+                    tenants.remove(tenant);
+                }
+            }
+        }
+        if let Some(bus) = &self.bus {
+            bus.offer(super::nats::BusEvent::Session(change));
+        }
+    }
+
+    /// Counts frames a subscriber skipped.
+    pub fn skipped(&self, frames: u64) {
+        self.metrics.event_frames_skipped.inc_by(frames);
+    }
+}
+
+pub fn unix_ms(t: std::time::SystemTime) -> u64 {
+    t.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+/// The server-sent-events stream of one session or a tenant, ended at
+/// shutdown, by a `closed` event, or when the client goes.
+pub mod sse {
+    use super::*;
+    use axum::response::sse::Event;
+    use futures_util::Stream;
+    use std::convert::Infallible;
+    use tokio::sync::broadcast::error::RecvError;
+
+    fn frame_event(e: &FrameEvent) -> Event {
+        Event::default().event("frame").id(e.step.frame.to_string()).data(e.json())
+    }
+
+    fn skipped_event(hub: &EventHub, n: u64) -> Event {
+        hub.skipped(n);
+        Event::default().event("skipped").data(format!("{{\"skipped\":{n}}}"))
+    }
+
+    /// One session's frames; `first` (the latest frame, if any) comes first.
+    pub fn session_stream(
+        place: Subscription,
+        rx: broadcast::Receiver<SessionEvent>,
+        session_id: String,
+        first: Option<Arc<FrameEvent>>,
+    ) -> impl Stream<Item = std::result::Result<Event, Infallible>> {
+        struct State {
+            place: Subscription,
+            rx: broadcast::Receiver<SessionEvent>,
+            first: Option<Arc<FrameEvent>>,
+            session_id: String,
+            done: bool,
+        }
+        let state = State { place, rx, first, session_id, done: false };
+        futures_util::stream::unfold(state, |mut s| async move {
+            if s.done {
+                return None;
+            }
+            if let Some(first) = s.first.take() {
+                return Some((Ok(frame_event(&first)), s));
+            }
+            let shutdown = s.place.hub.shutdown.clone();
+            let event = tokio::select! {
+                _ = shutdown.cancelled() => return None,
+                r = s.rx.recv() => r,
+            };
+            let out = match event {
+                Ok(SessionEvent::Frame(e)) => frame_event(&e),
+                Ok(SessionEvent::Closed(reason)) => {
+                    s.done = true;
+                    let data = serde_json::json!({ "session_id": s.session_id, "reason": reason });
+                    Event::default().event("closed").data(data.to_string())
+                }
+                Err(RecvError::Lagged(n)) => skipped_event(&s.place.hub, n),
+                Err(RecvError::Closed) => return None,
+            };
+            Some((Ok(out), s))
+        })
+    }
+
+    /// A tenant's session changes, and its frames when asked.
+    pub fn tenant_stream(
+        place: Subscription,
+        receivers: TenantReceivers,
+    ) -> impl Stream<Item = std::result::Result<Event, Infallible>> {
+        futures_util::stream::unfold((place, receivers), |(place, mut r)| async move {
+            let shutdown = place.hub.shutdown.clone();
+            let out = loop {
+                let frame = async {
+                    match r.frames.as_mut() {
+                        Some(frames) => frames.recv().await,
+                        None => std::future::pending().await,
+                    }
+                };
+                tokio::select! {
+                    _ = shutdown.cancelled() => return None,
+                    change = r.changes.recv() => match change {
+                        Ok(c) => break Event::default().event("session").data(c.json()),
+                        Err(RecvError::Lagged(n)) => break skipped_event(&place.hub, n),
+                        Err(RecvError::Closed) => return None,
+                    },
+                    frame = frame => match frame {
+                        Ok(e) => break frame_event(&e),
+                        Err(RecvError::Lagged(n)) => break skipped_event(&place.hub, n),
+                        Err(RecvError::Closed) => {
+                            r.frames = None;
+                            continue;
+                        }
+                    },
+                }
+            };
+            Some((Ok(out), (place, r)))
+        })
+    }
+}
