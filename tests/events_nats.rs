@@ -1,0 +1,176 @@
+//! The events on NATS JetStream, against the NATS server on 127.0.0.1:4222
+//! (`.ci/run` starts it): every answered frame once per frame index, the
+//! session changes, the documented subjects and de-duplication key, and a
+//! bus that is down never holding a frame back.
+
+use async_nats::jetstream::{self, consumer};
+use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
+use cylindtrack::service::proto::{self as pb, track_request};
+use cylindtrack::service::{self, config::ServiceConfig};
+use futures_util::StreamExt;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+const NATS: &str = "nats://127.0.0.1:4222";
+
+fn unique(prefix: &str) -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
+    format!("{prefix}{}{nanos}", std::process::id())
+}
+
+fn config(prefix: &str, stream: &str) -> ServiceConfig {
+    let mut c =
+        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    c.nats.url = NATS.into();
+    c.nats.subject_prefix = prefix.into();
+    c.nats.stream = stream.into();
+    c
+}
+
+fn frame(k: u64) -> pb::TrackRequest {
+    let items = (0..3)
+        .map(|i| pb::Detection {
+            r#box: Some(pb::Box { x: 100.0 + 600.0 * i as f64 + 2.0 * k as f64, y: 120.0, w: 30.0, h: 90.0 }),
+            score: 0.9,
+            depth: Some(3.0),
+            ..Default::default()
+        })
+        .collect();
+    pb::TrackRequest {
+        kind: Some(track_request::Kind::Frame(pb::Frame {
+            frame_index: k,
+            pose: Some(pb::Pose { x: 1.0, y: 2.0, yaw: 0.1 }),
+            input: Some(pb::frame::Input::Detections(pb::Detections { items })),
+            ..Default::default()
+        })),
+    }
+}
+
+async fn feed(server: &service::Server, id: &str, frames: u64) -> Vec<pb::TrackResponse> {
+    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let (tx, rx) = mpsc::channel(8);
+    let open = pb::SessionOpen { session_id: id.into(), width: 2048, height: 480, ..Default::default() };
+    tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.unwrap();
+    let mut answers = client.track(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let mut out = Vec::new();
+    for k in 1..=frames {
+        tx.send(frame(k)).await.unwrap();
+        let r = answers.message().await.unwrap().unwrap();
+        assert!(r.error.is_none(), "{:?}", r.error);
+        out.push(r);
+    }
+    out
+}
+
+async fn metric(server: &service::Server, name: &str) -> f64 {
+    server
+        .manager
+        .metrics()
+        .render()
+        .lines()
+        .find(|l| l.starts_with(name) && l[name.len()..].starts_with(' '))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no metric {name}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_frame_and_session_change_reaches_jetstream_once_under_the_documented_subjects() {
+    let (prefix, stream_name) = (unique("cttest"), unique("CTTEST"));
+    let server = service::start(config(&prefix, &stream_name)).await.unwrap();
+    let answers = feed(&server, "robot-7/cam.0", 40).await;
+    let created = r#"{"session_id":"other","width":2048,"height":480}"#;
+    assert_eq!(http(&server, "POST", "/v1/sessions", created).await, 200);
+    assert_eq!(http(&server, "DELETE", "/v1/sessions/other", "").await, 204);
+    for _ in 0..200 {
+        if metric(&server, "cylindtrack_nats_published_total").await >= 43.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(metric(&server, "cylindtrack_nats_published_total").await, 43.0, "40 frames and 3 changes");
+    assert_eq!(metric(&server, "cylindtrack_nats_dropped_total").await, 0.0);
+
+    let client = async_nats::connect(NATS).await.unwrap();
+    let js = jetstream::new(client);
+    let stream = js.get_stream(&stream_name).await.unwrap();
+    let consumer = stream
+        .create_consumer(consumer::pull::Config { deliver_policy: consumer::DeliverPolicy::All, ..Default::default() })
+        .await
+        .unwrap();
+    let mut messages = consumer.fetch().max_messages(100).expires(Duration::from_secs(2)).messages().await.unwrap();
+    let (mut frames, mut changes) = (Vec::new(), Vec::new());
+    while let Some(Ok(m)) = messages.next().await {
+        let id = m.headers.as_ref().and_then(|h| h.get("Nats-Msg-Id")).map(|v| v.to_string()).unwrap_or_default();
+        let v: serde_json::Value = serde_json::from_slice(&m.payload).unwrap();
+        if m.subject.ends_with(".frames") {
+            // `.` and `/` are not token characters: percent-encoded.
+            assert_eq!(m.subject.as_str(), format!("{prefix}.default.robot-7%2Fcam%2E0.frames"));
+            assert!(
+                id.starts_with("default/robot-7/cam.0/") && id.ends_with(&format!("/{}", v["frame_index"])),
+                "{id}"
+            );
+            frames.push(v);
+        } else {
+            assert_eq!(m.subject.as_str(), format!("{prefix}.default.sessions"));
+            changes.push(format!("{}:{}", v["kind"].as_str().unwrap(), v["session_id"].as_str().unwrap()));
+        }
+        m.ack().await.unwrap();
+    }
+    assert_eq!(changes, ["opened:robot-7/cam.0", "opened:other", "closed:other"]);
+    assert_eq!(frames.len(), answers.len());
+    for (v, r) in frames.iter().zip(&answers) {
+        assert_eq!(v["frame_index"].as_u64(), Some(r.frame_index));
+        let ids: Vec<u64> = v["tracks"].as_array().unwrap().iter().map(|t| t["id"].as_u64().unwrap()).collect();
+        assert_eq!(ids, r.tracks.iter().map(|t| t.id).collect::<Vec<_>>());
+        let placed = v["tracks"].as_array().unwrap().iter().all(|t| t["map"]["x"].is_f64());
+        assert!(placed || r.tracks.is_empty(), "frames with a pose carry map positions: {v}");
+        assert_eq!(v["pose"]["yaw"].as_f64(), Some(0.1));
+    }
+    // A copy sent again under the same id is dropped by JetStream: what
+    // makes a re-send after a lost ack harmless.
+    let first = frames[0]["frame_index"].as_u64().unwrap();
+    let mut headers = async_nats::HeaderMap::new();
+    // Sequence 1 is the session's opening; 2 its first frame.
+    let stored = stream.get_raw_message(2).await.unwrap();
+    let original_id = stored.headers.get("Nats-Msg-Id").unwrap().to_string();
+    assert!(original_id.ends_with(&format!("/{first}")), "{original_id}");
+    headers.insert("Nats-Msg-Id", original_id.as_str());
+    let ack =
+        js.publish_with_headers(stored.subject.clone(), headers, stored.payload.clone()).await.unwrap().await.unwrap();
+    assert!(ack.duplicate, "a re-sent frame is recognised as a duplicate");
+    server.shutdown().await.unwrap();
+    js.delete_stream(&stream_name).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bus_that_is_down_never_holds_a_frame_back() {
+    // Nothing listens on port 9: every frame is answered, events queue up
+    // to the bound and the rest are counted as dropped.
+    let mut c = config(&unique("cttest"), &unique("CTTEST"));
+    c.nats.url = "nats://127.0.0.1:9".into();
+    c.nats.queue = 16;
+    let server = service::start(c).await.unwrap();
+    let answers = feed(&server, "offline", 60).await;
+    assert_eq!(answers.len(), 60);
+    assert_eq!(metric(&server, "cylindtrack_nats_published_total").await, 0.0);
+    let queued = metric(&server, "cylindtrack_nats_queue_depth").await;
+    let dropped = metric(&server, "cylindtrack_nats_dropped_total").await;
+    assert_eq!(queued, 16.0, "the queue holds its bound");
+    assert_eq!(queued + dropped, 61.0, "60 frames and the session's opening, queued or counted");
+    tokio::time::timeout(Duration::from_secs(60), server.shutdown()).await.expect("shutdown ends").unwrap();
+}
+
+async fn http(server: &service::Server, method: &str, path: &str, body: &str) -> u16 {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
+    let req = format!(
+        "{method} {path} HTTP/1.1\r\nhost: t\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    out[9..12].parse().unwrap()
+}
