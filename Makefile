@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: all build test browser-env ui-screenshots bench-events fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -10,7 +10,7 @@ build:
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
 # reference parity against the Python references).
-test: fmt-check clippy python-env ort-runtime unit fuzz-smoke
+test: fmt-check clippy python-env ort-runtime browser-env unit fuzz-smoke
 
 fmt-check:
 	$(CARGO) fmt --all -- --check
@@ -29,6 +29,15 @@ python-env:
 # onnxruntime wheel on PyPI, under .ort/cpu/ (idempotent).
 ort-runtime:
 	bash tools/setup_ort.sh
+
+# Debian's Chromium for the browser test of /ui, and playwright-core from
+# npm (pinned in tests/ui/package-lock.json) to drive it (idempotent).
+browser-env:
+	bash tools/setup_browser.sh
+
+# The browser test with its screenshots written to docs/img/.
+ui-screenshots: browser-env
+	CYLINDTRACK_UI_SCREENSHOTS=$(CURDIR)/docs/img $(CARGO) test --test ui_browser -- --nocapture
 
 unit:
 	$(CARGO) test --all-targets
