@@ -163,6 +163,23 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Event subscribers on one 30 fps session against streaming sessions'
+    /// throughput and p99, rounds with and without, in one run.
+    Events {
+        #[arg(long, default_value_t = 16)]
+        sessions: usize,
+        #[arg(long, default_value_t = 50)]
+        subscribers: usize,
+        #[arg(long, default_value_t = 3000)]
+        frames: u64,
+        #[arg(long, default_value_t = 20)]
+        detections: usize,
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Also write the table here (Markdown) and its JSON beside it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
     /// Map-frame positions of tracks against the simulator's (simulated
     /// detections, and the reference detector on rendered frames).
     Map {
@@ -462,6 +479,18 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
         Command::Render(args) => {
             for path in render::run(&args)? {
                 eprintln!("wrote {}", path.display());
+            }
+        }
+        Command::Bench {
+            command: BenchCommand::Events { sessions, subscribers, frames, detections, rounds, markdown },
+        } => {
+            let report = runtime()?.block_on(bench::events::run(sessions, subscribers, frames, detections, rounds))?;
+            let table = bench::events::markdown(&report);
+            print!("{table}");
+            if let Some(path) = markdown {
+                cylindtrack::io::write_atomically(&path, &table)?;
+                let json = serde_json::to_string_pretty(&report).expect("report serializes");
+                cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
             }
         }
         Command::Bench { command: BenchCommand::Map { scenarios, seed, frames, preset, model, markdown } } => {

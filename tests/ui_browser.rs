@@ -47,7 +47,12 @@ async fn the_page_shows_the_session_its_tracks_one_id_across_the_seam_and_the_ro
             .detections
             .iter()
             .map(|d| pb::Detection {
-                r#box: Some(pb::Box { x: d.detection.bbox.x, y: d.detection.bbox.y, w: d.detection.bbox.w, h: d.detection.bbox.h }),
+                r#box: Some(pb::Box {
+                    x: d.detection.bbox.x,
+                    y: d.detection.bbox.y,
+                    w: d.detection.bbox.w,
+                    h: d.detection.bbox.h,
+                }),
                 score: d.detection.score,
                 depth: d.detection.depth,
                 ..Default::default()
@@ -102,7 +107,9 @@ async fn the_page_shows_the_session_its_tracks_one_id_across_the_seam_and_the_ro
     let width = 2048.0;
     let mut centres = std::collections::HashMap::new();
     let mut crossing = None;
-    let note = |r: &pb::TrackResponse, centres: &mut std::collections::HashMap<u64, f64>, crossing: &mut Option<(u64, u64)>| {
+    let note = |r: &pb::TrackResponse,
+                centres: &mut std::collections::HashMap<u64, f64>,
+                crossing: &mut Option<(u64, u64)>| {
         for t in &r.tracks {
             let b = t.r#box.unwrap();
             let cx = (b.x + b.w / 2.0).rem_euclid(width);

@@ -3,6 +3,7 @@
 //! against Python trackers in one run.
 
 pub mod echo;
+pub mod events;
 
 use crate::Result;
 use crate::client::loadgen::synthetic_detections;
