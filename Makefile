@@ -39,6 +39,14 @@ browser-env:
 ui-screenshots: browser-env
 	CYLINDTRACK_UI_SCREENSHOTS=$(CURDIR)/docs/img $(CARGO) test --test ui_browser -- --nocapture
 
+# 50 event subscribers on one 30 fps session against 16 streaming sessions
+# (rounds with and without, one run) and the map-frame error against the
+# simulator (docs/results/events.md, docs/results/map.md).
+bench-events: build
+	./target/release/cylindtrack bench events --sessions 16 --subscribers 50 --frames 4000 --rounds 5 \
+	  --markdown docs/results/events.md
+	./target/release/cylindtrack bench map --markdown docs/results/map.md
+
 unit:
 	$(CARGO) test --all-targets
 

@@ -507,17 +507,17 @@ struct TenantEventsQuery {
     frames: bool,
 }
 
-fn sse_response<S>(state: &HttpState, stream: S) -> Response
+fn sse_response<S>(stream: S) -> Response
 where
-    S: futures_util::Stream<Item = Result<axum::response::sse::Event, std::convert::Infallible>> + Send + 'static,
+    S: futures_util::Stream<Item = Result<bytes::Bytes, std::convert::Infallible>> + Send + 'static,
 {
-    let every = std::time::Duration::from_secs_f64(state.manager.events().settings().keepalive_secs);
-    let mut response = axum::response::sse::Sse::new(stream)
-        .keep_alive(axum::response::sse::KeepAlive::new().interval(every))
-        .into_response();
+    use axum::http::HeaderValue;
+    let mut response = axum::body::Body::from_stream(stream).into_response();
+    let headers = response.headers_mut();
+    headers.insert("content-type", HeaderValue::from_static("text/event-stream"));
+    headers.insert("cache-control", HeaderValue::from_static("no-cache"));
     // Proxies that buffer (nginx) would hold the frames back.
-    response.headers_mut().insert("x-accel-buffering", axum::http::HeaderValue::from_static("no"));
-    response.headers_mut().insert("cache-control", axum::http::HeaderValue::from_static("no-cache"));
+    headers.insert("x-accel-buffering", HeaderValue::from_static("no"));
     response
 }
 
@@ -537,7 +537,7 @@ async fn session_events(
     let session = state.manager.get(&key(&caller, &id)?)?;
     let (place, rx) = session.subscribe(state.manager.events())?;
     let first = session.latest_event();
-    Ok(sse_response(&state, super::events::sse::session_stream(place, rx, id, first)))
+    Ok(sse_response(super::events::sse::session_stream(place, rx, id, first)))
 }
 
 /// The tenant's session changes as server-sent events (`session`: opened,
@@ -552,7 +552,7 @@ async fn tenant_events(
     Query(q): Query<TenantEventsQuery>,
 ) -> Result<Response, ApiError> {
     let (place, receivers) = state.manager.events().subscribe_tenant(&caller.tenant, q.frames)?;
-    Ok(sse_response(&state, super::events::sse::tenant_stream(place, receivers)))
+    Ok(sse_response(super::events::sse::tenant_stream(place, receivers)))
 }
 
 /// The latest image of a session fed images while someone watches it (an

@@ -244,6 +244,9 @@ impl Server {
             self.manager.checkpoint_all();
             store.flush_and_stop(Duration::from_secs(5)).await;
         }
+        if let Some(bus) = &self.manager.events().bus {
+            bus.flush(Duration::from_secs(2)).await;
+        }
         // Awaited, not only aborted: each holds the store, whose SQLite file
         // lock is released when the last holder is gone, so that a server
         // started right after this one on the same file can take it.

@@ -158,6 +158,8 @@ pub struct NatsPublisher {
     tx: mpsc::Sender<BusEvent>,
     metrics: Arc<Metrics>,
     frames: bool,
+    /// Events offered and not yet acknowledged, for the flush at shutdown.
+    outstanding: Arc<std::sync::atomic::AtomicUsize>,
 }
 
 impl NatsPublisher {
@@ -165,8 +167,9 @@ impl NatsPublisher {
     /// the background, so a bus that is down does not stop the service.
     pub fn start(settings: &NatsSettings, metrics: Arc<Metrics>) -> Result<(Self, JoinHandle<()>)> {
         let (tx, rx) = mpsc::channel(settings.queue);
-        let task = tokio::spawn(publish_loop(settings.clone(), rx, metrics.clone()));
-        Ok((Self { tx, metrics, frames: settings.frames }, task))
+        let outstanding = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let task = tokio::spawn(publish_loop(settings.clone(), rx, metrics.clone(), outstanding.clone()));
+        Ok((Self { tx, metrics, frames: settings.frames, outstanding }, task))
     }
 
     pub fn wants_frames(&self) -> bool {
@@ -175,8 +178,21 @@ impl NatsPublisher {
 
     pub fn offer(&self, event: BusEvent) {
         match self.tx.try_send(event) {
-            Ok(()) => self.metrics.nats_queue_depth.inc(),
+            Ok(()) => {
+                self.outstanding.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                self.metrics.nats_queue_depth.inc();
+            }
             Err(_) => self.metrics.nats_dropped.inc(),
+        }
+    }
+
+    /// Waits until every offered event is acknowledged, at most `limit`
+    /// (shutdown: the last frames and session changes reach the bus when it
+    /// is there, and a bus that is down does not hold the exit).
+    pub async fn flush(&self, limit: Duration) {
+        let until = tokio::time::Instant::now() + limit;
+        while self.outstanding.load(std::sync::atomic::Ordering::SeqCst) > 0 && tokio::time::Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(10)).await;
         }
     }
 }
@@ -206,7 +222,12 @@ async fn connect(settings: &NatsSettings) -> std::result::Result<async_nats::jet
 
 /// Sends the queue's events, at most `in_flight` awaiting their acks, each
 /// sent again (same `Nats-Msg-Id`) until acknowledged.
-async fn publish_loop(settings: NatsSettings, mut rx: mpsc::Receiver<BusEvent>, metrics: Arc<Metrics>) {
+async fn publish_loop(
+    settings: NatsSettings,
+    mut rx: mpsc::Receiver<BusEvent>,
+    metrics: Arc<Metrics>,
+    outstanding: Arc<std::sync::atomic::AtomicUsize>,
+) {
     let mut backoff = Duration::from_millis(100);
     let mut js = loop {
         match connect(&settings).await {
@@ -259,6 +280,7 @@ async fn publish_loop(settings: NatsSettings, mut rx: mpsc::Receiver<BusEvent>, 
         match ack.await {
             Ok(_) => {
                 metrics.nats_published.inc();
+                outstanding.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
                 backoff = Duration::from_millis(100);
             }
             Err(e) => {

@@ -41,10 +41,18 @@ class Server:
         self.config = config
         self.proc: Optional[subprocess.Popen] = None
         self.log = data_dir.with_suffix(".log")
+        #: The HTTP door's address, host:port (chosen by the server at each start).
+        self.http_addr: Optional[str] = None
 
     @property
     def target(self) -> str:
         return f"127.0.0.1:{self.port}"
+
+    @property
+    def http_base(self) -> str:
+        """``http://host:port`` of the HTTP door (``https`` with TLS on)."""
+        scheme = "https" if "CYLINDTRACK__TLS__CERT" in self.env else "http"
+        return f"{scheme}://{self.http_addr}"
 
     def start(self) -> "Server":
         args = [binary(), "serve", "--grpc-addr", self.target, "--http-addr", "127.0.0.1:0", "--data-dir", str(self.data_dir)]
@@ -58,6 +66,8 @@ class Server:
         if not line.startswith("cylindtrack serving "):
             self.kill()
             raise RuntimeError(f"serve did not start: {line!r}\n{self.log.read_text(errors='replace')}")
+        # "cylindtrack serving grpc=HOST:PORT http=HOST:PORT"
+        self.http_addr = dict(w.split("=", 1) for w in line.split() if "=" in w).get("http")
         # Keep draining stdout so that the server never blocks on it.
         threading.Thread(target=self.proc.stdout.read, daemon=True).start()
         return self

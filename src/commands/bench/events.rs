@@ -48,23 +48,27 @@ async fn subscribe(addr: std::net::SocketAddr, path: String, frames: Arc<AtomicU
         return;
     }
     let mut buffer = vec![0u8; 1 << 16];
-    // A tail of the last read, so that a marker split across reads counts.
-    let mut tail: Vec<u8> = Vec::new();
-    let count = |hay: &[u8], needle: &[u8]| hay.windows(needle.len()).filter(|w| *w == needle).count() as u64;
+    let markers = [
+        (memchr::memmem::Finder::new(b"event: frame\n"), &frames),
+        (memchr::memmem::Finder::new(b"event: skipped\n"), &skipped),
+    ];
+    // The last bytes read, for markers split across two reads: a window of
+    // `L - 1` bytes either side of the boundary holds exactly those.
+    let mut previous: Vec<u8> = Vec::new();
     while let Ok(n) = s.read(&mut buffer).await {
         if n == 0 {
             return;
         }
-        let mut chunk = std::mem::take(&mut tail);
-        chunk.extend_from_slice(&buffer[..n]);
-        frames.fetch_add(count(&chunk, b"event: frame\n"), Ordering::Relaxed);
-        skipped.fetch_add(count(&chunk, b"event: skipped\n"), Ordering::Relaxed);
-        let keep = chunk.len().min(15);
-        // Whole markers in the kept tail were counted; keep only a prefix's worth.
-        tail = chunk[chunk.len() - keep..].to_vec();
-        if let Some(at) = tail.iter().rposition(|&b| b == b'\n') {
-            tail.drain(..=at);
+        let data = &buffer[..n];
+        for (finder, counter) in &markers {
+            let edge = finder.needle().len() - 1;
+            let mut window = previous[previous.len().saturating_sub(edge)..].to_vec();
+            window.extend_from_slice(&data[..edge.min(n)]);
+            let found = finder.find_iter(&window).count() + finder.find_iter(data).count();
+            counter.fetch_add(found as u64, Ordering::Relaxed);
         }
+        previous.clear();
+        previous.extend_from_slice(&data[n.saturating_sub(16)..]);
     }
 }
 
@@ -129,6 +133,10 @@ pub async fn run(
             tokio::time::sleep(std::time::Duration::from_millis(10)).await;
         }
         let (received, skipped) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+        // The subscribers are tasks of this process's runtime, beside the
+        // server and the load generator: they share its cores and workers.
+        // (A thread of their own did worse on 2 cores: three busy threads,
+        // and the server preempted mid-frame.)
         let readers: Vec<_> = (0..if with { subscribers } else { 0 })
             .map(|_| {
                 let path = format!("/v1/sessions/{watched_prefix}-0/events");

@@ -6,6 +6,7 @@
 ...     print([(t.id, t.box) for t in result.tracks])
 """
 
+from . import events
 from ._build_info import PROTO_FILE, PROTO_SHA256, __version__
 from .client import Client, Image, Tls, TrackStream
 from .errors import (
@@ -24,7 +25,19 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .types import Box, Detection, FrameResult, HistoryFrame, HistoryTrack, Session, Timings, Track
+from .types import (
+    Box,
+    Detection,
+    FrameResult,
+    HistoryFrame,
+    HistoryTrack,
+    MapMotion,
+    Mounting,
+    Pose,
+    Session,
+    Timings,
+    Track,
+)
 
 __all__ = [
     "PROTO_FILE",
@@ -34,11 +47,15 @@ __all__ = [
     "Image",
     "Tls",
     "TrackStream",
+    "events",
     "Box",
     "Detection",
     "FrameResult",
     "HistoryFrame",
     "HistoryTrack",
+    "MapMotion",
+    "Mounting",
+    "Pose",
     "Session",
     "Timings",
     "Track",

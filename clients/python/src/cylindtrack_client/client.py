@@ -14,7 +14,18 @@ import grpc
 from ._proto import tracking_pb2 as pb
 from ._proto import tracking_pb2_grpc as pb_grpc
 from .errors import CylindtrackError, ResumeError, Unavailable, error_for, from_rpc_error
-from .types import FrameResult, HistoryFrame, Session, Timings, detections_to_proto, input_kind
+from .types import (
+    FrameResult,
+    HistoryFrame,
+    Mounting,
+    MountingLike,
+    Pose,
+    PoseLike,
+    Session,
+    Timings,
+    detections_to_proto,
+    input_kind,
+)
 
 PathOrBytes = Union[str, Path, bytes, None]
 
@@ -65,10 +76,12 @@ class Image:
         return pb.Image(format=fmt, data=self.data, width=self.width, height=self.height)
 
 
-def _frame(frame_index: int, detections, ego_yaw, image: Optional[Image], timestamp) -> pb.Frame:
+def _frame(frame_index: int, detections, ego_yaw, image: Optional[Image], timestamp, pose=None) -> pb.Frame:
     frame = pb.Frame(frame_index=frame_index)
     if ego_yaw is not None:
         frame.ego_yaw = ego_yaw
+    if pose is not None:
+        frame.pose.CopyFrom(Pose.of(pose).to_proto())
     if timestamp is not None:
         frame.timestamp = timestamp
     if image is not None:
@@ -155,10 +168,15 @@ class Client:
         preset: str = "",
         settings: Optional[Mapping[str, str]] = None,
         input: str = "detections",
+        mounting: Optional[MountingLike] = None,
     ) -> Session:
         """Creates the session, or attaches to it if it exists (then width and
-        height may be 0, and the rest must match what it was opened with)."""
-        open_ = _open(session_id, width, height, fps, preset, settings, input)
+        height may be 0, and the rest must match what it was opened with).
+        ``mounting`` is where the camera sits on the robot (`Mounting`, a
+        mapping with any of ``yaw, x, y`` or a tuple ``(yaw, x, y)``), for
+        the tracks' map-frame positions; absent: the robot's origin, image
+        centre forward (on an attach: whatever the session has)."""
+        open_ = _open(session_id, width, height, fps, preset, settings, input, mounting)
         return Session.from_proto(self._call(self._stub.CreateSession, pb.CreateSessionRequest(open=open_)))
 
     def get_session(self, session_id: str) -> Session:
@@ -183,9 +201,12 @@ class Client:
         ego_yaw: Optional[float] = None,
         image: Optional[Image] = None,
         timestamp: Optional[float] = None,
+        pose: Optional[PoseLike] = None,
     ) -> FrameResult:
-        """One frame without a stream (an HTTP-like round trip per frame)."""
-        frame = _frame(frame_index, detections, ego_yaw, image, timestamp)
+        """One frame without a stream (an HTTP-like round trip per frame).
+        ``pose`` is the robot's pose in the map frame (`Pose`, a mapping or a
+        tuple ``(x, y, yaw)``): tracks with depth then carry ``map``."""
+        frame = _frame(frame_index, detections, ego_yaw, image, timestamp, pose)
         response = self._call(self._stub.TrackFrame, pb.TrackFrameRequest(session_id=session_id, frame=frame))
         return _result_or_raise(response)
 
@@ -216,18 +237,20 @@ class Client:
         preset: str = "",
         settings: Optional[Mapping[str, str]] = None,
         input: str = "detections",
+        mounting: Optional[MountingLike] = None,
         reconnect: bool = True,
         reconnect_timeout: float = 30.0,
         resend_buffer: int = 1024,
     ) -> "TrackStream":
-        """Opens (or attaches to) a session on a `Track` stream. See
-        `TrackStream` for what ``reconnect`` does."""
-        open_ = _open(session_id, width, height, fps, preset, settings, input)
+        """Opens (or attaches to) a session on a `Track` stream (``mounting``
+        as in `create_session`). See `TrackStream` for what ``reconnect``
+        does."""
+        open_ = _open(session_id, width, height, fps, preset, settings, input, mounting)
         return TrackStream(self, open_, reconnect, reconnect_timeout, resend_buffer)
 
 
-def _open(session_id, width, height, fps, preset, settings, input) -> pb.SessionOpen:
-    return pb.SessionOpen(
+def _open(session_id, width, height, fps, preset, settings, input, mounting=None) -> pb.SessionOpen:
+    open_ = pb.SessionOpen(
         session_id=session_id,
         width=width,
         height=height,
@@ -236,6 +259,9 @@ def _open(session_id, width, height, fps, preset, settings, input) -> pb.Session
         settings=dict(settings or {}),
         input=input_kind(input),
     )
+    if mounting is not None:
+        open_.mounting.CopyFrom(Mounting.of(mounting).to_proto())
+    return open_
 
 
 _END = object()
@@ -316,11 +342,14 @@ class TrackStream:
         ego_yaw: Optional[float] = None,
         image: Optional[Image] = None,
         timestamp: Optional[float] = None,
+        pose: Optional[PoseLike] = None,
     ) -> None:
-        """Queues one frame; its answer comes from `receive`, in order."""
+        """Queues one frame; its answer comes from `receive`, in order.
+        ``pose``: the robot's pose in the map frame, as in
+        `Client.track_frame`."""
         if self._closed:
             raise RuntimeError("the stream is closed")
-        request = pb.TrackRequest(frame=_frame(frame_index, detections, ego_yaw, image, timestamp))
+        request = pb.TrackRequest(frame=_frame(frame_index, detections, ego_yaw, image, timestamp, pose))
         self._sent.append((frame_index, request))
         self._pending.append(frame_index)
         self._expect.append((_DELIVER, frame_index))

@@ -20,6 +20,8 @@ class CylindtrackError(Exception):
 
     #: The gRPC code name, e.g. ``INVALID_ARGUMENT``.
     code: str = "UNKNOWN"
+    #: The HTTP status, for a refusal over HTTP (`events.subscribe`).
+    http_status: Optional[int] = None
 
     def __init__(
         self,

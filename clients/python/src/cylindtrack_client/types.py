@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence
+import numbers
+from dataclasses import dataclass, field, fields
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
 from ._proto import tracking_pb2 as pb
 
@@ -30,6 +31,108 @@ class Box:
     @staticmethod
     def from_proto(b: pb.Box) -> "Box":
         return Box(b.x, b.y, b.w, b.h)
+
+
+def _number(value: Any, where: str) -> float:
+    # bool is an int to Python, never a coordinate to the service.
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{where}: a number, got {value!r}")
+    return float(value)
+
+
+def _fields_of(cls, value: Any, where: str, *, required: bool) -> Dict[str, float]:
+    """``value`` (an instance of ``cls``, a mapping of its field names or a
+    sequence in its field order) as checked floats by field name."""
+    names = [f.name for f in fields(cls)]
+    if isinstance(value, cls):
+        return {n: _number(getattr(value, n), f"{where}.{n}") for n in names}
+    if isinstance(value, Mapping):
+        unknown = [k for k in value if k not in names]
+        if unknown:
+            raise ValueError(f"{where}: unknown field {unknown[0]!r} (the fields are {', '.join(names)})")
+        missing = [n for n in names if n not in value]
+        if required and missing:
+            raise ValueError(f"{where}.{missing[0]}: missing (the fields are {', '.join(names)})")
+        return {n: _number(value[n], f"{where}.{n}") for n in names if n in value}
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or not hasattr(value, "__iter__"):
+        raise ValueError(f"{where}: a {cls.__name__}, a mapping or a tuple ({', '.join(names)}), got {value!r}")
+    row = list(value)
+    if len(row) != len(names):
+        raise ValueError(f"{where}: a tuple is ({', '.join(names)}); got {len(row)} values")
+    return {n: _number(v, f"{where}.{n}") for n, v in zip(names, row)}
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The robot's pose in the fleet's map frame (ROS REP 103): metres, and
+    the yaw in radians counter-clockwise from the map's ``+x``."""
+
+    x: float
+    y: float
+    yaw: float
+
+    @staticmethod
+    def of(value: "PoseLike", where: str = "pose") -> "Pose":
+        """A `Pose`, a mapping ``{"x", "y", "yaw"}`` or a tuple ``(x, y, yaw)``."""
+        return Pose(**_fields_of(Pose, value, where, required=True))
+
+    def to_proto(self) -> pb.Pose:
+        return pb.Pose(x=self.x, y=self.y, yaw=self.yaw)
+
+    @staticmethod
+    def from_proto(p: pb.Pose) -> "Pose":
+        return Pose(p.x, p.y, p.yaw)
+
+    @staticmethod
+    def from_json(d: Optional[Mapping[str, Any]]) -> Optional["Pose"]:
+        return None if d is None else Pose(float(d["x"]), float(d["y"]), float(d["yaw"]))
+
+
+@dataclass(frozen=True)
+class Mounting:
+    """The camera on the robot: the yaw of the image centre (``theta = 0``)
+    from the robot's forward axis, counter-clockwise, in radians, and its
+    position in the body frame (``x`` forward, ``y`` left), metres."""
+
+    yaw: float = 0.0
+    x: float = 0.0
+    y: float = 0.0
+
+    @staticmethod
+    def of(value: "MountingLike", where: str = "mounting") -> "Mounting":
+        """A `Mounting`, a mapping with any of ``yaw, x, y`` (the rest 0) or
+        a tuple ``(yaw, x, y)``."""
+        return Mounting(**_fields_of(Mounting, value, where, required=False))
+
+    def to_proto(self) -> pb.Mounting:
+        return pb.Mounting(yaw=self.yaw, x=self.x, y=self.y)
+
+    @staticmethod
+    def from_proto(m: pb.Mounting) -> "Mounting":
+        return Mounting(m.yaw, m.x, m.y)
+
+
+PoseLike = Union[Pose, Mapping[str, float], Sequence[float]]
+MountingLike = Union[Mounting, Mapping[str, float], Sequence[float]]
+
+
+@dataclass(frozen=True)
+class MapMotion:
+    """A track in the fleet's map frame: position in metres, velocity in
+    metres per **second** (not per frame)."""
+
+    x: float
+    y: float
+    vx: float
+    vy: float
+
+    @staticmethod
+    def from_proto(m) -> "MapMotion":
+        return MapMotion(m.x, m.y, m.vx, m.vy)
+
+    @staticmethod
+    def from_json(d: Optional[Mapping[str, Any]]) -> Optional["MapMotion"]:
+        return None if d is None else MapMotion(float(d["x"]), float(d["y"]), float(d["vx"]), float(d["vy"]))
 
 
 @dataclass(frozen=True)
@@ -103,6 +206,9 @@ class Track:
     #: Ground-plane position in the camera frame, metres.
     ground_x: Optional[float]
     ground_z: Optional[float]
+    #: In the fleet's map frame (metres, metres per second): when the frame
+    #: carried a pose and the track has depth.
+    map: Optional[MapMotion] = None
 
     @staticmethod
     def from_proto(t: pb.TrackOut) -> "Track":
@@ -128,6 +234,35 @@ class Track:
             hits=t.hits,
             ground_x=opt("ground_x"),
             ground_z=opt("ground_z"),
+            map=MapMotion.from_proto(t.map) if t.HasField("map") else None,
+        )
+
+    @staticmethod
+    def from_json(t: Mapping[str, Any]) -> "Track":
+        """A track of the JSON API (the HTTP frame answer, the event streams)."""
+        b = t["box"]
+        return Track(
+            id=int(t["id"]),
+            box=Box(float(b["x"]), float(b["y"]), float(b["w"]), float(b["h"])),
+            theta=float(t["theta"]),
+            theta_velocity=float(t["theta_velocity"]),
+            y_center=float(t["y_center"]),
+            aspect=float(t["aspect"]),
+            height=float(t["height"]),
+            y_center_velocity=float(t["y_center_velocity"]),
+            aspect_velocity=float(t["aspect_velocity"]),
+            height_velocity=float(t["height_velocity"]),
+            depth=t.get("depth"),
+            depth_velocity=t.get("depth_velocity"),
+            observed_depth=t.get("observed_depth"),
+            score=float(t["score"]),
+            class_id=t.get("class_id"),
+            state=t.get("state", "unspecified"),
+            age=int(t["age"]),
+            hits=int(t["hits"]),
+            ground_x=t.get("ground_x"),
+            ground_z=t.get("ground_z"),
+            map=MapMotion.from_json(t.get("map")),
         )
 
 
@@ -140,6 +275,11 @@ class Timings:
     detector_us: int = 0
     detector_batch: int = 0
     detections: int = 0
+
+    @staticmethod
+    def from_json(d: Optional[Mapping[str, Any]]) -> "Timings":
+        d = d or {}
+        return Timings(**{f.name: int(d.get(f.name, 0)) for f in fields(Timings)})
 
 
 @dataclass(frozen=True)
@@ -160,6 +300,8 @@ class FrameResult:
     #: connection, and it was not the session's last frame, so it cannot be
     #: replayed (keep one frame in flight where every answer matters).
     answer_lost: bool = False
+    #: The frame's pose, as sent (None when it carried none).
+    pose: Optional[Pose] = None
 
     @staticmethod
     def from_proto(r: pb.TrackResponse) -> "FrameResult":
@@ -180,6 +322,7 @@ class FrameResult:
             ),
             replayed=r.replayed,
             resumed_from_frame=r.resumed_from_frame if r.HasField("resumed_from_frame") else None,
+            pose=Pose.from_proto(r.pose) if r.HasField("pose") else None,
         )
 
     def mot_rows(self) -> str:
@@ -211,6 +354,15 @@ class Session:
     resumed_from_frame: Optional[int]
     #: ``active`` (in memory on the replica that answered) or ``stored``.
     status: str
+    #: The camera on the robot, as opened (None: at the robot's origin,
+    #: facing forward).
+    mounting: Optional[Mounting] = None
+    #: The robot's pose at the last frame, when it had one.
+    pose: Optional[Pose] = None
+    #: Frames per second over the last few seconds (0 for a stored session).
+    frame_rate: float = 0.0
+    #: Server time of the last frame, microseconds.
+    latency_us: int = 0
 
     @staticmethod
     def from_proto(s: pb.Session) -> "Session":
@@ -230,6 +382,10 @@ class Session:
             idle_seconds=s.idle_seconds,
             resumed_from_frame=s.resumed_from_frame if s.HasField("resumed_from_frame") else None,
             status=_SESSION_STATUS.get(s.status, "unspecified"),
+            mounting=Mounting.from_proto(s.mounting) if s.HasField("mounting") else None,
+            pose=Pose.from_proto(s.pose) if s.HasField("pose") else None,
+            frame_rate=s.frame_rate,
+            latency_us=s.latency_us,
         )
 
 
@@ -245,6 +401,8 @@ class HistoryTrack:
     height: float
     depth: Optional[float]
     score: float
+    #: In the map frame (metres, metres per second), when the frame had a pose.
+    map: Optional[MapMotion] = None
 
 
 @dataclass(frozen=True)
@@ -268,6 +426,7 @@ class HistoryFrame:
                     height=t.height,
                     depth=t.depth if t.HasField("depth") else None,
                     score=t.score,
+                    map=MapMotion.from_proto(t.map) if t.HasField("map") else None,
                 )
                 for t in f.tracks
             ],
