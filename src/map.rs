@@ -52,15 +52,9 @@ pub struct Mounting {
     pub y: f64,
 }
 
-/// A track's position and velocity in the map frame (metres, metres per
-/// second: the map is shared by robots running at different frame rates).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct MapMotion {
-    pub x: f64,
-    pub y: f64,
-    pub vx: f64,
-    pub vy: f64,
-}
+/// A track's position and velocity in the map frame; defined beside
+/// [`TrackOutput`], which carries it.
+pub use crate::tracker::MapMotion;
 
 fn finite_within(field: &str, value: f64, bound: f64) -> Result<()> {
     if !(value.is_finite() && value.abs() <= bound) {
@@ -207,9 +201,9 @@ mod tests {
         let at = |frame, yaw| CameraInMap::new(frame, Pose { x: 0.0, y: 0.0, yaw }, &Mounting::default(), None, 30.0);
         let before = at(4, 3.1);
         // Turning left (counter-clockwise) across +-pi by 0.1 rad.
-        let after = at(5, -3.1 - (2.0 * PI - 6.3));
+        let after = at(5, 3.1 + 0.1 - 2.0 * PI);
         let ego = after.ego_yaw_since(Some(&before)).unwrap();
-        assert!((ego + (2.0 * PI - 6.2)).abs() < 1e-9, "{ego}");
+        assert!((ego + 0.1).abs() < 1e-9, "{ego}");
         assert_eq!(after.ego_yaw_since(None), None);
         assert_eq!(before.ego_yaw_since(Some(&after)), None);
     }

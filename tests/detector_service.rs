@@ -7,6 +7,7 @@
 //! detections, both scored by `cylindtrack eval`.
 
 mod detector_common;
+mod http_common;
 mod store_common;
 
 use cylindtrack::commands::simulate::SimulateArgs;
@@ -391,4 +392,52 @@ fn tracking_from_rendered_frames_comes_within_reach_of_tracking_from_simulated_d
         frames_idf1 > detections_idf1 - 20.0,
         "tracking from frames ({frames_idf1:.1}) must come within 20 IDF1 of tracking from detections ({detections_idf1:.1})"
     );
+}
+
+/// A GET whose body may be binary: status, lower-cased head, body bytes.
+async fn http_get_bytes(server: &Server, path: &str) -> (u16, String, Vec<u8>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").as_bytes()).await.unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).await.unwrap();
+    let at = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let head = String::from_utf8_lossy(&raw[..at]).to_ascii_lowercase();
+    (head[9..12].parse().unwrap(), head, raw[at + 4..].to_vec())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_watched_image_session_keeps_its_latest_image_for_the_page() {
+    let server = service::start(config_with_detector()).await.unwrap();
+    let create = format!(r#"{{"session_id":"eye","width":{W},"height":{H},"input":"images"}}"#);
+    assert_eq!(http_post(&server, "/v1/sessions", "application/json", create.as_bytes()).await.0, 200);
+    let frames = rendered(3);
+    // Nobody watches: nothing is kept.
+    let (status, _) = http_post(&server, "/v1/sessions/eye/images?frame_index=1", "image/jpeg", &frames[0]).await;
+    assert_eq!(status, 200);
+    let (status, _, body) = http_get_bytes(&server, "/v1/sessions/eye/image").await;
+    assert_eq!(status, 404, "{}", String::from_utf8_lossy(&body));
+    let mut events = http_common::SseClient::connect(server.http_addr, "/v1/sessions/eye/events", &[], false).await;
+    let latest = events.next_within(10).await.unwrap();
+    assert_eq!((latest.json()["frame_index"].as_u64(), latest.json()["has_image"].as_bool()), (Some(1), Some(false)));
+    let (status, _) = http_post(&server, "/v1/sessions/eye/images?frame_index=2", "image/jpeg", &frames[1]).await;
+    assert_eq!(status, 200);
+    let e = events.next_within(30).await.unwrap();
+    assert_eq!((e.json()["frame_index"].as_u64(), e.json()["has_image"].as_bool()), (Some(2), Some(true)));
+    let (status, head, body) = http_get_bytes(&server, "/v1/sessions/eye/image").await;
+    assert_eq!(status, 200);
+    assert!(head.contains("content-type: image/jpeg") && head.contains("x-frame-index: 2"), "{head}");
+    assert_eq!(body, frames[1], "the image as sent");
+    // Raw RGB8 comes back as PNG with the same pixels.
+    let mut args = SimulateArgs::new("seam", 3);
+    args.frames = Some(3);
+    let seq = args.sequence().unwrap();
+    let raw = cylindtrack::sim::raster::render_frame(&seq.frame, &seq.frames[2]);
+    let path = format!("/v1/sessions/eye/images?frame_index=3&width={W}&height={H}");
+    assert_eq!(http_post(&server, &path, "application/octet-stream", raw.as_raw()).await.0, 200);
+    let (status, head, body) = http_get_bytes(&server, "/v1/sessions/eye/image").await;
+    assert!(status == 200 && head.contains("content-type: image/png") && head.contains("x-frame-index: 3"), "{head}");
+    let png = image::load_from_memory(&body).unwrap().to_rgb8();
+    assert_eq!(png.as_raw(), raw.as_raw());
+    server.shutdown().await.unwrap();
 }

@@ -101,6 +101,20 @@ fn code<T>(result: Result<T, tonic::Status>) -> String {
     }
 }
 
+/// The status of a GET that may answer an event stream (which never ends):
+/// only the head is read.
+async fn stream_status(addr: std::net::SocketAddr, path: &str, cred: Cred) -> String {
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let headers: String = cred.headers().iter().map(|(k, v)| format!("{k}: {v}\r\n")).collect();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nhost: t\r\n{headers}\r\n").as_bytes()).await.unwrap();
+    let mut head = Vec::new();
+    let mut byte = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") && s.read(&mut byte).await.unwrap() == 1 {
+        head.push(byte[0]);
+    }
+    String::from_utf8_lossy(&head[9..12]).to_string()
+}
+
 async fn http(addr: std::net::SocketAddr, method: &str, path: &str, cred: Cred, body: &str) -> (u16, String, String) {
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
     let headers: String = cred.headers().iter().map(|(k, v)| format!("{k}: {v}\r\n")).collect();
@@ -171,6 +185,10 @@ fn table() -> Vec<(&'static str, [&'static str; 8])> {
         ("http GET /v1/sessions", row(H401, ["200"; 4])),
         ("http GET /v1/sessions/{id}", row(H401, ["404", "200", "200", "200"])),
         ("http GET /v1/sessions/{id}/tracks", row(H401, ["404", "200", "200", "200"])),
+        ("http GET /v1/sessions/{id}/events", row(H401, ["404", "200", "200", "200"])),
+        ("http GET /v1/events", row(H401, ["200"; 4])),
+        // No image is kept for a session fed detections: found, and empty.
+        ("http GET /v1/sessions/{id}/image", row(H401, ["404"; 4])),
         ("http POST /v1/sessions/{id}/frames", row(H401, ["404", "403", "200", "200"])),
         // An authorized image frame without a content type is refused for that.
         ("http POST /v1/sessions/{id}/images", row(H401, ["404", "403", "415", "415"])),
@@ -239,6 +257,9 @@ async fn call(server: &Server, c: &mut TrackingServiceClient<Channel>, route: &s
         "http GET /v1/sessions" => status(http(h, "GET", "/v1/sessions", cred, "").await),
         "http GET /v1/sessions/{id}" => status(http(h, "GET", "/v1/sessions/cam", cred, "").await),
         "http GET /v1/sessions/{id}/tracks" => status(http(h, "GET", "/v1/sessions/cam/tracks", cred, "").await),
+        "http GET /v1/sessions/{id}/events" => stream_status(h, "/v1/sessions/cam/events", cred).await,
+        "http GET /v1/events" => stream_status(h, "/v1/events", cred).await,
+        "http GET /v1/sessions/{id}/image" => status(http(h, "GET", "/v1/sessions/cam/image", cred, "").await),
         "http POST /v1/sessions/{id}/frames" => {
             let body = format!(r#"{{"frame_index":{next},"detections":[]}}"#);
             status(http(h, "POST", "/v1/sessions/cam/frames", cred, &body).await)

@@ -365,3 +365,24 @@ async fn event_streams_go_through_the_same_access_control() {
     assert_eq!(status, 404);
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_quiet_stream_outlives_the_idle_timeout_on_its_keep_alives() {
+    // A connection with nothing to read for `limits.idle_timeout_secs` is
+    // closed; a subscriber reads nothing ever, and its stream must stay.
+    let mut c = config();
+    c.limits.idle_timeout_secs = 1.0;
+    c.events.keepalive_secs = 0.25;
+    let server = service::start(c).await.unwrap();
+    let create = r#"{"session_id":"quiet","width":2048,"height":480}"#;
+    assert_eq!(json(&server, "POST", "/v1/sessions", create).await.0, 200);
+    let mut s = SseClient::connect(server.http_addr, "/v1/sessions/quiet/events", &[], false).await;
+    tokio::time::sleep(std::time::Duration::from_secs(3)).await;
+    // A stream attached now: the idle timeout closes quiet gRPC
+    // connections too, which is not what this test is about.
+    let mut feed = Feed::open(&server, "quiet").await;
+    let r = feed.send(frame(1, 2)).await;
+    let e = s.next_within(10).await.expect("the stream is still open after three idle timeouts");
+    assert_eq!(e.json()["frame_index"].as_u64(), Some(r.frame_index));
+    server.shutdown().await.unwrap();
+}

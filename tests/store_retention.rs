@@ -46,8 +46,10 @@ async fn open(dir: &std::path::Path, tune: impl FnOnce(&mut StoreSettings)) -> (
 }
 
 /// Bytes of one stored row of `tracks` tracks (store::history's layout).
+/// A history row's size (`store::history`: a version byte, then per track
+/// an id, a state and fifteen single-precision values).
 fn row_bytes(tracks: usize) -> usize {
-    1 + tracks * (8 + 1 + 11 * 4)
+    1 + tracks * (8 + 1 + 15 * 4)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -5,10 +5,12 @@
 //! - Accepting: an accept error (out of descriptors, most often) waits with
 //!   a growing pause instead of retrying at once; tonic's own loop retries
 //!   at once, which spins a worker at 100 % while health checks time out.
-//! - Every connection: no byte read, or a write that cannot complete, for
-//!   `limits.idle_timeout_secs` closes it (`tokio-io-timeout`). HTTP/2
-//!   keepalive pings make a live but quiet client's connection busy, so only
-//!   a dead or hostile one reaches it.
+//! - Every connection: no byte read or written, or a write that cannot
+//!   complete, for `limits.idle_timeout_secs` closes it
+//!   (`tokio-io-timeout`). A completed write counts as life because an
+//!   event-stream subscriber legitimately sends nothing while its stream's
+//!   keep-alives reach it. HTTP/2 keepalive pings make a live but quiet
+//!   client's connection busy, so only a dead or hostile one reaches it.
 //! - HTTP/1: the request head must arrive within
 //!   `limits.header_read_timeout_secs` (slowloris); a whole request, body
 //!   included, within `limits.request_timeout_secs`.
@@ -82,6 +84,18 @@ pub struct Conn {
     inner: Pin<Box<TimeoutStream<TcpStream>>>,
     local: Option<SocketAddr>,
     remote: Option<SocketAddr>,
+    idle: Duration,
+}
+
+impl Conn {
+    /// Bytes went out: the peer takes them, so the read side's idle clock
+    /// starts again.
+    fn wrote(&mut self, written: &Poll<io::Result<usize>>) {
+        if matches!(written, Poll::Ready(Ok(n)) if *n > 0) {
+            let idle = self.idle;
+            self.inner.as_mut().set_read_timeout_pinned(Some(idle));
+        }
+    }
 }
 
 impl AsyncRead for Conn {
@@ -92,7 +106,10 @@ impl AsyncRead for Conn {
 
 impl AsyncWrite for Conn {
     fn poll_write(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
-        self.get_mut().inner.as_mut().poll_write(cx, buf)
+        let this = self.get_mut();
+        let written = this.inner.as_mut().poll_write(cx, buf);
+        this.wrote(&written);
+        written
     }
 
     fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
@@ -108,7 +125,10 @@ impl AsyncWrite for Conn {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        self.get_mut().inner.as_mut().poll_write_vectored(cx, bufs)
+        let this = self.get_mut();
+        let written = this.inner.as_mut().poll_write_vectored(cx, bufs);
+        this.wrote(&written);
+        written
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -160,7 +180,7 @@ pub fn accept(listener: TcpListener, limits: &Limits, stop: CancellationToken) -
             let mut timed = TimeoutStream::new(tcp);
             timed.set_read_timeout(Some(idle));
             timed.set_write_timeout(Some(idle));
-            if tx.send(Conn { inner: Box::pin(timed), local, remote: Some(remote) }).await.is_err() {
+            if tx.send(Conn { inner: Box::pin(timed), local, remote: Some(remote), idle }).await.is_err() {
                 return;
             }
         }

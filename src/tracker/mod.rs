@@ -91,10 +91,20 @@ pub struct TrackOutput {
     pub age: u64,
     pub hits: u64,
     /// Position and velocity in the fleet's map frame: set by the session
-    /// when its frames carry the robot's pose (`crate::map`), never by the
-    /// tracker.
+    /// when its frames carry the robot's pose, never by the tracker.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub map: Option<crate::map::MapMotion>,
+    pub map: Option<MapMotion>,
+}
+
+/// A track's position and velocity in the fleet's map frame (metres, metres
+/// per second: the map is shared by robots running at different frame
+/// rates), worked out by the map module from the robot's pose.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MapMotion {
+    pub x: f64,
+    pub y: f64,
+    pub vx: f64,
+    pub vy: f64,
 }
 
 impl TrackOutput {

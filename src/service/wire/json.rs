@@ -205,7 +205,8 @@ pub struct TrackJson {
     pub hits: u64,
     pub ground_x: Option<f64>,
     pub ground_z: Option<f64>,
-    /// In the fleet's map frame: metres and metres per second.
+    /// In the fleet's map frame: `{x, y, vx, vy}`, metres and metres per second.
+    #[schema(value_type = Option<Object>)]
     pub map: Option<MapMotion>,
 }
 
