@@ -3,6 +3,8 @@
 //! session changes, the documented subjects and de-duplication key, and a
 //! bus that is down never holding a frame back.
 
+mod http_common;
+
 use async_nats::jetstream::{self, consumer};
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb, track_request};
@@ -163,14 +165,5 @@ async fn a_bus_that_is_down_never_holds_a_frame_back() {
 }
 
 async fn http(server: &service::Server, method: &str, path: &str, body: &str) -> u16 {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nhost: t\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    out[9..12].parse().unwrap()
+    http_common::request_with(server.http_addr, method, path, &["content-type: application/json"], body).await.0
 }

@@ -215,7 +215,7 @@ impl SessionManager {
             camera.place_all(&mut step, fps);
         }
         state.camera = camera;
-        state.rate.tick(Instant::now());
+        state.rate.tick(start + elapsed);
         let step = Arc::new(step);
         self.metrics.tracker_step_seconds.observe(elapsed.as_secs_f64());
         let tracker_us = elapsed.as_micros() as u64;

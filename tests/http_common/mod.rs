@@ -13,18 +13,9 @@ pub async fn request(
     content_type: Option<&str>,
     body: &str,
 ) -> (u16, String, String) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let content_type = content_type.map(|c| format!("content-type: {c}\r\n")).unwrap_or_default();
-    let req = format!(
-        "{method} {path} HTTP/1.1\r\nhost: test\r\nconnection: close\r\n{content_type}content-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    let status = out[9..12].parse().unwrap();
-    let (head, body) = out.split_once("\r\n\r\n").map(|(h, b)| (h.to_string(), b.to_string())).unwrap_or_default();
-    (status, head.to_ascii_lowercase(), body)
+    let header = content_type.map(|c| format!("content-type: {c}"));
+    request_with(addr, method, path, header.as_slice().iter().map(String::as_str).collect::<Vec<_>>().as_slice(), body)
+        .await
 }
 
 /// A request with a JSON body; the answer parsed as JSON (or kept as a
