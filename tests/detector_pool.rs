@@ -56,7 +56,7 @@ async fn pooled_frames_get_what_the_engine_gives_them_and_batches_form() {
         .iter()
         .map(|p| {
             let (pool, input) = (pool.clone(), png(p));
-            tokio::spawn(async move { pool.detect(input, (W, H)).await })
+            tokio::spawn(async move { pool.detect(input, (W, H), None).await })
         })
         .collect();
     let mut largest_batch = 0;
@@ -82,7 +82,7 @@ async fn a_fixed_batch_one_model_runs_one_frame_per_call() {
     let tasks: Vec<_> = (0..4)
         .map(|k| {
             let (pool, input) = (pool.clone(), png(&picture(W, H, k)));
-            tokio::spawn(async move { pool.detect(input, (W, H)).await })
+            tokio::spawn(async move { pool.detect(input, (W, H), None).await })
         })
         .collect();
     for task in tasks {
@@ -99,7 +99,7 @@ async fn a_full_queue_refuses_with_the_limit_named_and_the_pool_goes_on() {
     let mut accepted = Vec::new();
     let mut refused = 0;
     for _ in 0..200 {
-        match pool.submit(input.clone(), geometry) {
+        match pool.submit(input.clone(), geometry, None) {
             Ok(rx) => accepted.push(rx),
             Err(Error::ResourceExhausted(m)) => {
                 assert!(m.contains("detector.queue_capacity = 2"), "{m}");
@@ -113,14 +113,14 @@ async fn a_full_queue_refuses_with_the_limit_named_and_the_pool_goes_on() {
     for rx in accepted {
         assert!(rx.await.unwrap().is_ok());
     }
-    let again = pool.detect(png(&picture(W, H, 8)), (W, H)).await;
+    let again = pool.detect(png(&picture(W, H, 8)), (W, H), None).await;
     assert!(again.is_ok(), "the pool must work after an overflow: {again:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_images_are_refused_naming_the_field_and_the_pool_stays_up() {
     let pool = pool("detr", PoolSettings::default());
-    let wrong_size = pool.detect(png(&picture(100, 50, 1)), (W, H)).await.unwrap_err();
+    let wrong_size = pool.detect(png(&picture(100, 50, 1)), (W, H), None).await.unwrap_err();
     assert!(matches!(wrong_size, Error::InvalidInput { .. }));
     assert!(wrong_size.to_string().contains("100x50") && wrong_size.to_string().contains("320x160"), "{wrong_size}");
 
@@ -131,14 +131,14 @@ async fn bad_images_are_refused_naming_the_field_and_the_pool_stays_up() {
     corrupt.truncate(100);
     corrupt.extend([0x13; 64]);
     let jpeg = ImageInput { format: ImageFormat::Jpeg, data: corrupt, width: None, height: None };
-    let e = pool.detect(jpeg, (W, H)).await.unwrap_err();
+    let e = pool.detect(jpeg, (W, H), None).await.unwrap_err();
     assert!(e.to_string().contains("frame.image.data") && e.to_string().contains("JPEG"), "{e}");
 
     let raw = ImageInput { format: ImageFormat::Rgb8, data: vec![0; 10], width: Some(W), height: Some(H) };
-    let e = pool.detect(raw, (W, H)).await.unwrap_err().to_string();
+    let e = pool.detect(raw, (W, H), None).await.unwrap_err().to_string();
     assert!(e.contains("frame.image.data") && e.contains(&(W * H * 3).to_string()), "{e}");
 
-    assert!(pool.detect(png(&picture(W, H, 2)), (W, H)).await.is_ok());
+    assert!(pool.detect(png(&picture(W, H, 2)), (W, H), None).await.is_ok());
 }
 
 #[test]

@@ -126,7 +126,7 @@ fn make_seeds(dir: &Path) {
         ];
         tracker.step(f, &d, None).unwrap();
     }
-    write(dir, "checkpoint", "tracker", Checkpoint::encode(&tracker, 12, 40, None).unwrap().as_bytes());
+    write(dir, "checkpoint", "tracker", Checkpoint::encode(&tracker, 12, 40, None, None).unwrap().as_bytes());
 }
 
 fn image_rgb(w: usize, h: usize) -> Vec<u8> {

@@ -854,6 +854,57 @@ def build_boxes(fixed_batch: bool, seed: int):
     return model, _toml_text(top, dec, None)
 
 
+def build_detr_stream():
+    """A stateful `detr` model ([stream] contract) whose depth carries its
+    history exactly: [B,3,32,64] + `state` [B,2,4] -> 4 fixed boxes, two of
+    them confident; with x_t the mean of the frame's input tensor,
+    depth[q] = 1 + x_t + 0.5 state[1,q] + 0.25 state[0,q] and the new state
+    is (state[1], x_t). A frame fed another sequence's state, or a state
+    advanced twice, shows in the depth."""
+    h, w, q = 32, 64, 4
+    g = _Graph("detr_stream")
+    x = g.op("ReduceMean", ["images"], axes=[1, 2, 3], keepdims=0)  # [B]
+    xq = g.op("Unsqueeze", [x, g.const([1, 2], np.int64)])  # [B,1,1]
+    x_row = g.op("Add", [xq, g.const(np.zeros((1, 1, q)))])  # [B,1,Q]
+    older = g.op("Slice", ["state", g.const([0], np.int64), g.const([1], np.int64), g.const([1], np.int64)])
+    newer = g.op("Slice", ["state", g.const([1], np.int64), g.const([2], np.int64), g.const([1], np.int64)])
+    depth = g.op("Add", [g.op("Add", [x_row, g.const(1.0)]),
+                         g.op("Add", [g.op("Mul", [newer, g.const(0.5)]), g.op("Mul", [older, g.const(0.25)])])])
+    g.op("Transpose", [depth], out=["depth"], perm=[0, 2, 1])
+    g.op("Concat", [newer, x_row], out=["state_out"], axis=1)
+    zero = g.op("Mul", [xq, g.const(0.0)])  # [B,1,1], for the batch dimension
+    boxes = np.array([[[0.125 + 0.25 * k, 0.5, 0.1, 0.5] for k in range(q)]])
+    g.op("Add", [g.const(boxes), zero], out=["boxes"])
+    g.op("Add", [g.const(np.array([[[5.0], [-10.0], [5.0], [-10.0]]])), zero], out=["logits"])
+    import onnx
+    from onnx import TensorProto
+
+    hh = g.h
+    graph = hh.make_graph(
+        g.nodes, g.name,
+        [hh.make_tensor_value_info("images", TensorProto.FLOAT, ["batch", 3, h, w]),
+         hh.make_tensor_value_info("state", TensorProto.FLOAT, ["batch", 2, q])],
+        [hh.make_tensor_value_info("boxes", TensorProto.FLOAT, ["batch", q, 4]),
+         hh.make_tensor_value_info("logits", TensorProto.FLOAT, ["batch", q, 1]),
+         hh.make_tensor_value_info("depth", TensorProto.FLOAT, ["batch", q, 1]),
+         hh.make_tensor_value_info("state_out", TensorProto.FLOAT, ["batch", 2, q])],
+        initializer=g.inits,
+    )
+    model = hh.make_model(graph, producer_name="cylindtrack-detector-reference",
+                          opset_imports=[hh.make_opsetid("", OPSET)])
+    model.ir_version = IR_VERSION
+    onnx.checker.check_model(model, full_check=True)
+    top = {"input": "images", "layout": "nchw", "width": w, "height": h, "colour": "rgb",
+           "scale": 1.0 / 255.0, "mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0],
+           "resize": "stretch", "classes": []}
+    dec = {"kind": "detr", "boxes": "boxes", "logits": "logits", "depth": "depth",
+           "activation": "sigmoid", "score_threshold": 0.5, "max_detections": 10}
+    text = _toml_text(top, dec, None)
+    text += "\n[stream]\nreset_gap = 2\n\n[[stream.state]]\ninput = \"state\"\noutput = \"state_out\"\n" \
+            "shape = [2, 4]\ninitial = 0.5\n"
+    return model, text
+
+
 MODELS = {
     "yolo": lambda: build_yolo(False, 1),
     "yolo_t": lambda: build_yolo(True, 1),      # same weights as yolo
@@ -875,6 +926,12 @@ def make_models(out: Path) -> list[Path]:
         (out / f"{name}.toml").write_text(toml_text)
         DetectorConfig.from_toml(toml_text)  # the TOML we write must parse
         written.append(out / f"{name}.onnx")
+    # The stateful model is for the service's own stream tests; this
+    # reference's pipeline does not feed state, so it is not in MODELS.
+    model, toml_text = build_detr_stream()
+    onnx.save_model(model, out / "detr_stream.onnx")
+    (out / "detr_stream.toml").write_text(toml_text)
+    written.append(out / "detr_stream.onnx")
     return written
 
 

@@ -126,7 +126,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             .chunks(b)
             .map(|chunk| (chunk.iter().flat_map(|(input, _)| input.iter().copied()).collect(), chunk.len()))
             .collect();
-        engine.run(&stacked[0].0, stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
+        engine.run(&stacked[0].0, &engine.stack_states((0..stacked[0].1).map(|_| None)), stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
         let settings = PoolSettings {
             workers: 1,
             max_batch: b,
@@ -136,7 +136,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
         let pool = DetectorPool::start(&runtime, &args.model, spec.clone(), &args.options, &settings, |_| {
             PoolMetrics::default()
         })?;
-        pool.submit(prepared[0].0.clone(), prepared[0].1)?
+        pool.submit(prepared[0].0.clone(), prepared[0].1, None)?
             .await
             .map_err(|_| Error::Internal("worker gone".into()))??;
         // Alternating passes, best of each: a shared 2-core machine disturbs
@@ -147,7 +147,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             let start = Instant::now();
             for (k, (input, n)) in stacked.iter().enumerate() {
                 let t = Instant::now();
-                let outputs = engine.run(input, *n)?;
+                let outputs = engine.run(input, &engine.stack_states((0..*n).map(|_| None)), *n)?;
                 for j in 0..*n {
                     detector::decode::decode(&spec, &outputs, j, &prepared[k * b + j].1)?;
                 }
@@ -159,7 +159,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
 
             let inputs: Vec<(Vec<f32>, InputGeometry)> = prepared.clone();
             let start = Instant::now();
-            let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g)).collect::<Result<_>>()?;
+            let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g, None)).collect::<Result<_>>()?;
             for r in receivers {
                 r.await.map_err(|_| Error::Internal("worker gone".into()))??;
             }
@@ -195,7 +195,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             let due = first + gap * k as u32;
             tokio::time::sleep_until(due.into()).await;
             let sent = Instant::now();
-            let rx = pool.submit(input.clone(), *geometry)?;
+            let rx = pool.submit(input.clone(), *geometry, None)?;
             waiting.push(tokio::spawn(async move {
                 let got = rx.await.map_err(|_| Error::Internal("worker gone".into()))??;
                 let total = sent.elapsed().as_secs_f64() * 1e3;

@@ -6,6 +6,7 @@ use super::decode::{OutputTensor, decode};
 use super::model::{Layout, ModelSpec};
 use super::preprocess::{InputGeometry, RgbFrame, preprocess_into};
 use super::runtime::{Provider, Runtime};
+use super::stream::StreamState;
 use crate::tracker::Detection;
 use crate::{Error, Result};
 use ort::session::Session;
@@ -64,7 +65,12 @@ impl Engine {
             Err(e) => return Err(e),
         };
         let fixed_batch = Self::check_io(&session, model, &spec)?;
-        let output_names = spec.output_names().into_iter().map(String::from).collect();
+        let output_names = spec
+            .output_names()
+            .into_iter()
+            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.output.as_str())))
+            .map(String::from)
+            .collect();
         Ok(Self { session, spec, model: model.to_path_buf(), provider, fixed_batch, output_names })
     }
 
@@ -115,10 +121,42 @@ impl Engine {
                 expected[2]
             ));
         }
-        for name in spec.output_names() {
+        for name in spec
+            .output_names()
+            .into_iter()
+            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.output.as_str())))
+        {
             if !session.outputs().iter().any(|o| o.name() == name) {
                 let names: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
                 return bad(format!("the contract names output `{name}`, the model has {names:?}"));
+            }
+        }
+        let declared: Vec<&str> = std::iter::once(spec.input.as_str())
+            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.input.as_str())))
+            .collect();
+        if let Some(extra) = session.inputs().iter().find(|i| !declared.contains(&i.name())) {
+            return bad(format!(
+                "the model takes input `{}`, which the contract does not declare (a stateful model lists it in [[stream.state]])",
+                extra.name()
+            ));
+        }
+        for (k, t) in spec.stream.iter().flat_map(|s| s.state.iter()).enumerate() {
+            let Some(input) = session.inputs().iter().find(|i| i.name() == t.input) else {
+                let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
+                return bad(format!("stream.state[{k}] names input `{}`, the model has {names:?}", t.input));
+            };
+            let Some(dims) = input.dtype().tensor_shape() else {
+                return bad(format!("state input `{}` is not a tensor", t.input));
+            };
+            let fits = dims.len() == t.shape.len() + 1
+                && dims[1..].iter().zip(&t.shape).all(|(&d, &want)| d < 0 || d as usize == want);
+            if !fits {
+                return bad(format!(
+                    "state input `{}` has shape {:?}; the contract says [B, {}]",
+                    t.input,
+                    &dims[..],
+                    t.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+                ));
             }
         }
         Ok((shape[0] > 0).then_some(shape[0] as usize))
@@ -137,11 +175,18 @@ impl Engine {
         self.fixed_batch
     }
 
-    /// Runs `batch` preprocessed images stacked in `input`. A model with a
-    /// fixed batch size is run in pieces of that size.
-    pub fn run(&mut self, input: &[f32], batch: usize) -> Result<Vec<OutputTensor>> {
+    /// Runs `batch` preprocessed images stacked in `input`, with a stateful
+    /// model's state tensors stacked in `states` (one buffer per
+    /// `[[stream.state]]`, `batch` states each; empty for a stateless model).
+    /// A model with a fixed batch size is run in pieces of that size.
+    pub fn run(&mut self, input: &[f32], states: &[Vec<f32>], batch: usize) -> Result<Vec<OutputTensor>> {
         let per_image = self.spec.input_len();
         assert_eq!(input.len(), per_image * batch, "the batch buffer must hold `batch` images");
+        let state_lens = self.state_lens();
+        assert_eq!(states.len(), state_lens.len(), "one buffer per state tensor");
+        for (buffer, len) in states.iter().zip(&state_lens) {
+            assert_eq!(buffer.len(), len * batch, "each state buffer must hold `batch` states");
+        }
         match self.fixed_batch {
             Some(fixed) if fixed != batch => {
                 if fixed != 1 {
@@ -151,8 +196,10 @@ impl Engine {
                     )));
                 }
                 let mut merged: Option<Vec<OutputTensor>> = None;
-                for image in input.chunks_exact(per_image) {
-                    let outputs = self.run_exact(image, 1)?;
+                for (b, image) in input.chunks_exact(per_image).enumerate() {
+                    let one: Vec<Vec<f32>> =
+                        states.iter().zip(&state_lens).map(|(s, &len)| s[b * len..(b + 1) * len].to_vec()).collect();
+                    let outputs = self.run_exact(image, &one, 1)?;
                     match &mut merged {
                         None => merged = Some(outputs),
                         Some(m) => {
@@ -165,22 +212,34 @@ impl Engine {
                 }
                 Ok(merged.unwrap_or_default())
             }
-            _ => self.run_exact(input, batch),
+            _ => self.run_exact(input, states, batch),
         }
     }
 
-    fn run_exact(&mut self, input: &[f32], batch: usize) -> Result<Vec<OutputTensor>> {
+    /// Values per session of each state tensor (empty when stateless).
+    pub fn state_lens(&self) -> Vec<usize> {
+        self.spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.len())).collect()
+    }
+
+    fn run_exact(&mut self, input: &[f32], states: &[Vec<f32>], batch: usize) -> Result<Vec<OutputTensor>> {
         let spec = &self.spec;
         let shape = match spec.layout {
-            Layout::Nchw => [batch, 3, spec.height, spec.width],
-            Layout::Nhwc => [batch, spec.height, spec.width, 3],
+            Layout::Nchw => vec![batch, 3, spec.height, spec.width],
+            Layout::Nhwc => vec![batch, spec.height, spec.width, 3],
         };
         let tensor =
             TensorRef::from_array_view((shape, input)).map_err(|e| Error::Internal(format!("input tensor: {e}")))?;
+        let mut feeds: Vec<(&str, ort::session::SessionInputValue<'_>)> = vec![(spec.input.as_str(), tensor.into())];
+        for (t, buffer) in spec.stream.iter().flat_map(|s| s.state.iter()).zip(states) {
+            let shape: Vec<usize> = std::iter::once(batch).chain(t.shape.iter().copied()).collect();
+            let tensor = TensorRef::from_array_view((shape, buffer.as_slice()))
+                .map_err(|e| Error::Internal(format!("state tensor `{}`: {e}", t.input)))?;
+            feeds.push((t.input.as_str(), tensor.into()));
+        }
         let model = &self.model;
         let outputs = self
             .session
-            .run(ort::inputs![spec.input.as_str() => tensor])
+            .run(feeds)
             .map_err(|e| Error::Internal(format!("{}: inference failed: {e}", model.display())))?;
         self.output_names
             .iter()
@@ -200,9 +259,75 @@ impl Engine {
             .collect()
     }
 
+    /// One buffer per state tensor holding the batch's states in order: a
+    /// frame's previous state, or the contract's initial values.
+    pub fn stack_states<'a>(&self, previous: impl ExactSizeIterator<Item = Option<&'a StreamState>>) -> Vec<Vec<f32>> {
+        let Some(stream) = &self.spec.stream else { return Vec::new() };
+        let batch = previous.len();
+        let mut buffers: Vec<Vec<f32>> = stream.state.iter().map(|t| Vec::with_capacity(t.len() * batch)).collect();
+        for state in previous {
+            for (k, (t, buffer)) in stream.state.iter().zip(&mut buffers).enumerate() {
+                match state {
+                    Some(s) => buffer.extend_from_slice(&s.tensors[k]),
+                    None => buffer.resize(buffer.len() + t.len(), t.initial),
+                }
+            }
+        }
+        buffers
+    }
+
+    /// Image `b`'s new state from a batch's outputs.
+    pub fn state_of(&self, outputs: &[OutputTensor], b: usize, frame: u64) -> Result<Option<StreamState>> {
+        let Some(stream) = &self.spec.stream else { return Ok(None) };
+        let tensors = stream
+            .state
+            .iter()
+            .map(|t| {
+                let out = outputs
+                    .iter()
+                    .find(|o| o.name == t.output)
+                    .ok_or_else(|| Error::Internal(format!("no state output `{}`", t.output)))?;
+                let len = t.len();
+                if out.data.len() < (b + 1) * len || out.shape.iter().skip(1).product::<usize>() != len {
+                    return Err(Error::Internal(format!(
+                        "state output `{}` has shape {:?}; the contract says [B, {:?}]",
+                        t.output, out.shape, t.shape
+                    )));
+                }
+                let values = out.data[b * len..(b + 1) * len].to_vec();
+                // a state that is not finite would poison every later frame
+                // of the session and could not be checkpointed
+                if values.iter().any(|v| !v.is_finite()) {
+                    return Err(Error::Internal(format!(
+                        "state output `{}` holds a value that is not finite",
+                        t.output
+                    )));
+                }
+                Ok(values)
+            })
+            .collect::<Result<_>>()?;
+        Ok(Some(StreamState { frame, tensors }))
+    }
+
     /// Preprocess, run and decode frames in one batch: the pool's work
     /// without the queue, and the reference the pool is measured against.
+    /// A stateful model starts every frame from its initial state here; see
+    /// [`Self::detect_sequences`].
     pub fn detect(&mut self, frames: &[RgbFrame]) -> Result<Vec<Vec<Detection>>> {
+        let starts = vec![(0, None); frames.len()];
+        Ok(self.detect_sequences(frames, &starts)?.into_iter().map(|(d, _)| d).collect())
+    }
+
+    /// [`Self::detect`] for frames of different sequences: `steps[b]` is
+    /// frame `b`'s index and the state it continues from (`None`: the
+    /// start). Returns each frame's detections and new state (`None` for a
+    /// stateless model).
+    pub fn detect_sequences(
+        &mut self,
+        frames: &[RgbFrame],
+        steps: &[(u64, Option<&StreamState>)],
+    ) -> Result<Vec<(Vec<Detection>, Option<StreamState>)>> {
+        assert_eq!(frames.len(), steps.len(), "one step per frame");
         let per_image = self.spec.input_len();
         let mut input = vec![0.0f32; per_image * frames.len()];
         let geometries: Vec<InputGeometry> = frames
@@ -210,7 +335,13 @@ impl Engine {
             .zip(input.chunks_exact_mut(per_image))
             .map(|(frame, out)| preprocess_into(&self.spec, frame, out))
             .collect();
-        let outputs = self.run(&input, frames.len())?;
-        geometries.iter().enumerate().map(|(b, g)| decode(&self.spec, &outputs, b, g)).collect()
+        let states = self.stack_states(steps.iter().map(|&(_, s)| s));
+        let outputs = self.run(&input, &states, frames.len())?;
+        geometries
+            .iter()
+            .zip(steps)
+            .enumerate()
+            .map(|(b, (g, &(frame, _)))| Ok((decode(&self.spec, &outputs, b, g)?, self.state_of(&outputs, b, frame)?)))
+            .collect()
     }
 }

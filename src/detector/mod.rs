@@ -9,13 +9,15 @@ pub mod model;
 pub mod pool;
 pub mod preprocess;
 pub mod runtime;
+pub mod stream;
 
 pub use engine::{Engine, EngineOptions};
 pub use image_input::{ImageFormat, ImageInput, decode_image};
-pub use model::ModelSpec;
+pub use model::{ModelSpec, StreamSpec};
 pub use pool::{Detected, DetectorPool, PoolMetrics, PoolSettings};
 pub use preprocess::{InputGeometry, RgbFrame};
 pub use runtime::{Provider, Runtime};
+pub use stream::{SequenceStep, StreamState};
 
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -56,6 +58,9 @@ pub struct DetectorSettings {
     /// Frames admitted and not yet taken by a worker; beyond it,
     /// RESOURCE_EXHAUSTED.
     pub queue_capacity: usize,
+    /// A stateful model: the jump in frame index beyond which a session's
+    /// state restarts, instead of the contract's `stream.reset_gap`.
+    pub state_reset_gap: Option<u64>,
 }
 
 impl Default for DetectorSettings {
@@ -73,6 +78,7 @@ impl Default for DetectorSettings {
             max_batch: 0,
             max_queue_delay_us: PoolSettings::default().max_queue_delay_us,
             queue_capacity: PoolSettings::default().queue_capacity,
+            state_reset_gap: None,
         }
     }
 }
@@ -81,6 +87,9 @@ impl DetectorSettings {
     pub fn validate(&self) -> Result<()> {
         if self.threads == 0 {
             return Err(Error::Config("detector.threads must be at least 1".into()));
+        }
+        if self.state_reset_gap == Some(0) {
+            return Err(Error::Config("detector.state_reset_gap must be at least 1 (frames)".into()));
         }
         // max_batch 0 is resolved against the provider when the pool starts.
         PoolSettings { max_batch: self.max_batch.max(1), ..self.pool() }.validate()
@@ -116,7 +125,11 @@ impl DetectorSettings {
         if !model.is_file() {
             return Err(Error::Config(format!("detector.model {} does not exist", model.display())));
         }
-        let spec = Arc::new(ModelSpec::load(model, self.model_config.as_deref())?);
+        let mut spec = ModelSpec::load(model, self.model_config.as_deref())?;
+        if let (Some(gap), Some(stream)) = (self.state_reset_gap, spec.stream.as_mut()) {
+            stream.reset_gap = gap;
+        }
+        let spec = Arc::new(spec);
         let runtime = runtime::load(self.runtime.as_deref(), self.provider)?;
         DetectorPool::start(&runtime, model, spec, &self.engine_options(), &self.pool(), metrics).map(Some)
     }

@@ -76,6 +76,90 @@ pub struct SeamSpec {
     pub pad: f64,
 }
 
+/// `[stream]`: a model that carries state from one frame of a session to
+/// the next (a temporal mixer's past tokens, a recurrent cell). The pool
+/// keeps each session's state and feeds it back (docs/detector.md,
+/// "Stateful models").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamSpec {
+    /// A jump of more than this many frame indices since the session's last
+    /// detected frame restarts it from the initial state: the model's window
+    /// no longer holds the frames it was trained to see.
+    pub reset_gap: u64,
+    pub state: Vec<StateTensor>,
+}
+
+/// One state tensor: fed as `input`, returned as `output`, `[B, shape..]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateTensor {
+    pub input: String,
+    pub output: String,
+    /// Every dimension after the batch, fixed.
+    pub shape: Vec<usize>,
+    /// The value every element starts a sequence with.
+    #[serde(default)]
+    pub initial: f32,
+}
+
+/// The largest state one session may carry (values, all tensors together):
+/// a bound on what a session's memory and checkpoint can grow to.
+pub const MAX_STATE_VALUES: usize = 16 << 20;
+
+impl StateTensor {
+    /// Values per session.
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl StreamSpec {
+    fn validate(&self, spec: &ModelSpec) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.reset_gap == 0 {
+            return bad("stream.reset_gap must be at least 1 (frames)".into());
+        }
+        if self.state.is_empty() {
+            return bad("[stream] needs at least one [[stream.state]] tensor".into());
+        }
+        let mut names: Vec<&str> = vec![spec.input.as_str()];
+        names.extend(spec.output_names());
+        let mut total = 0usize;
+        for (k, t) in self.state.iter().enumerate() {
+            if t.shape.is_empty() || t.shape.contains(&0) {
+                return bad(format!("stream.state[{k}].shape must list dimensions of at least 1, got {:?}", t.shape));
+            }
+            if !t.initial.is_finite() {
+                return bad(format!("stream.state[{k}].initial must be finite"));
+            }
+            for name in [t.input.as_str(), t.output.as_str()] {
+                if name.is_empty() || names.contains(&name) {
+                    return bad(format!("stream.state[{k}] names `{name}`, which is empty or already in use"));
+                }
+                names.push(name);
+            }
+            let values = t.shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+            total = values.and_then(|v| total.checked_add(v)).unwrap_or(usize::MAX);
+        }
+        if total > MAX_STATE_VALUES {
+            return bad(format!(
+                "the [[stream.state]] tensors hold {total} values per session; at most {MAX_STATE_VALUES} are served"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Values per session, all state tensors together.
+    pub fn values(&self) -> usize {
+        self.state.iter().map(StateTensor::len).sum()
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSpec {
@@ -102,6 +186,9 @@ pub struct ModelSpec {
     pub decoder: DecoderSpec,
     #[serde(default)]
     pub seam: SeamSpec,
+    /// Present for a stateful (streaming) model.
+    #[serde(default)]
+    pub stream: Option<StreamSpec>,
 }
 
 fn default_output() -> String {
@@ -199,6 +286,9 @@ impl ModelSpec {
         }
         if d.kind != DecoderKind::Detr && d.depth.is_some() {
             return bad("decoder.depth names an output, which only the detr decoder reads (boxes carries depth as its 7th column)".into());
+        }
+        if let Some(stream) = &self.stream {
+            stream.validate(self)?;
         }
         Ok(())
     }

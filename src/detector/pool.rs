@@ -11,12 +11,20 @@
 //! Ordering per session is the caller's: the service hands a session's
 //! frames to the pool one at a time (`SessionManager` holds a per-session
 //! gate across detect and track), while different sessions overlap here.
+//!
+//! A stateful model's frames carry their sequence and the state they
+//! continue from ([`SequenceStep`]); the worker stacks the states along the
+//! batch dimension as it stacks the images, and returns each frame's new
+//! state with its detections. Like Triton's sequence batcher, a batch never
+//! holds two frames of one sequence: a later frame of a sequence already in
+//! the batch waits for the next one.
 
 use super::engine::{Engine, EngineOptions};
 use super::image_input::{ImageInput, decode_image};
 use super::model::ModelSpec;
 use super::preprocess::{InputGeometry, RgbFrame, preprocess_into};
 use super::runtime::{Provider, Runtime};
+use super::stream::{SequenceStep, StreamState};
 use crate::tracker::Detection;
 use crate::{Error, Result};
 use prometheus::{Histogram, HistogramOpts, IntGauge};
@@ -96,11 +104,14 @@ pub struct Detected {
     /// The whole batch's inference and decoding.
     pub inference_us: u64,
     pub batch_size: usize,
+    /// A stateful model's state after this frame (`None` when stateless).
+    pub state: Option<Arc<StreamState>>,
 }
 
 struct Job {
     input: Vec<f32>,
     geometry: InputGeometry,
+    step: Option<SequenceStep>,
     enqueued: Instant,
     preprocess_us: u64,
     reply: oneshot::Sender<Result<Detected>>,
@@ -237,9 +248,20 @@ impl DetectorPool {
         &self.settings
     }
 
+    /// Whether the model carries state from frame to frame.
+    pub fn is_stateful(&self) -> bool {
+        self.spec.stream.is_some()
+    }
+
     /// Decodes, preprocesses (off the async threads) and detects one frame
-    /// of `frame_size` pixels.
-    pub async fn detect(&self, image: ImageInput, frame_size: (u32, u32)) -> Result<Detected> {
+    /// of `frame_size` pixels; `step` places it in its sequence for a
+    /// stateful model (`None` there: a sequence of its own, from the start).
+    pub async fn detect(
+        &self,
+        image: ImageInput,
+        frame_size: (u32, u32),
+        step: Option<SequenceStep>,
+    ) -> Result<Detected> {
         let admission = self.shared.admit()?;
         let spec = self.spec.clone();
         let started = Instant::now();
@@ -250,12 +272,17 @@ impl DetectorPool {
         .await
         .map_err(|e| Error::Internal(format!("image decoding task failed: {e}")))??;
         let preprocess_us = started.elapsed().as_micros() as u64;
-        self.enqueue(admission, input, geometry, preprocess_us)?.await.map_err(|_| worker_gone())?
+        self.enqueue(admission, input, geometry, step, preprocess_us)?.await.map_err(|_| worker_gone())?
     }
 
     /// Queues an already preprocessed frame (benchmarks, and callers that
     /// preprocess themselves); the receiver yields its detections.
-    pub fn submit(&self, input: Vec<f32>, geometry: InputGeometry) -> Result<oneshot::Receiver<Result<Detected>>> {
+    pub fn submit(
+        &self,
+        input: Vec<f32>,
+        geometry: InputGeometry,
+        step: Option<SequenceStep>,
+    ) -> Result<oneshot::Receiver<Result<Detected>>> {
         if input.len() != self.spec.input_len() {
             return Err(Error::invalid(
                 "input",
@@ -263,7 +290,7 @@ impl DetectorPool {
             ));
         }
         let admission = self.shared.admit()?;
-        self.enqueue(admission, input, geometry, 0)
+        self.enqueue(admission, input, geometry, step, 0)
     }
 
     fn enqueue(
@@ -271,14 +298,20 @@ impl DetectorPool {
         mut admission: Admission<'_>,
         input: Vec<f32>,
         geometry: InputGeometry,
+        step: Option<SequenceStep>,
         preprocess_us: u64,
     ) -> Result<oneshot::Receiver<Result<Detected>>> {
+        if let (Some(stream), Some(previous)) = (&self.spec.stream, step.as_ref().and_then(|s| s.previous.as_ref()))
+            && !stream.fits(previous)
+        {
+            return Err(Error::Internal("a detector state of another model's shape was handed to the pool".into()));
+        }
         let (reply, receiver) = oneshot::channel();
         let mut queue = self.shared.queue.lock().unwrap_or_else(|p| p.into_inner());
         if queue.shutdown {
             return Err(Error::Unavailable("the detector pool is shutting down".into()));
         }
-        queue.jobs.push_back(Job { input, geometry, enqueued: Instant::now(), preprocess_us, reply });
+        queue.jobs.push_back(Job { input, geometry, step, enqueued: Instant::now(), preprocess_us, reply });
         // the worker now owns this place in the queue
         admission.armed = false;
         drop(queue);
@@ -313,8 +346,7 @@ fn next_batch(shared: &Shared) -> Option<Vec<Job>> {
         let now = Instant::now();
         let deadline = oldest + shared.delay;
         if queue.jobs.len() >= shared.max_batch || now >= deadline || queue.shutdown {
-            let n = queue.jobs.len().min(shared.max_batch);
-            let batch: Vec<Job> = queue.jobs.drain(..n).collect();
+            let batch = take_batch(&mut queue.jobs, shared.max_batch);
             if !queue.jobs.is_empty() {
                 // more than one batch is waiting: another worker can start now
                 shared.ready.notify_one();
@@ -323,6 +355,23 @@ fn next_batch(shared: &Shared) -> Option<Vec<Job>> {
         }
         queue = shared.ready.wait_timeout(queue, deadline - now).unwrap_or_else(|p| p.into_inner()).0;
     }
+}
+
+/// Up to `max` jobs in queue order, the oldest always among them, skipping
+/// (and leaving queued) any job whose sequence already has a frame in the
+/// batch: one batch never holds two frames of one sequence.
+fn take_batch(jobs: &mut VecDeque<Job>, max: usize) -> Vec<Job> {
+    let mut batch: Vec<Job> = Vec::with_capacity(max.min(jobs.len()));
+    let mut i = 0;
+    while i < jobs.len() && batch.len() < max {
+        let sequence = jobs[i].step.as_ref().map(|s| s.sequence);
+        if sequence.is_some() && batch.iter().any(|j| j.step.as_ref().map(|s| s.sequence) == sequence) {
+            i += 1;
+            continue;
+        }
+        batch.extend(jobs.remove(i));
+    }
+    batch
 }
 
 fn worker(shared: &Shared, mut engine: Engine) {
@@ -341,12 +390,17 @@ fn worker(shared: &Shared, mut engine: Engine) {
         for job in &batch {
             m.queue_seconds.observe(started.duration_since(job.enqueued).as_secs_f64());
         }
-        let outputs = engine.run(&input, batch.len());
-        let decoded: Vec<Result<Vec<Detection>>> = match &outputs {
+        let states = engine.stack_states(batch.iter().map(|j| j.step.as_ref().and_then(|s| s.previous.as_deref())));
+        let outputs = engine.run(&input, &states, batch.len());
+        let decoded: Vec<Result<(Vec<Detection>, Option<StreamState>)>> = match &outputs {
             Ok(outputs) => batch
                 .iter()
                 .enumerate()
-                .map(|(b, job)| super::decode::decode(engine.spec(), outputs, b, &job.geometry))
+                .map(|(b, job)| {
+                    let detections = super::decode::decode(engine.spec(), outputs, b, &job.geometry)?;
+                    let frame = job.step.as_ref().map_or(0, |s| s.frame);
+                    Ok((detections, engine.state_of(outputs, b, frame)?))
+                })
                 .collect(),
             Err(e) => batch.iter().map(|_| Err(Error::Internal(e.to_string()))).collect(),
         };
@@ -355,12 +409,13 @@ fn worker(shared: &Shared, mut engine: Engine) {
         let size = batch.len();
         for (job, result) in batch.into_iter().zip(decoded) {
             let queue_us = started.duration_since(job.enqueued).as_micros() as u64;
-            let answer = result.map(|detections| Detected {
+            let answer = result.map(|(detections, state)| Detected {
                 detections,
                 preprocess_us: job.preprocess_us,
                 queue_us,
                 inference_us: inference.as_micros() as u64,
                 batch_size: size,
+                state: state.map(Arc::new),
             });
             // the caller may have gone (stream closed); nothing to do then
             let _ = job.reply.send(answer);

@@ -190,6 +190,7 @@ pub(crate) mod tests {
                 max_detections: 10,
             },
             seam: SeamSpec { pad },
+            stream: None,
         }
     }
 

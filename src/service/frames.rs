@@ -168,7 +168,7 @@ impl SessionManager {
             detections: detected.detections.len(),
         };
         let input = FrameInput { payload: FramePayload::Detections(detected.detections), ..frame };
-        let mut result = self.track(session, input)?;
+        let mut result = self.step_frame(session, input, detected.state)?;
         result.detector = Some(timing);
         if let Some(image) = kept {
             session.keep_image(result.step.frame, image);
@@ -179,6 +179,17 @@ impl SessionManager {
     /// Runs one frame of detections under the session rules (the benchmarks
     /// call it directly; the front doors go through [`Self::answer`]).
     pub(crate) fn track(&self, session: &Session, frame: FrameInput) -> Result<FrameResult> {
+        self.step_frame(session, frame, None)
+    }
+
+    /// [`Self::track`], committing a stateful detector's new state with the
+    /// step it fed: a frame the tracker refuses leaves both as they were.
+    fn step_frame(
+        &self,
+        session: &Session,
+        frame: FrameInput,
+        detector_state: Option<Arc<crate::detector::StreamState>>,
+    ) -> Result<FrameResult> {
         let _slot = self.acquire_inflight()?;
         let FramePayload::Detections(detections) = frame.payload else {
             return Err(Error::Internal("image frames are detected before they are tracked".into()));
@@ -215,6 +226,9 @@ impl SessionManager {
             camera.place_all(&mut step, fps);
         }
         state.camera = camera;
+        if detector_state.is_some() {
+            state.detector_state = detector_state;
+        }
         state.rate.tick(start + elapsed);
         let step = Arc::new(step);
         self.metrics.tracker_step_seconds.observe(elapsed.as_secs_f64());
@@ -240,7 +254,13 @@ impl SessionManager {
         state.since_checkpoint += 1;
         if state.since_checkpoint >= store.settings().checkpoint_every {
             state.since_checkpoint = 0;
-            match Checkpoint::encode(&state.tracker, state.frames, tracker_us, state.camera.as_ref()) {
+            match Checkpoint::encode(
+                &state.tracker,
+                state.frames,
+                tracker_us,
+                state.camera.as_ref(),
+                state.detector_state.as_deref(),
+            ) {
                 Ok(encoded) => store.checkpoint(lease, step.frame, Some(encoded), "periodic", None),
                 Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
             }
@@ -273,15 +293,22 @@ impl SessionManager {
                 )));
             }
         };
-        {
+        let step = {
             let state = session.state.lock().expect("session lock");
             check_live(session, &state)?;
             if let Some(replay) = replay_or_reject(session, &state, frame_index)? {
                 return Ok(ImageStep::Replayed(Box::new(replay)));
             }
-        }
+            // A copy of the state, not a loan: a frame that never reaches the
+            // tracker (a cancelled stream, a refused step) leaves it as it was.
+            pool.spec().stream.as_ref().map(|stream| crate::detector::SequenceStep {
+                sequence: session.sequence,
+                frame: frame_index,
+                previous: stream.continued(state.detector_state.as_ref(), frame_index),
+            })
+        };
         let _slot = self.acquire_inflight()?;
-        pool.detect(image, (session.spec.width, session.spec.height)).await.map(ImageStep::Detected)
+        pool.detect(image, (session.spec.width, session.spec.height), step).await.map(ImageStep::Detected)
     }
 
     /// Whether anyone reads this session's frames now (its own stream, the

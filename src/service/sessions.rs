@@ -6,7 +6,7 @@ use super::config::ServiceConfig;
 use super::events::{EventHub, FrameEvent, SessionEvent, SessionEvents};
 use super::layers::Caller;
 use super::metrics::Metrics;
-use crate::detector::{DetectorPool, ImageInput};
+use crate::detector::{DetectorPool, ImageInput, StreamState};
 use crate::map::{CameraInMap, Pose};
 use crate::session::{InputKind, SessionInfo, SessionKey, SessionSpec, SessionStatus};
 use crate::store::{Checkpoint, Lease, Release, Store, StoredSession};
@@ -23,6 +23,7 @@ struct SessionCounters {
     frames: u64,
     last_tracker_us: u64,
     camera: Option<CameraInMap>,
+    detector_state: Option<Arc<StreamState>>,
 }
 
 /// Where a session being inserted comes from.
@@ -51,6 +52,10 @@ pub(super) struct SessionState {
     /// previous pose for the next frame's ego yaw and camera velocity.
     pub(super) camera: Option<CameraInMap>,
     pub(super) rate: RateMeter,
+    /// A stateful detector's state after this session's last detected
+    /// frame; committed with the tracker step it fed, so the two never
+    /// disagree (and a checkpoint holds both at one frame).
+    pub(super) detector_state: Option<Arc<StreamState>>,
 }
 
 /// Frames per second over windows of about two seconds, for listings.
@@ -123,7 +128,13 @@ pub struct Session {
     pub(super) last_image: Mutex<Option<LastImage>>,
     /// Server time of the last frame, µs.
     latency_us: AtomicU64,
+    /// This session object's sequence for a stateful detector: unique for
+    /// the process, so a closed and reopened id is a new sequence.
+    pub(super) sequence: u64,
 }
+
+/// The next [`Session::sequence`].
+static NEXT_SEQUENCE: AtomicU64 = AtomicU64::new(1);
 
 fn unix_secs(t: SystemTime) -> f64 {
     t.duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
@@ -457,7 +468,12 @@ impl SessionManager {
             Some((frame, c)) => (
                 c.tracker,
                 Some(frame),
-                SessionCounters { frames: c.frames, last_tracker_us: c.last_tracker_us, camera: c.camera },
+                SessionCounters {
+                    frames: c.frames,
+                    last_tracker_us: c.last_tracker_us,
+                    camera: c.camera,
+                    detector_state: c.detector_state.map(Arc::new),
+                },
             ),
             None if claim.spec == spec => (fresh?, None, SessionCounters::default()),
             None => (claim.spec.tracker()?, None, SessionCounters::default()),
@@ -518,6 +534,7 @@ impl SessionManager {
                 since_checkpoint: 0,
                 camera: counters.camera,
                 rate: RateMeter::new(),
+                detector_state: counters.detector_state,
             }),
             streams: AtomicUsize::new(0),
             last_input: AtomicU8::new(0),
@@ -528,6 +545,7 @@ impl SessionManager {
             events: SessionEvents::default(),
             last_image: Mutex::new(None),
             latency_us: AtomicU64::new(0),
+            sequence: NEXT_SEQUENCE.fetch_add(1, Ordering::Relaxed),
         });
         sessions.insert(key.clone(), session.clone());
         self.metrics.active_sessions.set(sessions.len() as i64);
@@ -621,7 +639,13 @@ impl SessionManager {
         }
         match state.tracker.last_frame() {
             Some(frame) => {
-                match Checkpoint::encode(&state.tracker, state.frames, state.last_tracker_us, state.camera.as_ref()) {
+                match Checkpoint::encode(
+                    &state.tracker,
+                    state.frames,
+                    state.last_tracker_us,
+                    state.camera.as_ref(),
+                    state.detector_state.as_deref(),
+                ) {
                     Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
                     Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
                 }

@@ -73,6 +73,10 @@ pub struct Checkpoint {
     /// frame's ego yaw and map velocities continue as without a restart.
     #[serde(default)]
     pub camera: Option<crate::map::CameraInMap>,
+    /// A stateful detector's state after the checkpoint's frame, so that the
+    /// frames after it detect as they would have without a restart.
+    #[serde(default)]
+    pub detector_state: Option<crate::detector::StreamState>,
 }
 
 impl Checkpoint {
@@ -98,6 +102,7 @@ impl Checkpoint {
         frames: u64,
         last_tracker_us: u64,
         camera: Option<&crate::map::CameraInMap>,
+        detector_state: Option<&crate::detector::StreamState>,
     ) -> Result<String> {
         #[derive(Serialize)]
         struct Parts<'a> {
@@ -106,8 +111,10 @@ impl Checkpoint {
             last_tracker_us: u64,
             #[serde(skip_serializing_if = "Option::is_none")]
             camera: Option<&'a crate::map::CameraInMap>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            detector_state: Option<&'a crate::detector::StreamState>,
         }
-        serde_json::to_string(&Parts { tracker, frames, last_tracker_us, camera })
+        serde_json::to_string(&Parts { tracker, frames, last_tracker_us, camera, detector_state })
             .map_err(|e| Error::Internal(format!("checkpoint does not serialize: {e}")))
     }
 }
