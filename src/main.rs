@@ -257,6 +257,14 @@ enum BenchCommand {
         /// Alternating direct/pool passes per batch size (best of each).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// A second model measured beside this one in the stream and idle
+        /// rows (e.g. the stateless reference beside models/sstc).
+        #[arg(long)]
+        baseline_model: Option<PathBuf>,
+        /// Idle sessions that each detected one frame, for the resident
+        /// memory row (0 skips it).
+        #[arg(long, default_value_t = 0)]
+        idle_sessions: usize,
         #[arg(long)]
         json: bool,
     },
@@ -415,6 +423,8 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                     max_queue_delay_us,
                     stream_frames,
                     repeats,
+                    baseline_model,
+                    idle_sessions,
                     json,
                 },
         } => {
@@ -429,6 +439,8 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 max_queue_delay_us,
                 stream_frames,
                 repeats,
+                baseline_model,
+                idle_sessions,
             };
             let report = runtime()?.block_on(cylindtrack::commands::bench_detector::run(&args))?;
             if json {

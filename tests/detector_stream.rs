@@ -478,3 +478,31 @@ async fn a_session_resumed_after_kill_9_detects_exactly_as_one_that_never_stoppe
         assert!((d - expected(&levels, 1, f)).abs() < FORMULA_TOLERANCE);
     }
 }
+
+#[test]
+fn the_detector_bench_measures_a_stateful_model_round_by_round_beside_a_baseline() {
+    setup("setup_ort.sh");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
+        .args(["bench", "detector", "--batches", "1,2", "--frames", "4", "--repeats", "1", "--stream-frames", "6"])
+        .args(["--idle-sessions", "3", "--json", "--model"])
+        .arg(model())
+        .arg("--baseline-model")
+        .arg(models().join("detr.onnx"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["stateful"], true);
+    let batches: Vec<u64> =
+        report["batches"].as_array().unwrap().iter().map(|b| b["batch"].as_u64().unwrap()).collect();
+    assert_eq!(batches, vec![1, 2]);
+    for b in report["batches"].as_array().unwrap() {
+        assert!(b["pool_over_direct"].as_f64().unwrap() > 0.0, "{b}");
+    }
+    assert_eq!(report["stream"]["frames"], 6);
+    assert_eq!(report["stream_baseline"]["frames"], 6);
+    let idle = report["idle"].as_array().unwrap();
+    assert_eq!(idle.len(), 2);
+    assert_eq!(idle[0]["state_bytes_per_session"], 2 * 4 * 4, "[2, 4] f32 values");
+    assert_eq!(idle[1]["state_bytes_per_session"], 0, "the baseline is stateless");
+}

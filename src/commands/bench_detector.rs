@@ -8,7 +8,13 @@
 //! - latency: frames arriving one at a time at half the pool's throughput,
 //!   p50/p99 against `max_queue_delay_us` plus one full batch's compute;
 //! - stream: one session streaming 480x2048 JPEG frames through the gRPC
-//!   service (decode, preprocess, detect, track), frames per second.
+//!   service (decode, preprocess, detect, track), frames per second, and
+//!   the same for a baseline model in alternating runs;
+//! - a stateful model (`[stream]`): direct and pool both go round by round,
+//!   `b` sequences a round, each frame fed its sequence's last state (the
+//!   direct side stacks and splits the states itself, as a caller of ort
+//!   would); and the resident memory of idle sessions that each detected a
+//!   frame, against the same sessions with the baseline model.
 
 use crate::detector::{self, DetectorPool, Engine, EngineOptions, InputGeometry, ModelSpec, PoolMetrics, PoolSettings};
 use crate::service::config::ServiceConfig;
@@ -30,6 +36,11 @@ pub struct DetectorBenchArgs {
     pub stream_frames: usize,
     /// Alternating direct/pool passes per batch size; the best of each counts.
     pub repeats: usize,
+    /// A second model for the stream and idle-memory rows (the stateless
+    /// reference beside a stateful one).
+    pub baseline_model: Option<PathBuf>,
+    /// Sessions for the idle-memory row (0 skips it).
+    pub idle_sessions: usize,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -71,15 +82,35 @@ pub struct StreamRow {
     pub mean_detections: f64,
 }
 
+/// Resident memory of idle sessions that each detected one frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct IdleRow {
+    pub model: String,
+    pub sessions: usize,
+    /// The model's state per session (0 for a stateless model).
+    pub state_bytes_per_session: usize,
+    pub rss_before_bytes: u64,
+    pub rss_after_bytes: u64,
+    pub bytes_per_session: f64,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct DetectorBenchReport {
     pub model: String,
     pub provider: String,
     pub threads: usize,
     pub input: String,
+    /// Whether the model carries state (`[stream]`): the batch rows then go
+    /// round by round with states stacked.
+    pub stateful: bool,
     pub batches: Vec<BatchRow>,
     pub latency: Vec<LatencyRow>,
     pub stream: Option<StreamRow>,
+    /// The baseline model's stream in the same run, and this model's fps
+    /// over it.
+    pub stream_baseline: Option<StreamRow>,
+    pub stream_over_baseline: Option<f64>,
+    pub idle: Vec<IdleRow>,
 }
 
 /// Rendered 2048x480 frames of a simulated scene.
@@ -120,7 +151,12 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
     };
 
     let mut rows = Vec::new();
-    for &b in &batches {
+    if spec.stream.is_some() {
+        for &b in &batches {
+            rows.push(stateful_row(args, &runtime, &mut engine, &spec, &prepared, b).await?);
+        }
+    }
+    for &b in batches.iter().filter(|_| spec.stream.is_none()) {
         // direct: stacked once, outside the timing, as a caller with ready batches would
         let stacked: Vec<(Vec<f32>, usize)> = prepared
             .chunks(b)
@@ -176,7 +212,8 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
     }
 
     let mut latency = Vec::new();
-    for row in rows.iter().filter(|r| r.batch == *batches.last().unwrap_or(&1) || r.batch == 1) {
+    let single_frames = spec.stream.is_none();
+    for row in rows.iter().filter(|r| single_frames && (r.batch == *batches.last().unwrap_or(&1) || r.batch == 1)) {
         let settings = PoolSettings {
             workers: 1,
             max_batch: row.batch,
@@ -229,23 +266,189 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
         });
     }
 
-    let stream = if args.stream_frames > 0 { Some(stream(args, &pictures).await?) } else { None };
+    // Alternating runs of the model and the baseline, best of each: the
+    // ratio is of two measurements taken side by side.
+    let (mut stream_row, mut baseline_row): (Option<StreamRow>, Option<StreamRow>) = (None, None);
+    if args.stream_frames > 0 {
+        for _ in 0..args.repeats.max(1) {
+            let r = stream(args, &args.model, &pictures).await?;
+            if stream_row.as_ref().is_none_or(|best| r.fps > best.fps) {
+                stream_row = Some(r);
+            }
+            if let Some(baseline) = &args.baseline_model {
+                let r = stream(args, baseline, &pictures).await?;
+                if baseline_row.as_ref().is_none_or(|best| r.fps > best.fps) {
+                    baseline_row = Some(r);
+                }
+            }
+        }
+    }
+    let mut idle = Vec::new();
+    if args.idle_sessions > 0 {
+        for model in std::iter::once(&args.model).chain(args.baseline_model.as_ref()) {
+            idle.push(idle_memory(args, model, &pictures[0]).await?);
+        }
+    }
+    let stream_over_baseline = stream_row.as_ref().zip(baseline_row.as_ref()).map(|(s, b)| s.fps / b.fps);
     Ok(DetectorBenchReport {
         model: args.model.display().to_string(),
         provider: engine.provider().name().into(),
         threads: args.options.threads,
         input: format!("{}x{} from 2048x480 renders", spec.width, spec.height),
+        stateful: spec.stream.is_some(),
         batches: rows,
         latency,
-        stream,
+        stream: stream_row,
+        stream_baseline: baseline_row,
+        stream_over_baseline,
+        idle,
+    })
+}
+
+/// A stateful model at batch `b`: `b` sequences, one frame each per round,
+/// every frame fed its sequence's state from the round before; direct
+/// (stack, run, decode, split) against the pool (submit with the state,
+/// await the round), alternating, best of each.
+async fn stateful_row(
+    args: &DetectorBenchArgs,
+    runtime: &detector::Runtime,
+    engine: &mut Engine,
+    spec: &Arc<ModelSpec>,
+    prepared: &[(Vec<f32>, InputGeometry)],
+    b: usize,
+) -> Result<BatchRow> {
+    use crate::detector::{SequenceStep, StreamState};
+    let rounds: Vec<&[(Vec<f32>, InputGeometry)]> = prepared.chunks_exact(b).collect();
+    if rounds.is_empty() {
+        return Err(Error::invalid("--frames", format!("a batch of {b} needs at least {b} frames")));
+    }
+    let settings =
+        PoolSettings { workers: 1, max_batch: b, max_queue_delay_us: args.max_queue_delay_us, queue_capacity: b };
+    let pool =
+        DetectorPool::start(runtime, &args.model, spec.clone(), &args.options, &settings, |_| PoolMetrics::default())?;
+    let frames = rounds.len() * b;
+    let (mut direct_fps, mut pool_fps) = (0.0f64, 0.0f64);
+    let mut batch_times = Vec::new();
+    // one warm-up pass each, then the timed ones
+    for pass in 0..=args.repeats.max(1) {
+        let mut states: Vec<Option<StreamState>> = vec![None; b];
+        let start = Instant::now();
+        for (r, round) in rounds.iter().enumerate() {
+            let t = Instant::now();
+            let input: Vec<f32> = round.iter().flat_map(|(i, _)| i.iter().copied()).collect();
+            let stacked = engine.stack_states(states.iter().map(Option::as_ref));
+            let outputs = engine.run(&input, &stacked, b)?;
+            for (j, (_, geometry)) in round.iter().enumerate() {
+                detector::decode::decode(spec, &outputs, j, geometry)?;
+                states[j] = engine.state_of(&outputs, j, r as u64 + 1)?;
+            }
+            if pass > 0 {
+                batch_times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        if pass > 0 {
+            direct_fps = direct_fps.max(frames as f64 / start.elapsed().as_secs_f64());
+        }
+
+        let mut states: Vec<Option<Arc<StreamState>>> = vec![None; b];
+        let start = Instant::now();
+        for (r, round) in rounds.iter().enumerate() {
+            let receivers: Vec<_> = round
+                .iter()
+                .enumerate()
+                .map(|(j, (input, geometry))| {
+                    let step = SequenceStep { sequence: j as u64, frame: r as u64 + 1, previous: states[j].clone() };
+                    pool.submit(input.clone(), *geometry, Some(step))
+                })
+                .collect::<Result<_>>()?;
+            for (j, rx) in receivers.into_iter().enumerate() {
+                states[j] = rx.await.map_err(|_| Error::Internal("worker gone".into()))??.state;
+            }
+        }
+        if pass > 0 {
+            pool_fps = pool_fps.max(frames as f64 / start.elapsed().as_secs_f64());
+        }
+    }
+    Ok(BatchRow {
+        batch: b,
+        direct_fps,
+        pool_fps,
+        pool_over_direct: pool_fps / direct_fps,
+        batch_ms: 1e3 * median(batch_times),
+    })
+}
+
+/// Opens `idle_sessions` sessions on a service running `model`, detects one
+/// frame of each (8 at a time, so batches form), lets them go idle and
+/// measures the resident memory they hold.
+async fn idle_memory(args: &DetectorBenchArgs, model: &std::path::Path, picture: &image::RgbImage) -> Result<IdleRow> {
+    use crate::service::auth::Identity;
+    use crate::service::frames::{FrameInput, FramePayload};
+    use crate::service::layers::Caller;
+    use crate::session::{InputKind, SessionKey, SessionSpec};
+    let mut config =
+        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    config.detector.model = Some(model.to_path_buf());
+    config.detector.provider = args.options.provider;
+    config.detector.threads = args.options.threads;
+    config.detector.max_batch = 8;
+    config.detector.queue_capacity = 64;
+    config.limits.max_sessions = args.idle_sessions;
+    config.sessions.idle_timeout_secs = 1e9;
+    let server = crate::service::start(config).await?;
+    let manager = server.manager.clone();
+    let state_bytes = ModelSpec::load(model, None)?.stream.map_or(0, |s| s.values() * size_of::<f32>());
+    let spec = SessionSpec {
+        width: 2048,
+        height: 480,
+        fps: 30.0,
+        preset: String::new(),
+        settings: Default::default(),
+        input: InputKind::Images,
+        mounting: None,
+    }
+    .with_defaults();
+    let caller = Caller { identity: Arc::new(Identity::anonymous("default")), tenant: "default".into() };
+    let image = detector::ImageInput {
+        format: detector::ImageFormat::Rgb8,
+        data: picture.as_raw().clone(),
+        width: Some(picture.width()),
+        height: Some(picture.height()),
+    };
+    let before = crate::commands::bench::rss_bytes()?;
+    for chunk in (0..args.idle_sessions).collect::<Vec<_>>().chunks(8) {
+        let mut tasks = Vec::new();
+        for &i in chunk {
+            let (session, _) = manager.open(SessionKey::new("default", &format!("robot-{i}/cam-0"))?, spec.clone())?;
+            let (manager, caller, image) = (manager.clone(), caller.clone(), image.clone());
+            tasks.push(tokio::spawn(async move {
+                let frame =
+                    FrameInput { frame_index: 1, ego_yaw: None, pose: None, payload: FramePayload::Image(image) };
+                manager.answer(&session, &caller, Ok(frame), Instant::now()).await.map(|_| ())
+            }));
+        }
+        for t in tasks {
+            t.await.map_err(|e| Error::Internal(e.to_string()))??;
+        }
+    }
+    manager.compact_idle();
+    let after = crate::commands::bench::rss_bytes()?;
+    server.shutdown().await?;
+    Ok(IdleRow {
+        model: model.display().to_string(),
+        sessions: args.idle_sessions,
+        state_bytes_per_session: state_bytes,
+        rss_before_bytes: before,
+        rss_after_bytes: after,
+        bytes_per_session: after.saturating_sub(before) as f64 / args.idle_sessions as f64,
     })
 }
 
 /// One session streaming JPEG frames through the service, as a robot would.
-async fn stream(args: &DetectorBenchArgs, pictures: &[image::RgbImage]) -> Result<StreamRow> {
+async fn stream(args: &DetectorBenchArgs, model: &std::path::Path, pictures: &[image::RgbImage]) -> Result<StreamRow> {
     let mut config =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
-    config.detector.model = Some(args.model.clone());
+    config.detector.model = Some(model.to_path_buf());
     config.detector.provider = args.options.provider;
     config.detector.device_id = args.options.device_id;
     config.detector.threads = args.options.threads;
@@ -343,6 +546,20 @@ pub fn table(r: &DetectorBenchReport) -> String {
             out,
             "stream: {} frames {}x{} JPEG through gRPC (decode, detect, track): {:.1} fps, {:.1} detections/frame",
             s.frames, s.height, s.width, s.fps, s.mean_detections
+        );
+    }
+    if let (Some(b), Some(ratio)) = (&r.stream_baseline, r.stream_over_baseline) {
+        let _ = writeln!(out, "baseline stream: {:.1} fps; this model / baseline: {ratio:.3}", b.fps);
+    }
+    for i in &r.idle {
+        let _ = writeln!(
+            out,
+            "idle: {} sessions of {} after one frame each: {:.1} KiB resident per session (state {:.1} KiB), {:.0} MiB in all",
+            i.sessions,
+            i.model,
+            i.bytes_per_session / 1024.0,
+            i.state_bytes_per_session as f64 / 1024.0,
+            i.rss_after_bytes.saturating_sub(i.rss_before_bytes) as f64 / (1 << 20) as f64
         );
     }
     out

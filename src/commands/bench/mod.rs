@@ -272,7 +272,7 @@ pub struct MemoryReport {
     pub bytes_per_session: f64,
 }
 
-fn rss_bytes() -> Result<u64> {
+pub(crate) fn rss_bytes() -> Result<u64> {
     let status = std::fs::read_to_string("/proc/self/status").map_err(|e| crate::Error::io("/proc/self/status", e))?;
     let kb = status
         .lines()
