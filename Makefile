@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test browser-env ui-screenshots bench-events fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: all build test browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -46,6 +46,14 @@ bench-events: build
 	./target/release/cylindtrack bench events --sessions 16 --subscribers 50 --frames 4000 --rounds 5 \
 	  --markdown docs/results/events.md
 	./target/release/cylindtrack bench map --markdown docs/results/map.md
+
+# The SSTC detector served with its state against the stateless reference:
+# pool vs ort directly (states stacked by hand), the 480x2048 gRPC stream,
+# 10 000 idle sessions' memory (docs/sstc.md#serving-it).
+bench-sstc: build ort-runtime
+	./target/release/cylindtrack bench detector --model models/sstc/detector.onnx \
+	  --baseline-model models/reference/detector.onnx --threads 1 --batches 1,2,4,8 \
+	  --repeats 3 --stream-frames 300 --idle-sessions 10000 | tee docs/results/sstc_serving.txt
 
 unit:
 	$(CARGO) test --all-targets

@@ -127,6 +127,10 @@ fn make_seeds(dir: &Path) {
         tracker.step(f, &d, None).unwrap();
     }
     write(dir, "checkpoint", "tracker", Checkpoint::encode(&tracker, 12, 40, None, None).unwrap().as_bytes());
+    let detector_state =
+        cylindtrack::detector::StreamState { frame: 12, tensors: vec![vec![0.5, -1.25, 3.0e-8], vec![7.0; 4]] };
+    let with_state = Checkpoint::encode(&tracker, 12, 40, None, Some(&detector_state)).unwrap();
+    write(dir, "checkpoint", "tracker_stream", with_state.as_bytes());
 }
 
 fn image_rgb(w: usize, h: usize) -> Vec<u8> {

@@ -146,10 +146,24 @@ def make_branch(variant: str, channels: int, heads: int, kernel: int):
             z = torch.einsum("...kqc,ck->...qc", window, self.dw) + self.dw_bias
             return self.pw(torch.nn.functional.gelu(z))
 
+        def geometry_kv(self):
+            """[K, V] = LN_ctx(S_sep) W^KV: computed per step in training; a
+            constant of the exported graph (`freeze_geometry`)."""
+            if getattr(self, "kv_cache", None) is not None:
+                return self.kv_cache
+            return self.kv(self.ln_ctx(self.s_sep))
+
+        def freeze_geometry(self):
+            """Bakes K/V into a buffer: they depend only on the input size and
+            the field of view, so the exported graph holds them as one
+            initializer and no frame recomputes them."""
+            if self.use_sga:
+                with torch.no_grad():
+                    self.register_buffer("kv_cache", self.kv(self.ln_ctx(self.s_sep)).detach().clone())
+
         def refine(self, x):
             if self.use_sga:
-                kv = self.kv(self.ln_ctx(self.s_sep))
-                k, v = kv.chunk(2, -1)
+                k, v = self.geometry_kv().chunk(2, -1)
                 x = x + self.w_o(self.attn(self.q_w(self.ln_qw(x)), k, v))
                 x = x + self.w_o(self.attn(self.q_h(self.ln_qh(x)), k, v))
             return x + self.ff(self.ln_ff(x))
@@ -320,6 +334,7 @@ def export_branch(args, net, reference: Path, feat_name: str, path: Path) -> Non
 
     k1 = args.kernel - 1
     stateful = net.use_tm
+    net.freeze_geometry()
 
     class Step(torch.nn.Module):
         def __init__(self):
@@ -450,7 +465,8 @@ def score_stream(eval_scenes, outputs_per_scene, det_dir: Path | None) -> dict:
             # the frame-to-frame change of the depth error of one person
             jitter += [abs(e - prev[i]) for i, e in errs.items() if i in prev]
             prev = errs
-            rows += [f"{f},-1,{d[0]:.2f},{d[1]:.2f},{d[2]:.2f},{d[3]:.2f},{d[4]:.4f},{d[5]:.3f}" for d in det]
+            # MOTChallenge det.txt with depth last (`cylindtrack track`'s 11 columns)
+            rows += [f"{f},-1,{d[0]:.2f},{d[1]:.2f},{d[2]:.2f},{d[3]:.2f},{d[4]:.4f},-1,-1,-1,{d[5]:.3f}" for d in det]
         if det_dir is not None:
             (det_dir / f"{scene['name']}.txt").write_text("\n".join(rows) + "\n")
     res = td.score_detections(dets_all, gts_all)
@@ -575,6 +591,7 @@ def main() -> int:
     print("reference", summary["variants"]["reference"], flush=True)
     for variant in args.variants.split(","):
         net, took, loss = train_branch(args, variant, train_data)
+        torch.save(net.state_dict(), args.data / f"{variant}.pt")
         extra = dict(train_s=round(took, 1), final_loss=round(loss, 4),
                      rho=round(float(net.rho), 4) if net.use_tm else None,
                      parameters=sum(p.numel() for p in net.parameters()))

@@ -87,6 +87,7 @@ pub struct StreamSpec {
     /// detected frame restarts it from the initial state: the model's window
     /// no longer holds the frames it was trained to see.
     pub reset_gap: u64,
+    #[serde(default)]
     pub state: Vec<StateTensor>,
 }
 
@@ -369,5 +370,36 @@ mod tests {
         assert!(e.contains("seam.pad"), "{e}");
         let e = ModelSpec::load(&dir.path().join("absent.onnx"), None).unwrap_err().to_string();
         assert!(e.contains("absent.toml") && e.contains("does not exist"), "{e}");
+    }
+
+    #[test]
+    fn a_stream_contract_is_checked_key_by_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = "input = \"x\"\nwidth = 64\nheight = 32\n[decoder]\nkind = \"detr\"\ndepth = \"depth\"\n";
+        let stream = |gap: &str, state: &str| format!("{base}[stream]\nreset_gap = {gap}\n{state}");
+        let tensor = |input: &str, output: &str, shape: &str| {
+            format!("[[stream.state]]\ninput = \"{input}\"\noutput = \"{output}\"\nshape = {shape}\n")
+        };
+        let ok = stream("3", &tensor("s", "s_out", "[2, 8]"));
+        let spec = ModelSpec::load(&write(dir.path(), &ok), None).unwrap();
+        let s = spec.stream.as_ref().unwrap();
+        assert_eq!((s.reset_gap, s.values(), s.state[0].initial), (3, 16, 0.0));
+        for (text, wanted) in [
+            (stream("0", &tensor("s", "s_out", "[2]")), "stream.reset_gap"),
+            (stream("3", ""), "at least one [[stream.state]]"),
+            (stream("3", &tensor("s", "s_out", "[2, 0]")), "stream.state[0].shape"),
+            (stream("3", &tensor("s", "s_out", "[]")), "stream.state[0].shape"),
+            (stream("3", &tensor("x", "s_out", "[2]")), "`x`, which is empty or already in use"),
+            (stream("3", &tensor("s", "depth", "[2]")), "`depth`"),
+            (
+                stream("3", &format!("{}{}", tensor("s", "a", "[2]"), tensor("t", "a", "[2]"))),
+                "stream.state[1] names `a`",
+            ),
+            (stream("3", &tensor("s", "s_out", "[65536, 65536]")), "at most"),
+            (stream("3", &tensor("s", "s_out", "[4294967296, 4294967296, 4294967296]")), "at most"),
+        ] {
+            let e = ModelSpec::load(&write(dir.path(), &text), None).unwrap_err().to_string();
+            assert!(e.contains(wanted), "{text}\n-> {e}");
+        }
     }
 }
