@@ -506,3 +506,78 @@ fn the_detector_bench_measures_a_stateful_model_round_by_round_beside_a_baseline
     assert_eq!(idle[0]["state_bytes_per_session"], 2 * 4 * 4, "[2, 4] f32 values");
     assert_eq!(idle[1]["state_bytes_per_session"], 0, "the baseline is stateless");
 }
+
+/// The shipped SSTC model: two rendered sequences interleaved in shared
+/// batches detect exactly as each does alone through the engine, frame by
+/// frame with its own state.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_shipped_sstc_model_streams_two_sessions_in_shared_batches_as_each_alone() {
+    use cylindtrack::commands::simulate::SimulateArgs;
+    use cylindtrack::detector::{Engine, RgbFrame};
+    let path = detector_common::root().join("models/sstc/detector.onnx");
+    let spec = Arc::new(ModelSpec::load(&path, None).unwrap());
+    assert!(spec.stream.is_some());
+    let render = |scenario: &str, seed: u64| -> Vec<image::RgbImage> {
+        let mut args = SimulateArgs::new(scenario, seed);
+        args.frames = Some(5);
+        let seq = args.sequence().unwrap();
+        seq.frames.iter().map(|f| cylindtrack::sim::raster::render_frame(&seq.frame, f)).collect()
+    };
+    let scenes = [render("crowd", 5), render("seam", 6)];
+    let (fw, fh) = (scenes[0][0].width(), scenes[0][0].height());
+    let rgb = |img: &image::RgbImage| ImageInput {
+        format: ImageFormat::Rgb8,
+        data: img.as_raw().clone(),
+        width: Some(img.width()),
+        height: Some(img.height()),
+    };
+
+    let mut engine = Engine::load(&runtime(), &path, spec.clone(), &EngineOptions::default()).unwrap();
+    let mut alone: Vec<Vec<Vec<cylindtrack::tracker::Detection>>> = Vec::new();
+    for scene in &scenes {
+        let mut state: Option<StreamState> = None;
+        let mut per_frame = Vec::new();
+        for (k, img) in scene.iter().enumerate() {
+            let frame = RgbFrame::new(fw as usize, fh as usize, img.as_raw().clone()).unwrap();
+            let (d, s) = engine.detect_sequences(&[frame], &[(k as u64 + 1, state.as_ref())]).unwrap().remove(0);
+            state = s;
+            per_frame.push(d);
+        }
+        alone.push(per_frame);
+    }
+
+    let pool = Arc::new(
+        DetectorPool::start(&runtime(), &path, spec, &EngineOptions::default(), &settings(2, 200_000), |_| {
+            PoolMetrics::default()
+        })
+        .unwrap(),
+    );
+    let mut states: [Option<Arc<StreamState>>; 2] = [None, None];
+    for k in 0..5 {
+        let tasks: Vec<_> = (0..2)
+            .map(|s| {
+                let (pool, image, previous) = (pool.clone(), rgb(&scenes[s][k]), states[s].clone());
+                let step = SequenceStep { sequence: s as u64 + 1, frame: k as u64 + 1, previous };
+                tokio::spawn(async move { pool.detect(image, (fw, fh), Some(step)).await.unwrap() })
+            })
+            .collect();
+        for (s, t) in tasks.into_iter().enumerate() {
+            let got = t.await.unwrap();
+            assert_eq!(got.batch_size, 2, "both sessions' frames share each batch");
+            let want = &alone[s][k];
+            assert_eq!(got.detections.len(), want.len(), "scene {s} frame {k}");
+            for (g, w) in got.detections.iter().zip(want) {
+                assert!((g.bbox.x - w.bbox.x).abs() < 1e-3 && (g.score - w.score).abs() < 1e-5);
+                assert!((g.depth.unwrap() - w.depth.unwrap()).abs() < 1e-5, "scene {s} frame {k}");
+            }
+            states[s] = got.state;
+        }
+    }
+    assert!(alone.iter().flatten().any(|d| !d.is_empty()), "the renders hold people");
+    // The state matters: the last frame detected from a fresh start differs.
+    let last = RgbFrame::new(fw as usize, fh as usize, scenes[0][4].as_raw().clone()).unwrap();
+    let fresh = engine.detect(&[last]).unwrap().remove(0);
+    let moved =
+        fresh.iter().zip(&alone[0][4]).map(|(f, c)| (f.depth.unwrap() - c.depth.unwrap()).abs()).fold(0.0, f64::max);
+    assert!(moved > 1e-4, "the mixer's state changed no depth ({moved})");
+}

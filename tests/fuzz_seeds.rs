@@ -103,7 +103,8 @@ fn make_seeds(dir: &Path) {
         for file in std::fs::read_dir(entry.path()).into_iter().flatten().flatten() {
             let path = file.path();
             if path.extension().is_some_and(|e| e == "toml") {
-                let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+                // every model's contract is `detector.toml`: name the seed by its folder
+                let name = entry.file_name().to_string_lossy().into_owned();
                 write(dir, "model_contract", &name, &std::fs::read(&path).unwrap());
             }
         }

@@ -15,7 +15,8 @@
 #
 # The 480x2048 stream figure (decode, detect, track through gRPC, one
 # session) is the one to hold against the paper's 28.56 FPS end to end on an
-# RTX 3090.
+# RTX 3090. The SSTC run streams models/sstc (state fed back frame by
+# frame) beside the stateless reference, in alternating runs.
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -44,6 +45,10 @@ threads="$(nproc)"
 echo "== CUDA provider"
 "$bin" bench detector --provider cuda --threads "$threads" --batches 1,2,4,8,16,32 \
     --frames 256 --stream-frames 600 --json > "$out/cuda.json"
+echo "== SSTC (stateful) on CUDA, beside the stateless reference"
+"$bin" bench detector --provider cuda --threads "$threads" --batches 1,2,4,8,16 \
+    --frames 256 --stream-frames 600 --model models/sstc/detector.onnx \
+    --baseline-model models/reference/detector.onnx --json > "$out/cuda_sstc.json"
 echo "== CPU provider, same machine"
 "$bin" bench detector --provider cpu --threads "$threads" --batches 1,4,16 \
     --frames 128 --stream-frames 200 --json > "$out/cpu.json"
@@ -52,7 +57,7 @@ echo "== CPU provider, same machine"
 import json, sys, os
 out = sys.argv[1]
 lines = []
-for name in ("cuda", "cpu"):
+for name in ("cuda", "cuda_sstc", "cpu"):
     r = json.load(open(os.path.join(out, name + ".json")))
     lines.append(f"{name}: provider {r['provider']}, {r['threads']} threads, input {r['input']}")
     for b in r["batches"]:
@@ -62,6 +67,8 @@ for name in ("cuda", "cpu"):
     if r.get("stream"):
         s = r["stream"]
         lines.append(f"  480x2048 JPEG stream through gRPC: {s['fps']:.1f} fps (paper: 28.56 FPS end to end, RTX 3090)")
+    if r.get("stream_baseline"):
+        lines.append(f"  stateless baseline stream: {r['stream_baseline']['fps']:.1f} fps; SSTC / baseline {r['stream_over_baseline']:.3f}")
 text = "\n".join(lines)
 open(os.path.join(out, "summary.txt"), "w").write(text + "\n")
 print(text)

@@ -155,8 +155,8 @@ def make_branch(variant: str, channels: int, heads: int, kernel: int):
 
         def freeze_geometry(self):
             """Bakes K/V into a buffer: they depend only on the input size and
-            the field of view, so the exported graph holds them as one
-            initializer and no frame recomputes them."""
+            the field of view, so the exported graph holds them as constants
+            (two [N_sep, C] initializers) and no frame recomputes them."""
             if self.use_sga:
                 with torch.no_grad():
                     self.register_buffer("kv_cache", self.kv(self.ln_ctx(self.s_sep)).detach().clone())

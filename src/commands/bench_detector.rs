@@ -283,11 +283,19 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             }
         }
     }
+    // Each model's sessions stay open until both are measured: memory one
+    // server freed would be reused by the next and read as none.
     let mut idle = Vec::new();
+    let mut servers = Vec::new();
     if args.idle_sessions > 0 {
         for model in std::iter::once(&args.model).chain(args.baseline_model.as_ref()) {
-            idle.push(idle_memory(args, model, &pictures[0]).await?);
+            let (row, server) = idle_memory(args, model, &pictures[0]).await?;
+            idle.push(row);
+            servers.push(server);
         }
+    }
+    for server in servers {
+        server.shutdown().await?;
     }
     let stream_over_baseline = stream_row.as_ref().zip(baseline_row.as_ref()).map(|(s, b)| s.fps / b.fps);
     Ok(DetectorBenchReport {
@@ -380,8 +388,13 @@ async fn stateful_row(
 
 /// Opens `idle_sessions` sessions on a service running `model`, detects one
 /// frame of each (8 at a time, so batches form), lets them go idle and
-/// measures the resident memory they hold.
-async fn idle_memory(args: &DetectorBenchArgs, model: &std::path::Path, picture: &image::RgbImage) -> Result<IdleRow> {
+/// measures the resident memory they hold; the server stays up (the
+/// caller shuts it down once every row is measured).
+async fn idle_memory(
+    args: &DetectorBenchArgs,
+    model: &std::path::Path,
+    picture: &image::RgbImage,
+) -> Result<(IdleRow, crate::service::Server)> {
     use crate::service::auth::Identity;
     use crate::service::frames::{FrameInput, FramePayload};
     use crate::service::layers::Caller;
@@ -433,15 +446,15 @@ async fn idle_memory(args: &DetectorBenchArgs, model: &std::path::Path, picture:
     }
     manager.compact_idle();
     let after = crate::commands::bench::rss_bytes()?;
-    server.shutdown().await?;
-    Ok(IdleRow {
+    let row = IdleRow {
         model: model.display().to_string(),
         sessions: args.idle_sessions,
         state_bytes_per_session: state_bytes,
         rss_before_bytes: before,
         rss_after_bytes: after,
         bytes_per_session: after.saturating_sub(before) as f64 / args.idle_sessions as f64,
-    })
+    };
+    Ok((row, server))
 }
 
 /// One session streaming JPEG frames through the service, as a robot would.
