@@ -348,6 +348,8 @@ async fn sessions_detect_as_each_alone_through_cancels_replays_evictions_and_reo
     server.shutdown().await.unwrap();
     let mut evicting = config();
     evicting.sessions.idle_timeout_secs = 0.05;
+    // only the sweep below evicts, never the background one mid-stream
+    evicting.sessions.sweep_interval_secs = 3600.0;
     let server = cylindtrack::service::start(evicting).await.unwrap();
     let m = server.manager.clone();
     let mut b = Checked::new("robot-b/cam-0");
