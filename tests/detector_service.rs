@@ -29,11 +29,7 @@ fn reference_model() -> std::path::PathBuf {
 }
 
 fn config_with_detector() -> ServiceConfig {
-    setup("setup_ort.sh");
-    let mut c =
-        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
-    c.detector.model = Some(reference_model());
-    c.detector.threads = 1;
+    let mut c = detector_common::service_config(reference_model());
     c.detector.max_batch = 4;
     c.detector.max_queue_delay_us = 1000;
     c

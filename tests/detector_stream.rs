@@ -22,13 +22,12 @@ use cylindtrack::service::auth::Identity;
 use cylindtrack::service::config::ServiceConfig;
 use cylindtrack::service::frames::{FrameInput, FramePayload};
 use cylindtrack::service::layers::Caller;
-use cylindtrack::service::proto::{self as pb, track_request};
+use cylindtrack::service::proto as pb;
 use cylindtrack::session::{InputKind, SessionKey, SessionSpec};
 use detector_common::{models, runtime, setup};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
+use store_common::Stream;
 
 const W: u32 = 64;
 const H: u32 = 32;
@@ -222,11 +221,7 @@ fn a_stateful_model_without_its_contract_or_with_another_shape_is_refused_by_nam
 // Through the service
 
 fn config() -> ServiceConfig {
-    setup("setup_ort.sh");
-    let mut c =
-        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
-    c.detector.model = Some(model());
-    c.detector.threads = 1;
+    let mut c = detector_common::service_config(model());
     c.detector.max_batch = 4;
     c.detector.max_queue_delay_us = 20_000;
     c
@@ -372,61 +367,40 @@ async fn sessions_detect_as_each_alone_through_cancels_replays_evictions_and_reo
 // ---------------------------------------------------------------------------
 // kill -9
 
-fn open_msg(id: &str) -> pb::TrackRequest {
-    pb::TrackRequest {
-        kind: Some(track_request::Kind::Open(pb::SessionOpen {
-            session_id: id.into(),
+fn open_msg(id: &str) -> pb::SessionOpen {
+    pb::SessionOpen {
+        session_id: id.into(),
+        width: W,
+        height: H,
+        fps: 10.0,
+        input: pb::InputKind::Images as i32,
+        ..Default::default()
+    }
+}
+
+fn frame_msg(frame_index: u64, level: u8) -> pb::Frame {
+    pb::Frame {
+        frame_index,
+        input: Some(pb::frame::Input::Image(pb::Image {
+            format: pb::ImageFormat::Rgb8 as i32,
+            data: vec![level; (W * H * 3) as usize],
             width: W,
             height: H,
-            fps: 10.0,
-            input: pb::InputKind::Images as i32,
-            ..Default::default()
         })),
+        ..Default::default()
     }
 }
 
-fn frame_msg(frame_index: u64, level: u8) -> pb::TrackRequest {
-    pb::TrackRequest {
-        kind: Some(track_request::Kind::Frame(pb::Frame {
-            frame_index,
-            input: Some(pb::frame::Input::Image(pb::Image {
-                format: pb::ImageFormat::Rgb8 as i32,
-                data: vec![level; (W * H * 3) as usize],
-                width: W,
-                height: H,
-            })),
-            ..Default::default()
-        })),
-    }
+async fn open_stream(addr: &str, id: &str) -> Stream {
+    Stream::open_with(&mut store_common::connect(addr).await, open_msg(id)).await.unwrap()
 }
 
-struct GrpcStream {
-    tx: mpsc::Sender<pb::TrackRequest>,
-    rx: tonic::Streaming<pb::TrackResponse>,
-}
-
-impl GrpcStream {
-    async fn open(addr: &str, id: &str) -> Self {
-        let mut c = store_common::connect(addr).await;
-        let (tx, rx) = mpsc::channel(4);
-        tx.send(open_msg(id)).await.unwrap();
-        let rx = c.track(ReceiverStream::new(rx)).await.unwrap().into_inner();
-        Self { tx, rx }
-    }
-
-    /// The tracked tracks' observed depth (`None` before one is confirmed).
-    async fn frame(&mut self, f: u64, level: u8) -> Option<f64> {
-        self.tx.send(frame_msg(f, level)).await.unwrap();
-        let r = self.rx.message().await.unwrap().expect("a response per frame");
-        assert!(r.error.is_none(), "frame {f}: {:?}", r.error);
-        let tracked: Vec<f64> = r
-            .tracks
-            .iter()
-            .filter(|t| t.state == pb::TrackState::Tracked as i32)
-            .map(|t| t.observed_depth.unwrap())
-            .collect();
-        tracked.first().copied()
-    }
+/// Frame `f` of one grey level; the tracked tracks' observed depth (`None`
+/// before one is confirmed).
+async fn tracked_depth(s: &mut Stream, f: u64, level: u8) -> Option<f64> {
+    let r = s.send(frame_msg(f, level)).await.unwrap();
+    assert!(r.error.is_none(), "frame {f}: {:?}", r.error);
+    r.tracks.iter().find(|t| t.state == pb::TrackState::Tracked as i32).map(|t| t.observed_depth.unwrap())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -454,9 +428,9 @@ async fn a_session_resumed_after_kill_9_detects_exactly_as_one_that_never_stoppe
     };
 
     let mut first = store_common::ServerProcess::start(&env, &dir.path().join("first.log"));
-    let mut s = GrpcStream::open(&first.grpc, id).await;
+    let mut s = open_stream(&first.grpc, id).await;
     for f in 1..=12 {
-        if let Some(d) = s.frame(f, level(f)).await {
+        if let Some(d) = tracked_depth(&mut s, f, level(f)).await {
             assert!((d - expected(&levels, 1, f)).abs() < FORMULA_TOLERANCE, "frame {f}");
         }
     }
@@ -469,12 +443,12 @@ async fn a_session_resumed_after_kill_9_detects_exactly_as_one_that_never_stoppe
     drop(s);
 
     let second = store_common::ServerProcess::start(&env, &dir.path().join("second.log"));
-    let mut s = GrpcStream::open(&second.grpc, id).await;
+    let mut s = open_stream(&second.grpc, id).await;
     // The restored state is frame 10's: frames 11.. continue the sequence
     // as if the process had never stopped (a restart would read 0.5 for
     // frames 9 and 10 and miss by 0.18 at frame 11).
     for f in 11..=20 {
-        let d = s.frame(f, level(f)).await.expect("the restored tracks are confirmed");
+        let d = tracked_depth(&mut s, f, level(f)).await.expect("the restored tracks are confirmed");
         let want = never_stopped[f as usize - 1];
         assert!((d - want).abs() < 1e-5, "frame {f} after the restart: depth {d}, never stopped {want}");
         assert!((d - expected(&levels, 1, f)).abs() < FORMULA_TOLERANCE);

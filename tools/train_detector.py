@@ -79,8 +79,8 @@ def render(sim: Path, data: Path, scenario: str, seed: int, frames: int) -> Path
     return seq
 
 
-def read_gt(seq: Path) -> dict[int, np.ndarray]:
-    """frame -> rows (x, y, w, h, visibility, range_m) in frame pixels."""
+def read_gt(seq: Path, with_ids: bool = False) -> dict[int, np.ndarray]:
+    """frame -> rows (x, y, w, h, visibility, range_m[, id]) in frame pixels."""
     ranges: dict[tuple[int, int], float] = {}
     for line in (seq / "gt" / "range.txt").read_text().splitlines():
         if line.strip():
@@ -94,7 +94,7 @@ def read_gt(seq: Path) -> dict[int, np.ndarray]:
         f, i = int(p[0]), int(p[1])
         x, y, w, h = map(float, p[2:6])
         vis = float(p[8])
-        rows.setdefault(f, []).append([x, y, w, h, vis, ranges[(f, i)]])
+        rows.setdefault(f, []).append([x, y, w, h, vis, ranges[(f, i)]] + ([float(i)] if with_ids else []))
     return {f: np.asarray(r, dtype=np.float64) for f, r in rows.items()}
 
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -224,23 +225,6 @@ def feature_model(reference: Path, out: Path) -> str:
     return feat
 
 
-def read_gt_ids(seq: Path) -> dict[int, np.ndarray]:
-    """frame -> rows (x, y, w, h, visibility, range_m, id) in frame pixels."""
-    ranges = {}
-    for line in (seq / "gt" / "range.txt").read_text().splitlines():
-        if line.strip():
-            f, i, r = line.split(",")[:3]
-            ranges[(int(f), int(i))] = float(r)
-    rows: dict[int, list[list[float]]] = {}
-    for line in (seq / "gt" / "gt.txt").read_text().splitlines():
-        if not line.strip():
-            continue
-        p = line.split(",")
-        f, i = int(p[0]), int(p[1])
-        rows.setdefault(f, []).append([*map(float, p[2:6]), float(p[8]), ranges[(f, i)], float(i)])
-    return {f: np.asarray(r, dtype=np.float64) for f, r in rows.items()}
-
-
 def scene_features(sess, feat_name: str, seq: Path, cache: Path) -> np.ndarray:
     """[T, 64, GH, GW] float32 backbone features of every frame (cached)."""
     if cache.exists():
@@ -413,6 +397,7 @@ def run_stream(sess, seq_frames: list[np.ndarray], state_shape, batch_scenes: in
     """Runs scenes (lists of preprocessed [3, H, W] frames) side by side, one
     frame of each per call, states stacked; -> per scene a list of outputs."""
     out = [[] for _ in seq_frames]
+    names = [o.name for o in sess.get_outputs()]
     for g in range(0, len(seq_frames), batch_scenes):
         group = list(range(g, min(len(seq_frames), g + batch_scenes)))
         n = len(seq_frames[group[0]])
@@ -422,9 +407,7 @@ def run_stream(sess, seq_frames: list[np.ndarray], state_shape, batch_scenes: in
             feeds = {"images": x}
             if state is not None:
                 feeds["mixer_state"] = state
-            res = sess.run(None, feeds)
-            names = [o.name for o in sess.get_outputs()]
-            r = dict(zip(names, res))
+            r = dict(zip(names, sess.run(None, feeds)))
             if state is not None:
                 state = r["mixer_state_out"]
             for j, s in enumerate(group):
@@ -572,7 +555,7 @@ def main() -> int:
         for scen in td.SCENARIOS:
             seq = args.data / f"{scen}-{seed}"
             n = len(list((seq / "img1").glob("*.jpg")))
-            eval_scenes.append({"name": f"{scen}-{seed}", "scenario": scen, "gt": read_gt_ids(seq),
+            eval_scenes.append({"name": f"{scen}-{seed}", "scenario": scen, "gt": td.read_gt(seq, with_ids=True),
                                 "frames": [td.resize_exact(td.load_frame(seq, f)) for f in range(1, n + 1)],
                                 "features": scene_features(fsess, feat_name, seq,
                                                            args.data / f"{scen}-{seed}.features.npy")})
@@ -608,8 +591,6 @@ def main() -> int:
                 np.abs(a[2] - b[2]).max() for a, b in zip(streamed[0], offline)))
             r = score_stream(eval_scenes, streamed, dets_dir(variant))
             if variant == "sstc":
-                import shutil
-
                 shutil.copy(path, args.out / "detector.onnx")
                 toml = args.reference.with_suffix(".toml").read_text()
                 toml += TOML_STREAM.format(gap=args.kernel, k1=args.kernel - 1, q=Q, c=args.channels)

@@ -151,18 +151,17 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
     };
 
     let mut rows = Vec::new();
-    if spec.stream.is_some() {
-        for &b in &batches {
+    for &b in &batches {
+        if spec.stream.is_some() {
             rows.push(stateful_row(args, &runtime, &mut engine, &spec, &prepared, b).await?);
+            continue;
         }
-    }
-    for &b in batches.iter().filter(|_| spec.stream.is_none()) {
         // direct: stacked once, outside the timing, as a caller with ready batches would
         let stacked: Vec<(Vec<f32>, usize)> = prepared
             .chunks(b)
             .map(|chunk| (chunk.iter().flat_map(|(input, _)| input.iter().copied()).collect(), chunk.len()))
             .collect();
-        engine.run(&stacked[0].0, &engine.stack_states((0..stacked[0].1).map(|_| None)), stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
+        engine.run(&stacked[0].0, &[], stacked[0].1)?; // warm-up: ort sizes its buffers on the first call
         let settings = PoolSettings {
             workers: 1,
             max_batch: b,
@@ -183,7 +182,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
             let start = Instant::now();
             for (k, (input, n)) in stacked.iter().enumerate() {
                 let t = Instant::now();
-                let outputs = engine.run(input, &engine.stack_states((0..*n).map(|_| None)), *n)?;
+                let outputs = engine.run(input, &[], *n)?;
                 for j in 0..*n {
                     detector::decode::decode(&spec, &outputs, j, &prepared[k * b + j].1)?;
                 }
@@ -212,6 +211,7 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
     }
 
     let mut latency = Vec::new();
+    // a stateful model's frames come round by round, not one at a time
     let single_frames = spec.stream.is_none();
     for row in rows.iter().filter(|r| single_frames && (r.batch == *batches.last().unwrap_or(&1) || r.batch == 1)) {
         let settings = PoolSettings {
@@ -269,17 +269,16 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
     // Alternating runs of the model and the baseline, best of each: the
     // ratio is of two measurements taken side by side.
     let (mut stream_row, mut baseline_row): (Option<StreamRow>, Option<StreamRow>) = (None, None);
+    let faster = |best: &mut Option<StreamRow>, r: StreamRow| {
+        if best.as_ref().is_none_or(|b| r.fps > b.fps) {
+            *best = Some(r);
+        }
+    };
     if args.stream_frames > 0 {
         for _ in 0..args.repeats.max(1) {
-            let r = stream(args, &args.model, &pictures).await?;
-            if stream_row.as_ref().is_none_or(|best| r.fps > best.fps) {
-                stream_row = Some(r);
-            }
+            faster(&mut stream_row, stream(args, &args.model, &pictures).await?);
             if let Some(baseline) = &args.baseline_model {
-                let r = stream(args, baseline, &pictures).await?;
-                if baseline_row.as_ref().is_none_or(|best| r.fps > best.fps) {
-                    baseline_row = Some(r);
-                }
+                faster(&mut baseline_row, stream(args, baseline, &pictures).await?);
             }
         }
     }

@@ -65,12 +65,7 @@ impl Engine {
             Err(e) => return Err(e),
         };
         let fixed_batch = Self::check_io(&session, model, &spec)?;
-        let output_names = spec
-            .output_names()
-            .into_iter()
-            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.output.as_str())))
-            .map(String::from)
-            .collect();
+        let output_names = spec.read_outputs().into_iter().map(String::from).collect();
         Ok(Self { session, spec, model: model.to_path_buf(), provider, fixed_batch, output_names })
     }
 
@@ -121,26 +116,21 @@ impl Engine {
                 expected[2]
             ));
         }
-        for name in spec
-            .output_names()
-            .into_iter()
-            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.output.as_str())))
-        {
+        for name in spec.read_outputs() {
             if !session.outputs().iter().any(|o| o.name() == name) {
                 let names: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
                 return bad(format!("the contract names output `{name}`, the model has {names:?}"));
             }
         }
-        let declared: Vec<&str> = std::iter::once(spec.input.as_str())
-            .chain(spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.input.as_str())))
-            .collect();
+        let declared: Vec<&str> =
+            std::iter::once(spec.input.as_str()).chain(spec.state_tensors().map(|t| t.input.as_str())).collect();
         if let Some(extra) = session.inputs().iter().find(|i| !declared.contains(&i.name())) {
             return bad(format!(
                 "the model takes input `{}`, which the contract does not declare (a stateful model lists it in [[stream.state]])",
                 extra.name()
             ));
         }
-        for (k, t) in spec.stream.iter().flat_map(|s| s.state.iter()).enumerate() {
+        for (k, t) in spec.state_tensors().enumerate() {
             let Some(input) = session.inputs().iter().find(|i| i.name() == t.input) else {
                 let names: Vec<&str> = session.inputs().iter().map(|i| i.name()).collect();
                 return bad(format!("stream.state[{k}] names input `{}`, the model has {names:?}", t.input));
@@ -182,7 +172,7 @@ impl Engine {
     pub fn run(&mut self, input: &[f32], states: &[Vec<f32>], batch: usize) -> Result<Vec<OutputTensor>> {
         let per_image = self.spec.input_len();
         assert_eq!(input.len(), per_image * batch, "the batch buffer must hold `batch` images");
-        let state_lens = self.state_lens();
+        let state_lens: Vec<usize> = self.spec.state_tensors().map(|t| t.values()).collect();
         assert_eq!(states.len(), state_lens.len(), "one buffer per state tensor");
         for (buffer, len) in states.iter().zip(&state_lens) {
             assert_eq!(buffer.len(), len * batch, "each state buffer must hold `batch` states");
@@ -197,8 +187,8 @@ impl Engine {
                 }
                 let mut merged: Option<Vec<OutputTensor>> = None;
                 for (b, image) in input.chunks_exact(per_image).enumerate() {
-                    let one: Vec<Vec<f32>> =
-                        states.iter().zip(&state_lens).map(|(s, &len)| s[b * len..(b + 1) * len].to_vec()).collect();
+                    let one: Vec<&[f32]> =
+                        states.iter().zip(&state_lens).map(|(s, &len)| &s[b * len..(b + 1) * len]).collect();
                     let outputs = self.run_exact(image, &one, 1)?;
                     match &mut merged {
                         None => merged = Some(outputs),
@@ -212,16 +202,14 @@ impl Engine {
                 }
                 Ok(merged.unwrap_or_default())
             }
-            _ => self.run_exact(input, states, batch),
+            _ => {
+                let states: Vec<&[f32]> = states.iter().map(Vec::as_slice).collect();
+                self.run_exact(input, &states, batch)
+            }
         }
     }
 
-    /// Values per session of each state tensor (empty when stateless).
-    pub fn state_lens(&self) -> Vec<usize> {
-        self.spec.stream.iter().flat_map(|s| s.state.iter().map(|t| t.len())).collect()
-    }
-
-    fn run_exact(&mut self, input: &[f32], states: &[Vec<f32>], batch: usize) -> Result<Vec<OutputTensor>> {
+    fn run_exact(&mut self, input: &[f32], states: &[&[f32]], batch: usize) -> Result<Vec<OutputTensor>> {
         let spec = &self.spec;
         let shape = match spec.layout {
             Layout::Nchw => vec![batch, 3, spec.height, spec.width],
@@ -230,9 +218,9 @@ impl Engine {
         let tensor =
             TensorRef::from_array_view((shape, input)).map_err(|e| Error::Internal(format!("input tensor: {e}")))?;
         let mut feeds: Vec<(&str, ort::session::SessionInputValue<'_>)> = vec![(spec.input.as_str(), tensor.into())];
-        for (t, buffer) in spec.stream.iter().flat_map(|s| s.state.iter()).zip(states) {
+        for (t, &buffer) in spec.state_tensors().zip(states) {
             let shape: Vec<usize> = std::iter::once(batch).chain(t.shape.iter().copied()).collect();
-            let tensor = TensorRef::from_array_view((shape, buffer.as_slice()))
+            let tensor = TensorRef::from_array_view((shape, buffer))
                 .map_err(|e| Error::Internal(format!("state tensor `{}`: {e}", t.input)))?;
             feeds.push((t.input.as_str(), tensor.into()));
         }
@@ -264,12 +252,12 @@ impl Engine {
     pub fn stack_states<'a>(&self, previous: impl ExactSizeIterator<Item = Option<&'a StreamState>>) -> Vec<Vec<f32>> {
         let Some(stream) = &self.spec.stream else { return Vec::new() };
         let batch = previous.len();
-        let mut buffers: Vec<Vec<f32>> = stream.state.iter().map(|t| Vec::with_capacity(t.len() * batch)).collect();
+        let mut buffers: Vec<Vec<f32>> = stream.state.iter().map(|t| Vec::with_capacity(t.values() * batch)).collect();
         for state in previous {
             for (k, (t, buffer)) in stream.state.iter().zip(&mut buffers).enumerate() {
                 match state {
                     Some(s) => buffer.extend_from_slice(&s.tensors[k]),
-                    None => buffer.resize(buffer.len() + t.len(), t.initial),
+                    None => buffer.resize(buffer.len() + t.values(), t.initial),
                 }
             }
         }
@@ -287,7 +275,7 @@ impl Engine {
                     .iter()
                     .find(|o| o.name == t.output)
                     .ok_or_else(|| Error::Internal(format!("no state output `{}`", t.output)))?;
-                let len = t.len();
+                let len = t.values();
                 if out.data.len() < (b + 1) * len || out.shape.iter().skip(1).product::<usize>() != len {
                     return Err(Error::Internal(format!(
                         "state output `{}` has shape {:?}; the contract says [B, {:?}]",

@@ -110,12 +110,8 @@ pub const MAX_STATE_VALUES: usize = 16 << 20;
 
 impl StateTensor {
     /// Values per session.
-    pub fn len(&self) -> usize {
+    pub fn values(&self) -> usize {
         self.shape.iter().product()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 }
 
@@ -157,7 +153,7 @@ impl StreamSpec {
 
     /// Values per session, all state tensors together.
     pub fn values(&self) -> usize {
-        self.state.iter().map(StateTensor::len).sum()
+        self.state.iter().map(StateTensor::values).sum()
     }
 }
 
@@ -318,6 +314,19 @@ impl ModelSpec {
                 names
             }
         }
+    }
+
+    /// A stateful model's state tensors, in the contract's order (none for
+    /// a stateless model).
+    pub fn state_tensors(&self) -> impl Iterator<Item = &StateTensor> {
+        self.stream.iter().flat_map(|s| s.state.iter())
+    }
+
+    /// Every output the engine reads: the decoder's, then the new states.
+    pub fn read_outputs(&self) -> Vec<&str> {
+        let mut names = self.output_names();
+        names.extend(self.state_tensors().map(|t| t.output.as_str()));
+        names
     }
 
     /// Values in one image's input tensor.

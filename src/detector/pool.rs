@@ -248,11 +248,6 @@ impl DetectorPool {
         &self.settings
     }
 
-    /// Whether the model carries state from frame to frame.
-    pub fn is_stateful(&self) -> bool {
-        self.spec.stream.is_some()
-    }
-
     /// Decodes, preprocesses (off the async threads) and detects one frame
     /// of `frame_size` pixels; `step` places it in its sequence for a
     /// stateful model (`None` there: a sequence of its own, from the start).

@@ -44,14 +44,7 @@ impl StreamSpec {
     /// under another model does not).
     pub fn fits(&self, state: &StreamState) -> bool {
         state.tensors.len() == self.state.len()
-            && state.tensors.iter().zip(&self.state).all(|(t, s)| t.len() == s.len())
-    }
-}
-
-impl StreamState {
-    /// Heap bytes held.
-    pub fn bytes(&self) -> usize {
-        self.tensors.iter().map(|t| t.len() * size_of::<f32>()).sum()
+            && state.tensors.iter().zip(&self.state).all(|(t, s)| t.len() == s.values())
     }
 }
 

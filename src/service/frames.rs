@@ -9,7 +9,7 @@ use super::sessions::{Session, SessionManager, SessionState};
 use crate::detector::ImageInput;
 use crate::map::{CameraInMap, Pose};
 use crate::session::InputKind;
-use crate::store::{Checkpoint, Durability};
+use crate::store::Durability;
 use crate::tracker::{Detection, StepOutput};
 use crate::{Error, Result};
 use std::sync::Arc;
@@ -235,32 +235,20 @@ impl SessionManager {
         let tracker_us = elapsed.as_micros() as u64;
         state.last_tracker_us = tracker_us;
         state.frames += 1;
-        let sync_seq = self.persist(session, &mut state, &step, tracker_us);
+        let sync_seq = self.persist(session, &mut state, &step);
         Ok(FrameResult { step, tracker_us, server_us: 0, replayed: false, sync_seq, detector: None, pose: frame.pose })
     }
 
     /// The history row of a stepped frame and, every `checkpoint_every`
     /// frames, a checkpoint. Returns the row's sequence number when the
     /// answer must wait for it (`durability = "sync"`).
-    fn persist(
-        &self,
-        session: &Session,
-        state: &mut SessionState,
-        step: &Arc<StepOutput>,
-        tracker_us: u64,
-    ) -> Option<u64> {
+    fn persist(&self, session: &Session, state: &mut SessionState, step: &Arc<StepOutput>) -> Option<u64> {
         let (Some(store), Some(lease)) = (&self.store, &session.lease) else { return None };
         let seq = store.record_frame(lease, step.clone());
         state.since_checkpoint += 1;
         if state.since_checkpoint >= store.settings().checkpoint_every {
             state.since_checkpoint = 0;
-            match Checkpoint::encode(
-                &state.tracker,
-                state.frames,
-                tracker_us,
-                state.camera.as_ref(),
-                state.detector_state.as_deref(),
-            ) {
+            match state.checkpoint() {
                 Ok(encoded) => store.checkpoint(lease, step.frame, Some(encoded), "periodic", None),
                 Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
             }

@@ -58,6 +58,20 @@ pub(super) struct SessionState {
     pub(super) detector_state: Option<Arc<StreamState>>,
 }
 
+impl SessionState {
+    /// The stored form of this session at its last frame: tracker,
+    /// counters, camera and detector state, all at one frame.
+    pub(super) fn checkpoint(&self) -> Result<String> {
+        Checkpoint::encode(
+            &self.tracker,
+            self.frames,
+            self.last_tracker_us,
+            self.camera.as_ref(),
+            self.detector_state.as_deref(),
+        )
+    }
+}
+
 /// Frames per second over windows of about two seconds, for listings.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct RateMeter {
@@ -638,18 +652,10 @@ impl SessionManager {
             return;
         }
         match state.tracker.last_frame() {
-            Some(frame) => {
-                match Checkpoint::encode(
-                    &state.tracker,
-                    state.frames,
-                    state.last_tracker_us,
-                    state.camera.as_ref(),
-                    state.detector_state.as_deref(),
-                ) {
-                    Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
-                    Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
-                }
-            }
+            Some(frame) => match state.checkpoint() {
+                Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
+                Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
+            },
             None => store.checkpoint(lease, 0, None, reason, Some(release)),
         }
     }

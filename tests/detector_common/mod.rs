@@ -34,6 +34,20 @@ pub fn runtime() -> detector::Runtime {
     ort_runtime::load(None, detector::Provider::Cpu).expect("the runtime loads")
 }
 
+/// An in-process service on loopback ports detecting with `model` on one
+/// ONNX Runtime thread (the runtime set up first); tests set the batching.
+pub fn service_config(model: PathBuf) -> cylindtrack::service::config::ServiceConfig {
+    setup("setup_ort.sh");
+    let mut c = cylindtrack::service::config::ServiceConfig {
+        grpc_addr: "127.0.0.1:0".into(),
+        http_addr: "127.0.0.1:0".into(),
+        ..Default::default()
+    };
+    c.detector.model = Some(model);
+    c.detector.threads = 1;
+    c
+}
+
 /// The reference's synthetic models, made once per test binary.
 pub fn models() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();

@@ -184,14 +184,27 @@ pub struct Stream {
 
 impl Stream {
     pub async fn open(c: &mut TrackingServiceClient<Channel>, id: &str) -> Result<Stream, tonic::Status> {
+        Self::open_with(c, open_msg(id)).await
+    }
+
+    /// A stream opened with this session request.
+    pub async fn open_with(
+        c: &mut TrackingServiceClient<Channel>,
+        open: pb::SessionOpen,
+    ) -> Result<Stream, tonic::Status> {
         let (tx, rx) = mpsc::channel(16);
-        tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open_msg(id))) }).await.unwrap();
+        tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.unwrap();
         let rx = c.track(ReceiverStream::new(rx)).await?.into_inner();
         Ok(Stream { tx, rx })
     }
 
     pub async fn frame(&mut self, f: u64) -> Result<pb::TrackResponse, tonic::Status> {
-        self.tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame_msg(f))) }).await.unwrap();
+        self.send(frame_msg(f)).await
+    }
+
+    /// Sends one frame and waits for its response.
+    pub async fn send(&mut self, frame: pb::Frame) -> Result<pb::TrackResponse, tonic::Status> {
+        self.tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) }).await.unwrap();
         self.rx.message().await.map(|m| m.expect("a response per frame"))
     }
 }
