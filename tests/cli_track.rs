@@ -69,7 +69,7 @@ fn malformed_input_fails_with_file_and_line_and_writes_nothing() {
     assert!(!result.status.success());
     let stderr = String::from_utf8_lossy(&result.stderr);
     assert!(stderr.contains("det.txt:2") && stderr.contains("detections[0].w"), "{stderr}");
-    assert!(!out.exists(), "no partial output");
+    assert_eq!(files_in(dir.path()), ["det.txt"], "no partial output, no temporary file");
 
     for args in [vec!["--preset", "nope"], vec!["--set", "lambda_q=1"], vec!["--set", "tau_low=0.9"]] {
         let result = cylindtrack()
@@ -107,6 +107,13 @@ fn directory_mode_tracks_every_sequence_with_its_seqinfo_and_ego() {
         let text = std::fs::read_to_string(out.join(format!("{seq}.txt"))).unwrap();
         assert_eq!(text.lines().count(), 90);
     }
+}
+
+fn files_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    names
 }
 
 fn track(det: &Path, out: &Path) -> std::process::Output {
@@ -152,5 +159,5 @@ fn a_bad_line_late_in_a_file_is_the_error_even_after_frames_were_tracked() {
     assert_eq!(run.status.code(), Some(2));
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(err.contains("det.txt:91") && err.contains("h"), "{err}");
-    assert!(!out.exists(), "nothing is written");
+    assert_eq!(files_in(dir.path()), ["det.txt"], "nothing is written, no temporary file is left");
 }

@@ -9,6 +9,11 @@ three passes in one process), and the official ByteTrack (``tools/bytetrack_pari
 the PyPI package patched to the official semantics) as a whole process on the same
 file. The goal: ``track`` within 1.5x of its steps.
 
+The machine's speed drifts (a shared VM): the process and the steps are timed in
+``--rounds`` alternating rounds and each keeps its best. Two floors are timed the
+same way, for reading the figures: a process that does nothing (``/bin/true``)
+and ``cylindtrack --version`` (loading the binary, no work).
+
 Usage (after ``make build`` and ``tools/setup_venv.sh``):
 
     .venv/bin/python tools/bench_offline.py [--objects 20,100,500] [--repeats 5]
@@ -42,6 +47,7 @@ def main():
     p.add_argument("--objects", default="20,100,500")
     p.add_argument("--frames", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds of process and steps")
     p.add_argument("--no-bytetrack", action="store_true", help="skip the official ByteTrack process")
     p.add_argument("--preset", default="cylindtrack", help="the preset both `track` and `bench speed` run")
     args = p.parse_args()
@@ -51,15 +57,17 @@ def main():
             out = os.path.join(work, f"tracks{n}.txt")
             subprocess.run([args.bin, "bench", "scene", "--objects", str(n), "--frames", str(args.frames), "--out", scene],
                            check=True, capture_output=True)
-            track_s = best_process_seconds(
-                [args.bin, "track", "--preset", args.preset, "--detections", scene, "--width", "3840", "--height", "1920",
-                 "--out", out],
-                args.repeats)
-            speed = json.loads(subprocess.run(
-                [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames", str(args.frames),
-                 "--repeats", "3"],
-                check=True, capture_output=True, text=True).stdout)
-            steps_s = speed["us_per_frame"] * args.frames / 1e6
+            track_cmd = [args.bin, "track", "--preset", args.preset, "--detections", scene, "--width", "3840",
+                         "--height", "1920", "--out", out]
+            speed_cmd = [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames",
+                         str(args.frames), "--repeats", "3"]
+            track_s = steps_s = float("inf")
+            for _ in range(args.rounds):
+                track_s = min(track_s, best_process_seconds(track_cmd, args.repeats))
+                speed = json.loads(subprocess.run(speed_cmd, check=True, capture_output=True, text=True).stdout)
+                steps_s = min(steps_s, speed["us_per_frame"] * args.frames / 1e6)
+            empty_s = best_process_seconds(["/bin/true"], 3 * args.repeats)
+            start_s = best_process_seconds([args.bin, "--version"], 3 * args.repeats)
             row = {
                 "preset": args.preset,
                 "objects": n,
@@ -67,6 +75,8 @@ def main():
                 "track_process_seconds": round(track_s, 4),
                 "tracker_steps_seconds": round(steps_s, 4),
                 "process_over_steps": round(track_s / steps_s, 2),
+                "empty_process_seconds": round(empty_s, 4),
+                "version_process_seconds": round(start_s, 4),
             }
             if not args.no_bytetrack:
                 ref_out = os.path.join(work, f"ref{n}.txt")

@@ -2,11 +2,12 @@
 
 use crate::geometry::ErpFrame;
 use crate::io::{self, FrameDetections};
-use crate::tracker::{StepOutput, Tracker, TrackerConfig};
+use crate::tracker::{Detection, StepOutput, Tracker, TrackerConfig};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::SyncSender;
 
 /// What `track` needs beyond the file paths.
 #[derive(Debug, Clone)]
@@ -27,10 +28,68 @@ impl TrackOptions {
     }
 }
 
+/// Rows in one message between `track`'s threads (frames are sent in runs
+/// of about this many detections or tracks): one message per frame woke a
+/// sleeping thread per frame, and at 20 objects the wake-ups cost about a
+/// tenth of the run (docs/benchmarks.md, offline tracking).
+const ROWS_PER_MESSAGE: usize = 512;
+
+/// Items sent to another thread in batches of about [`ROWS_PER_MESSAGE`]
+/// rows. The first batches are smaller, so that the receiver starts soon:
+/// the tracker waits for the first frames, and the whole run waits for the
+/// formatter's last batch.
+struct Batches<T> {
+    sender: SyncSender<Vec<T>>,
+    pending: Vec<T>,
+    rows: usize,
+    limit: usize,
+}
+
+impl<T> Batches<T> {
+    fn new(sender: SyncSender<Vec<T>>) -> Self {
+        Self { sender, pending: Vec::new(), rows: 0, limit: 32 }
+    }
+
+    /// Queues `item` of `rows` rows; false once the receiver has gone.
+    fn push(&mut self, item: T, rows: usize) -> bool {
+        self.pending.push(item);
+        // An empty frame still counts: a long gap is sent in pieces too.
+        self.rows += rows.max(1);
+        self.rows < self.limit || self.flush()
+    }
+
+    fn flush(&mut self) -> bool {
+        self.rows = 0;
+        self.limit = (2 * self.limit).min(ROWS_PER_MESSAGE);
+        self.pending.is_empty() || self.sender.send(std::mem::take(&mut self.pending)).is_ok()
+    }
+}
+
+/// Where the formatter puts the rows: the output file as they come
+/// (single-file mode), or memory (directory mode, where nothing is written
+/// until every sequence has been tracked).
+pub trait RowSink: Send {
+    fn write_rows(&mut self, rows: &[u8]) -> Result<()>;
+}
+
+impl RowSink for Vec<u8> {
+    fn write_rows(&mut self, rows: &[u8]) -> Result<()> {
+        self.extend_from_slice(rows);
+        Ok(())
+    }
+}
+
+impl RowSink for io::AtomicFile {
+    fn write_rows(&mut self, rows: &[u8]) -> Result<()> {
+        self.write_all(rows)
+    }
+}
+
 /// Runs every frame from 1 (or the first frame, if earlier) to the last
-/// frame, empty frames included, as ByteTrack's evaluation does, and returns
-/// the MOTChallenge text.
-pub fn track_sequence(
+/// frame, empty frames included, as ByteTrack's evaluation does, and writes
+/// the MOTChallenge rows to `sink`.
+#[allow(clippy::too_many_arguments)]
+pub fn track_sequence<S: RowSink>(
     config: TrackerConfig,
     frame: ErpFrame,
     fps: f64,
@@ -38,46 +97,74 @@ pub fn track_sequence(
     ego: &BTreeMap<u64, f64>,
     length: Option<u64>,
     progress: &ProgressBar,
-) -> Result<String> {
+    sink: S,
+) -> Result<S> {
     let mut tracker = Tracker::new(config, frame, fps)?;
     let first = detections.keys().next().copied().unwrap_or(1).min(1);
     let last = detections.keys().next_back().copied().unwrap_or(0).max(length.unwrap_or(0));
     progress.set_length(last.saturating_sub(first) + 1);
-    let capacity = io::tracks_text_capacity(detections.values().map(Vec::len).sum());
     // The text is written on a thread of its own while the tracker steps:
     // formatting costs about half as much as the steps (docs/benchmarks.md,
     // offline tracking), and the frames' outputs are independent.
     std::thread::scope(|scope| {
-        let (outputs, formatter) = spawn_formatter(scope, capacity);
+        let (mut outputs, formatter) = spawn_formatter(scope, sink);
         let empty = Vec::new();
-        let stepped = (first..=last).try_for_each(|f| {
-            let dets = detections.get(&f).unwrap_or(&empty);
-            let step = tracker.step(f, dets, ego.get(&f).copied())?;
-            progress.inc(1);
-            outputs.send(step).expect("the formatter runs until the last output");
-            Ok::<(), Error>(())
-        });
+        let stepped = step_frames(
+            &mut tracker,
+            first..=last,
+            |f| detections.get(&f).unwrap_or(&empty),
+            ego,
+            progress,
+            &mut outputs,
+        );
+        outputs.flush();
         drop(outputs);
-        let text = formatter.join().expect("formatting does not panic");
-        stepped.map(|()| text)
+        let written = formatter.join().expect("formatting does not panic");
+        stepped.and(written)
     })
 }
 
-/// A thread that writes each step's rows as they come; the text is the
-/// thread's result once the sender is dropped.
-fn spawn_formatter<'scope>(
-    scope: &'scope std::thread::Scope<'scope, '_>,
-    capacity: usize,
-) -> (std::sync::mpsc::SyncSender<StepOutput>, std::thread::ScopedJoinHandle<'scope, String>) {
-    let (outputs, inbox) = std::sync::mpsc::sync_channel::<StepOutput>(256);
-    let formatter = scope.spawn(move || {
-        let mut out = String::with_capacity(capacity);
-        for step in inbox {
-            io::format_tracks(&mut out, &step);
+/// Steps `frames` in order and queues each output for the formatter; false
+/// when the formatter has stopped (its sink failed, and its error is the one
+/// to report), which ends the steps.
+fn step_frames<'d>(
+    tracker: &mut Tracker,
+    frames: std::ops::RangeInclusive<u64>,
+    detections: impl Fn(u64) -> &'d Vec<Detection>,
+    ego: &BTreeMap<u64, f64>,
+    progress: &ProgressBar,
+    outputs: &mut Batches<StepOutput>,
+) -> Result<bool> {
+    for f in frames {
+        let step = tracker.step(f, detections(f), ego.get(&f).copied())?;
+        progress.inc(1);
+        let rows = step.tracks.len();
+        if !outputs.push(step, rows) {
+            return Ok(false);
         }
-        out
+    }
+    Ok(true)
+}
+
+/// A thread that writes each step's rows to `sink` as they come; the sink
+/// is the thread's result once the sender is dropped.
+fn spawn_formatter<'scope, S: RowSink + 'scope>(
+    scope: &'scope std::thread::Scope<'scope, '_>,
+    mut sink: S,
+) -> (Batches<StepOutput>, std::thread::ScopedJoinHandle<'scope, Result<S>>) {
+    let (outputs, inbox) = std::sync::mpsc::sync_channel::<Vec<StepOutput>>(16);
+    let formatter = scope.spawn(move || {
+        let mut rows = Vec::with_capacity(io::tracks_text_capacity(2 * ROWS_PER_MESSAGE));
+        for batch in inbox {
+            rows.clear();
+            for step in &batch {
+                io::write_tracks(&mut rows, step);
+            }
+            sink.write_rows(&rows)?;
+        }
+        Ok(sink)
     });
-    (outputs, formatter)
+    (Batches::new(outputs), formatter)
 }
 
 fn progress_bar(label: String) -> ProgressBar {
@@ -98,27 +185,29 @@ pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOpt
     let input = io::read_text(detections)?;
     let ego = ego.map(io::read_ego).transpose()?.unwrap_or_default();
     let bar = progress_bar(detections.display().to_string());
-    let text = match track_streamed(config.clone(), frame, options.fps, &input, detections, &ego, &bar)? {
-        Some(text) => text,
+    let file = match track_streamed(config.clone(), frame, options.fps, &input, detections, &ego, &bar, out)? {
+        Some(file) => file,
         // Frames out of order: the whole file as a map, then the steps.
         None => {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             let dets = io::parse_detections_parallel(&input, detections, &frame, cores)?;
-            track_sequence(config, frame, options.fps, &dets, &ego, None, &bar)?
+            track_sequence(config, frame, options.fps, &dets, &ego, None, &bar, io::AtomicFile::create(out)?)?
         }
     };
     bar.finish_and_clear();
-    io::write_atomically(out, &text)?;
+    file.commit()?;
     Ok(vec![out.to_path_buf()])
 }
 
 /// [`track_sequence`] while the file is still being read: one thread parses
-/// and hands each frame over as soon as the next one starts, the tracker
-/// steps, and a third formats (reading costs about three quarters of the
-/// steps at 100 objects, docs/benchmarks.md, offline tracking). `None` when
-/// the file's frames are not in increasing order, which only a read of the
-/// whole file can group. A bad line is reported as the sequential read
-/// reports it, ahead of any error the steps before it met.
+/// and hands the frames over in runs as it goes, the tracker steps, and a
+/// third formats and writes to `out`'s temporary file (reading costs about
+/// three quarters of the steps at 100 objects, docs/benchmarks.md, offline
+/// tracking). `None` when the file's frames are not in increasing order,
+/// which only a read of the whole file can group. A bad line is reported as
+/// the sequential read reports it, ahead of any error the steps before it
+/// met.
+#[allow(clippy::too_many_arguments)]
 fn track_streamed(
     config: TrackerConfig,
     frame: ErpFrame,
@@ -127,37 +216,47 @@ fn track_streamed(
     path: &Path,
     ego: &BTreeMap<u64, f64>,
     progress: &ProgressBar,
-) -> Result<Option<String>> {
+    out: &Path,
+) -> Result<Option<io::AtomicFile>> {
     let mut tracker = Tracker::new(config, frame, fps)?;
     progress.set_length(io::last_frame_hint(text).unwrap_or(0));
-    let capacity = io::tracks_text_capacity(text.len() / io::DETECTION_ROW_BYTES_HINT);
+    let file = io::AtomicFile::create(out)?;
     std::thread::scope(|scope| {
-        let (runs, parsed) = std::sync::mpsc::sync_channel::<io::FrameRun>(64);
-        let parser = scope.spawn(move || io::stream_detections(text, path, &frame, |run| runs.send(run).is_ok()));
-        let (outputs, formatter) = spawn_formatter(scope, capacity);
+        let (runs, parsed) = std::sync::mpsc::sync_channel::<Vec<io::FrameRun>>(16);
+        let parser = scope.spawn(move || {
+            let mut runs = Batches::new(runs);
+            let read = io::stream_detections(text, path, &frame, |run| {
+                let rows = run.1.len();
+                runs.push(run, rows)
+            });
+            if runs.flush() { read } else { Ok(io::Streamed::Unordered) }
+        });
+        let (mut outputs, formatter) = spawn_formatter(scope, file);
         let mut next: Option<u64> = None;
-        let mut stepped: Result<()> = Ok(());
+        let mut stepped: Result<bool> = Ok(true);
         let empty = Vec::new();
-        for (f, dets) in parsed {
-            if stepped.is_err() {
+        for (f, dets) in parsed.iter().flatten() {
+            if !matches!(stepped, Ok(true)) {
                 // Keep reading: a bad line later in the file is the error.
                 continue;
             }
             let first = next.unwrap_or(f.min(1));
-            stepped = (first..=f).try_for_each(|g| {
-                let frame_dets = if g == f { &dets } else { &empty };
-                let step = tracker.step(g, frame_dets, ego.get(&g).copied())?;
-                progress.inc(1);
-                outputs.send(step).expect("the formatter runs until the last output");
-                Ok(())
-            });
+            stepped = step_frames(
+                &mut tracker,
+                first..=f,
+                |g| if g == f { &dets } else { &empty },
+                ego,
+                progress,
+                &mut outputs,
+            );
             next = Some(f + 1);
         }
+        outputs.flush();
         drop(outputs);
-        let text = formatter.join().expect("formatting does not panic");
+        let written = formatter.join().expect("formatting does not panic");
         match parser.join().expect("the parser does not panic")? {
             io::Streamed::Unordered => Ok(None),
-            io::Streamed::Whole => stepped.map(|()| Some(text)),
+            io::Streamed::Whole => stepped.and(written).map(Some),
         }
     })
 }
@@ -177,7 +276,7 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option
     // all, and the first error in sequence order is the one reported, as a
     // run on one core would.
     let bars = indicatif::MultiProgress::new();
-    let track_one = |seq: &PathBuf| -> Result<(PathBuf, String)> {
+    let track_one = |seq: &PathBuf| -> Result<(PathBuf, Vec<u8>)> {
         let info = io::read_seqinfo(&seq.join("seqinfo.ini"))?;
         let frame = ErpFrame::new(info.width, info.height)?;
         let dets = io::read_detections(&seq.join("det").join("det.txt"), &frame)?;
@@ -185,7 +284,7 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option
         let ego = if ego_path.is_file() { io::read_ego(&ego_path)? } else { BTreeMap::new() };
         let name = seq.file_name().expect("read_dir entries have names").to_string_lossy().into_owned();
         let bar = bars.add(progress_bar(name.clone()));
-        let text = track_sequence(config.clone(), frame, info.fps, &dets, &ego, info.length, &bar)?;
+        let text = track_sequence(config.clone(), frame, info.fps, &dets, &ego, info.length, &bar, Vec::new())?;
         bar.finish_and_clear();
         Ok((out_dir.join(format!("{name}.txt")), text))
     };
@@ -197,4 +296,68 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option
         io::write_atomically(path, text)?;
     }
     Ok(results.into_iter().map(|(p, _)| p).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rows a plain loop over the frames writes: every frame from 1 to
+    /// the last, stepped in order and formatted in order.
+    fn plain_loop(config: TrackerConfig, frame: ErpFrame, detections: &FrameDetections, last: u64) -> Vec<u8> {
+        let mut tracker = Tracker::new(config, frame, 30.0).unwrap();
+        let empty = Vec::new();
+        let mut rows = Vec::new();
+        for f in 1..=last {
+            io::write_tracks(&mut rows, &tracker.step(f, detections.get(&f).unwrap_or(&empty), None).unwrap());
+        }
+        rows
+    }
+
+    /// Several thousand rows, with empty frames and a long gap, so that the
+    /// runs and outputs cross many growing batches: the threaded runs (the
+    /// map, and the file read while it is tracked) write the plain loop's
+    /// bytes, and a run that is refused leaves no file behind.
+    #[test]
+    fn the_threaded_runs_write_what_a_plain_loop_writes() {
+        let scene = crate::sim::bench_scene(40, 400, 3);
+        let mut text = String::new();
+        for (k, line) in scene.to_mot().lines().enumerate() {
+            let frame: u64 = line.split(',').next().unwrap().parse().unwrap();
+            // Frames 100-179 are empty and every 7th frame keeps only a
+            // row now and then.
+            if !(100..180).contains(&frame) && (frame % 7 != 0 || k % 97 == 0) {
+                text.push_str(line);
+                text.push('\n');
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let det = dir.path().join("det.txt");
+        std::fs::write(&det, &text).unwrap();
+        let frame = scene.frame;
+        let config = TrackerConfig::named("cylindtrack").unwrap();
+        let detections = io::parse_detections(&text, &det, &frame).unwrap();
+        let last = *detections.keys().next_back().unwrap();
+        let want = plain_loop(config.clone(), frame, &detections, last);
+        assert!(want.len() > 100_000);
+
+        let bar = ProgressBar::hidden();
+        let in_memory =
+            track_sequence(config.clone(), frame, 30.0, &detections, &BTreeMap::new(), None, &bar, Vec::new());
+        assert!(in_memory.unwrap() == want, "the map's run");
+
+        let out = dir.path().join("tracks.txt");
+        let file = track_streamed(config.clone(), frame, 30.0, &text, &det, &BTreeMap::new(), &bar, &out).unwrap();
+        file.expect("frames in order").commit().unwrap();
+        assert!(std::fs::read(&out).unwrap() == want, "the streamed run");
+
+        // A bad score on the last line: an error, and neither the file nor
+        // its temporary is left.
+        std::fs::remove_file(&out).unwrap();
+        let bad = format!("{text}{last},-1,1,1,10,10,high\n");
+        let refused = track_streamed(config, frame, 30.0, &bad, &det, &BTreeMap::new(), &bar, &out);
+        assert!(refused.unwrap_err().to_string().contains("score"));
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left, vec![std::ffi::OsString::from("det.txt")]);
+    }
 }

@@ -30,6 +30,7 @@ impl Row {
         Self { bytes: [0; 128], len: 0 }
     }
 
+    #[inline]
     pub fn clear(&mut self) {
         self.len = 0;
     }
@@ -37,6 +38,7 @@ impl Row {
     /// Appends `text`; false (and nothing appended) when it does not fit.
     /// Byte by byte: the texts are a few bytes, where a `memcpy` call costs
     /// more than the copy.
+    #[inline]
     pub fn text(&mut self, text: &str) -> bool {
         let end = self.len + text.len();
         if end > self.bytes.len() {
@@ -50,31 +52,33 @@ impl Row {
     }
 
     /// Appends `v` in decimal with at least `min_digits` digits (zeros in
-    /// front), written in place from its last digit.
-    pub fn digits(&mut self, mut v: u64, min_digits: usize) -> bool {
-        let count = v.checked_ilog10().map_or(1, |l| l as usize + 1).max(min_digits);
-        let end = self.len + count;
+    /// front).
+    #[inline]
+    pub fn digits(&mut self, v: u64, min_digits: usize) -> bool {
+        let end = self.len + decimal_digits(v).max(min_digits);
         if end > self.bytes.len() {
             return false;
         }
-        for slot in self.bytes[self.len..end].iter_mut().rev() {
-            *slot = b'0' + (v % 10) as u8;
-            v /= 10;
-        }
+        write_backwards(&mut self.bytes[self.len..end], v);
         self.len = end;
         true
     }
 
+    #[inline]
     pub fn integer(&mut self, v: u64) -> bool {
         self.digits(v, 1)
     }
 
-    /// Appends `v` as `{:.decimals$}` would; false when `v` needs std's
+    /// Appends `v` as `{:.DECIMALS$}` would; false when `v` needs std's
     /// exact algorithm (near a rounding boundary, too large, not finite) or
-    /// does not fit, and then the row is left as it was.
-    pub fn fixed(&mut self, v: f64, decimals: usize) -> bool {
-        debug_assert!(decimals <= 9);
-        let scale = POWERS[decimals];
+    /// does not fit, and then the row is left as it was. The number of
+    /// decimals is a constant so that the scale's divisions are
+    /// multiplications, and the sign, the whole part, the point and the
+    /// decimals are placed with one length check.
+    #[inline]
+    pub fn fixed<const DECIMALS: usize>(&mut self, v: f64) -> bool {
+        const { assert!(DECIMALS <= 9) };
+        let scale = POWERS_U64[DECIMALS];
         let scaled = v * scale as f64;
         // |scaled| < 2^31: the product's error is below 2^-22 absolute, far
         // inside the margin kept from the halfway point. NaN and the
@@ -92,16 +96,29 @@ impl Row {
         if (fraction - 0.5).abs() < 1e-4 {
             return false;
         }
-        let start = self.len;
         let rounded = whole + u64::from(fraction > 0.5);
-        let mut ok = (!v.is_sign_negative() || self.text("-")) && self.digits(rounded / scale, 1);
-        if ok && decimals > 0 {
-            ok = self.text(".") && self.digits(rounded % scale, decimals);
+        let (units, decimals) = (rounded / scale, rounded % scale);
+        let sign = usize::from(v.is_sign_negative());
+        let point = self.len + sign + decimal_digits(units);
+        let end = if DECIMALS > 0 { point + 1 + DECIMALS } else { point };
+        if end > self.bytes.len() {
+            return false;
         }
-        if !ok {
-            self.len = start;
+        if sign == 1 {
+            self.bytes[self.len] = b'-';
         }
-        ok
+        write_backwards(&mut self.bytes[self.len + sign..point], units);
+        if DECIMALS > 0 {
+            self.bytes[point] = b'.';
+            write_backwards(&mut self.bytes[point + 1..end], decimals);
+        }
+        self.len = end;
+        true
+    }
+
+    #[inline]
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.bytes[..self.len]
     }
 
     pub fn as_str(&self) -> &str {
@@ -109,7 +126,59 @@ impl Row {
     }
 }
 
-const POWERS: [u64; 10] = [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000, 1_000_000_000];
+/// "00" to "99", each two ASCII bytes.
+const DIGIT_PAIRS: [u8; 200] = {
+    let mut pairs = [0u8; 200];
+    let mut k = 0;
+    while k < 100 {
+        pairs[2 * k] = b'0' + (k / 10) as u8;
+        pairs[2 * k + 1] = b'0' + (k % 10) as u8;
+        k += 1;
+    }
+    pairs
+};
+
+/// How many decimal digits `v` has (1 for 0), counted up from one digit:
+/// the numbers of a track row have a few digits, where this is cheaper
+/// than `ilog10` (which was a third of writing the digits).
+#[inline]
+fn decimal_digits(v: u64) -> usize {
+    let mut count = 1;
+    while count < POWERS_U64.len() && v >= POWERS_U64[count] {
+        count += 1;
+    }
+    count
+}
+
+/// 10^0 to 10^19, every power of ten a `u64` holds.
+const POWERS_U64: [u64; 20] = {
+    let mut powers = [1u64; 20];
+    let mut k = 1;
+    while k < 20 {
+        powers[k] = powers[k - 1] * 10;
+        k += 1;
+    }
+    powers
+};
+
+/// `v`'s last `slot.len()` decimal digits into `slot`, zeros in front, from
+/// the last digit two at a time (one division per pair, half the divisions
+/// of a digit-by-digit loop), byte by byte: two bytes, where a `memcpy` call
+/// costs more than the copy.
+#[inline]
+fn write_backwards(slot: &mut [u8], mut v: u64) {
+    let mut at = slot.len();
+    while at >= 2 {
+        let pair = (v % 100) as usize * 2;
+        v /= 100;
+        at -= 2;
+        slot[at] = DIGIT_PAIRS[pair];
+        slot[at + 1] = DIGIT_PAIRS[pair + 1];
+    }
+    if at == 1 {
+        slot[0] = b'0' + (v % 10) as u8;
+    }
+}
 
 #[cfg(test)]
 mod tests {
@@ -120,8 +189,35 @@ mod tests {
     /// `io::format_tracks` falls back), are std's.
     fn check(v: f64, decimals: usize) {
         let mut row = Row::new();
-        let fast = if row.fixed(v, decimals) { row.as_str().to_string() } else { format!("{v:.decimals$}") };
+        let taken = match decimals {
+            0 => row.fixed::<0>(v),
+            2 => row.fixed::<2>(v),
+            4 => row.fixed::<4>(v),
+            _ => unreachable!("the decimals the tests use"),
+        };
+        let fast = if taken { row.as_str().to_string() } else { format!("{v:.decimals$}") };
         assert_eq!(fast, format!("{v:.decimals$}"), "{v:e} with {decimals} decimals");
+    }
+
+    /// Every digit count and zero padding, against std's integer text.
+    #[test]
+    fn digits_are_std_digits() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut values: Vec<u64> = (0..=20)
+            .flat_map(|e| {
+                let p = 10u64.checked_pow(e).unwrap_or(u64::MAX);
+                [p.saturating_sub(1), p, p.saturating_add(1)]
+            })
+            .collect();
+        values.extend((0..100_000).map(|_| rng.random::<u64>() >> rng.random_range(0..64)));
+        values.push(u64::MAX);
+        for v in values {
+            for min_digits in [1, 2, 4, 9] {
+                let mut row = Row::new();
+                assert!(row.digits(v, min_digits));
+                assert_eq!(row.as_str(), format!("{v:0min_digits$}"));
+            }
+        }
     }
 
     #[test]
@@ -129,7 +225,7 @@ mod tests {
         // A test that the fallback is rare, so the equality tests above
         // exercise the row's own digits and not std against itself.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let taken = (0..10_000).filter(|_| Row::new().fixed(rng.random_range(-4000.0..4000.0), 2)).count();
+        let taken = (0..10_000).filter(|_| Row::new().fixed::<2>(rng.random_range(-4000.0..4000.0))).count();
         assert!(taken > 9_900, "{taken}");
     }
 

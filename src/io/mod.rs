@@ -5,7 +5,6 @@ use crate::geometry::{BBox, ErpFrame};
 use crate::tracker::{Detection, StepOutput};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// Detections grouped by frame index.
@@ -33,8 +32,7 @@ pub fn parse_detections(text: &str, path: &Path, frame: &ErpFrame) -> Result<Fra
     // gathered here and go into the map when the frame changes, sized like
     // the frame before (a frame that comes back later is continued).
     let mut current: Option<(u64, Vec<Detection>)> = None;
-    each_record(text, |line, cols| {
-        let (f, det) = detection_row(path, line, cols)?;
+    each_detection(text, path, |line, f, det| {
         if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
             let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
             if let Some((cf, list)) = current.take() {
@@ -54,6 +52,24 @@ pub fn parse_detections(text: &str, path: &Path, frame: &ErpFrame) -> Result<Fra
     Ok(frames)
 }
 
+/// Calls `f` with each detection row of `text`: its line, frame and
+/// detection, not yet validated. A row of plain numbers is read in one
+/// pass by [`plain_detection_row`]; anything else, errors included, as
+/// [`detection_row`] reads its columns.
+fn each_detection(text: &str, path: &Path, mut f: impl FnMut(usize, u64, Detection) -> Result<()>) -> Result<()> {
+    let mut cols = Vec::with_capacity(16);
+    records::each_line(text, |line, row| {
+        let (frame, det) = match plain_detection_row(row.as_bytes()) {
+            Some(read) => read,
+            None => {
+                records::split_columns(row, &mut cols);
+                detection_row(path, line, &cols)?
+            }
+        };
+        f(line, frame, det)
+    })
+}
+
 /// One detection row: its frame and the detection, not yet validated.
 fn detection_row(path: &Path, line: usize, cols: &[&str]) -> Result<(u64, Detection)> {
     if !matches!(cols.len(), 7 | 10 | 11) {
@@ -69,11 +85,57 @@ fn detection_row(path: &Path, line: usize, cols: &[&str]) -> Result<(u64, Detect
     for (k, name) in ["x", "y", "w", "h", "score"].iter().enumerate() {
         v[k] = fields.parsed(2 + k, name)?;
     }
-    let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
-    if fields.cols.len() == 11 {
-        det.depth = Some(fields.parsed(10, "depth")?);
+    let depth = if fields.cols.len() == 11 { Some(fields.parsed(10, "depth")?) } else { None };
+    Ok((f, detection(v, depth)))
+}
+
+/// [`detection_row`] of a row whose frame is digits and whose numbers are
+/// plain decimals ([`records::plain_decimal`]), with no white space around
+/// them, read without splitting it first (the split and a general number
+/// reader were most of `track`'s reading, docs/benchmarks.md, offline
+/// tracking). `None` for any other row, which [`detection_row`] reads: the
+/// same values either way, and its errors.
+fn plain_detection_row(row: &[u8]) -> Option<(u64, Detection)> {
+    let (frame, rest) = records::plain_integer_field(row)?;
+    if frame > u64::from(u32::MAX) {
+        return None;
     }
-    Ok((f, det))
+    // The id column is not read.
+    let id_end = rest?.iter().position(|&b| b == b',')?;
+    let mut rest = &rest?[id_end + 1..];
+    let mut v = [0.0; 5];
+    for slot in &mut v[..4] {
+        let (value, next) = records::plain_decimal_field(rest)?;
+        *slot = value;
+        rest = next?;
+    }
+    let (score, after) = records::plain_decimal_field(rest)?;
+    v[4] = score;
+    let depth = match after {
+        None => None,
+        // Three unread columns, then the depth or nothing; a trailing comma
+        // (which adds no column) is left to the general reader.
+        Some(tail) => {
+            if tail.last().is_none_or(|&b| b == b',') {
+                return None;
+            }
+            let mut columns = tail.split(|&b| b == b',');
+            let unread = columns.by_ref().take(3).count();
+            match (unread, columns.next(), columns.next()) {
+                (3, None, _) => None,
+                (3, Some(depth), None) => Some(records::plain_decimal(depth)?),
+                _ => return None,
+            }
+        }
+    };
+    Some((frame, detection(v, depth)))
+}
+
+/// The detection of a row's `x, y, w, h, score` and depth.
+fn detection(v: [f64; 5], depth: Option<f64>) -> Detection {
+    let mut det = Detection::new(BBox::new(v[0], v[1], v[2], v[3]), v[4]);
+    det.depth = depth;
+    det
 }
 
 /// Below this size a file is read on one thread: starting threads would cost
@@ -149,8 +211,7 @@ pub fn stream_detections(
     let mut current: Option<FrameRun> = None;
     let mut last_delivered: Option<u64> = None;
     let mut unordered = false;
-    let read = each_record(text, |line, cols| {
-        let (f, det) = detection_row(path, line, cols)?;
+    let read = each_detection(text, path, |line, f, det| {
         if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
             let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
             if let Some(run) = current.take() {
@@ -185,8 +246,7 @@ pub fn stream_detections(
 /// The rows of `text` as runs of one frame each, in file order.
 fn frame_runs(text: &str, path: &Path, frame: &ErpFrame) -> Result<Vec<FrameRun>> {
     let mut runs: Vec<FrameRun> = Vec::new();
-    each_record(text, |line, cols| {
-        let (f, det) = detection_row(path, line, cols)?;
+    each_detection(text, path, |line, f, det| {
         if runs.last().is_none_or(|(rf, _)| *rf != f) {
             let capacity = runs.last().map_or(0, |(_, list)| list.len());
             runs.push((f, Vec::with_capacity(capacity)));
@@ -280,6 +340,16 @@ pub fn read_seqinfo(path: &Path) -> Result<SeqInfo> {
 /// `"{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1"` ([`fixed`] says why not
 /// through `format!`).
 pub fn format_tracks(out: &mut String, step: &StepOutput) {
+    let mut rows = Vec::with_capacity(tracks_text_capacity(step.tracks.len()));
+    write_tracks(&mut rows, step);
+    out.push_str(std::str::from_utf8(&rows).expect("track rows are ASCII"));
+}
+
+/// [`format_tracks`] as bytes, for a caller that writes them to a file: a
+/// row is known to be ASCII, and checking each one as UTF-8 on its way into
+/// a `String` was a twentieth of the formatting.
+pub fn write_tracks(out: &mut Vec<u8>, step: &StepOutput) {
+    use std::io::Write as _;
     let mut row = fixed::Row::new();
     for t in &step.tracks {
         let b = &t.bbox;
@@ -287,18 +357,19 @@ pub fn format_tracks(out: &mut String, step: &StepOutput) {
         let fast = row.integer(step.frame)
             && row.text(",")
             && row.integer(t.id)
-            && [b.x, b.y, b.w, b.h].iter().all(|&v| row.text(",") && row.fixed(v, 2))
+            && [b.x, b.y, b.w, b.h].iter().all(|&v| row.text(",") && row.fixed::<2>(v))
             && row.text(",")
-            && row.fixed(t.score, 4)
+            && row.fixed::<4>(t.score)
             && row.text(",-1,-1,-1\n");
         if fast {
-            out.push_str(row.as_str());
+            out.extend_from_slice(row.as_bytes());
         } else {
-            let _ = writeln!(
+            writeln!(
                 out,
                 "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1",
                 step.frame, t.id, b.x, b.y, b.w, b.h, t.score
-            );
+            )
+            .expect("writing to a Vec does not fail");
         }
     }
 }
@@ -311,14 +382,56 @@ pub fn tracks_text_capacity(tracks: usize) -> usize {
 
 /// Writes a file whole or not at all: a reader never sees a partial file
 /// under the final name.
-pub fn write_atomically(path: &Path, contents: &str) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+pub fn write_atomically(path: &Path, contents: impl AsRef<[u8]>) -> Result<()> {
+    let mut file = AtomicFile::create(path)?;
+    file.write_all(contents.as_ref())?;
+    file.commit()
+}
+
+/// A file written piece by piece under a temporary name beside `path`, and
+/// renamed to `path` by [`AtomicFile::commit`]; dropped uncommitted, the
+/// temporary file is removed. `track` writes its rows while it tracks, so
+/// that the text is neither held whole in memory nor written after the
+/// last step.
+#[derive(Debug)]
+pub struct AtomicFile {
+    path: PathBuf,
+    tmp: PathBuf,
+    file: Option<std::fs::File>,
+}
+
+impl AtomicFile {
+    pub fn create(path: &Path) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        }
+        let mut tmp = PathBuf::from(path);
+        tmp.set_extension(format!("tmp{}", std::process::id()));
+        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        Ok(Self { path: path.to_path_buf(), tmp, file: Some(file) })
     }
-    let mut tmp = PathBuf::from(path);
-    tmp.set_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, contents).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+
+    pub fn write_all(&mut self, bytes: &[u8]) -> Result<()> {
+        use std::io::Write as _;
+        let file = self.file.as_mut().expect("open until committed");
+        file.write_all(bytes).map_err(|e| Error::io(&self.tmp, e))
+    }
+
+    pub fn commit(mut self) -> Result<()> {
+        drop(self.file.take());
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| {
+            let _ = std::fs::remove_file(&self.tmp);
+            Error::io(&self.path, e)
+        })
+    }
+}
+
+impl Drop for AtomicFile {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -465,6 +578,78 @@ mod tests {
             }
             assert_eq!(fast, reference);
         }
+    }
+
+    /// The one-pass reader gives the column reader's detection, bit for
+    /// bit, on every row it takes, and leaves every other row to it: rows of
+    /// 7, 10 and 11 columns with plain, signed, exponent, padded, empty and
+    /// malformed fields and trailing commas.
+    #[test]
+    fn the_one_pass_row_reader_is_the_column_reader() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let fields = [
+            "0",
+            "7",
+            "-3",
+            "12.5",
+            "-0.25",
+            "1e3",
+            "+4",
+            " 8",
+            "9 ",
+            "",
+            ".5",
+            "5.",
+            "-",
+            ".",
+            "1.2.3",
+            "x",
+            "nan",
+            "inf",
+            "00012",
+            "4294967295",
+            "4294967296",
+            "123456789012345678901",
+            "9007199254740993",
+            "0.000001",
+        ];
+        let pick = |rng: &mut rand_chacha::ChaCha8Rng| -> String {
+            if rng.random_bool(0.5) {
+                format!("{:.3}", rng.random_range(-100.0..4000.0))
+            } else {
+                fields[rng.random_range(0..fields.len())].to_string()
+            }
+        };
+        let (mut taken, mut left) = (0, 0);
+        for _ in 0..50_000 {
+            let columns = [7, 10, 11, 6, 12][rng.random_range(0..5)];
+            let mut row: Vec<String> = (0..columns).map(|_| pick(&mut rng)).collect();
+            if rng.random_bool(0.7) {
+                row[0] = rng.random_range(0..2000u32).to_string();
+            }
+            let mut text = row.join(",");
+            if rng.random_bool(0.05) {
+                text.push(',');
+            }
+            let mut cols = Vec::new();
+            records::split_columns(&text, &mut cols);
+            let by_columns = detection_row(Path::new("d.txt"), 1, &cols);
+            match plain_detection_row(text.as_bytes()) {
+                Some((frame, det)) => {
+                    taken += 1;
+                    let (want_frame, want) = by_columns.unwrap_or_else(|e| panic!("{text:?}: {e}"));
+                    assert_eq!(frame, want_frame, "{text:?}");
+                    let bits = |d: &Detection| {
+                        [d.bbox.x, d.bbox.y, d.bbox.w, d.bbox.h, d.score, d.depth.unwrap_or(f64::NAN)].map(f64::to_bits)
+                    };
+                    assert_eq!(bits(&det), bits(&want), "{text:?}");
+                    assert_eq!(det.depth.is_some(), want.depth.is_some(), "{text:?}");
+                }
+                None => left += 1,
+            }
+        }
+        assert!(taken > 1_000 && left > 1_000, "both readers are exercised: {taken} taken, {left} left");
     }
 
     #[test]
