@@ -46,6 +46,10 @@ enum Command {
         /// the output is the same for any number.
         #[arg(long)]
         threads: Option<usize>,
+        /// Also print, on stderr, where the time went (JSON: read_seconds,
+        /// tracking_seconds, finishing_seconds, total_seconds).
+        #[arg(long)]
+        timings: bool,
     },
     /// Run the tracking service (gRPC + HTTP). With no flags: loopback, defaults.
     Serve {
@@ -461,8 +465,8 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 Ok::<(), cylindtrack::Error>(())
             })?;
         }
-        Command::Track { detections, out, width, height, fps, preset, overrides, ego, threads } => {
-            let options = track::TrackOptions { preset, overrides, width, height, fps, threads };
+        Command::Track { detections, out, width, height, fps, preset, overrides, ego, threads, timings } => {
+            let options = track::TrackOptions { preset, overrides, width, height, fps, threads, timings };
             for path in track::run(&detections, ego.as_deref(), &out, &options)? {
                 eprintln!("wrote {}", path.display());
             }

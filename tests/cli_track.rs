@@ -161,3 +161,55 @@ fn a_bad_line_late_in_a_file_is_the_error_even_after_frames_were_tracked() {
     assert!(err.contains("det.txt:91") && err.contains("h"), "{err}");
     assert_eq!(files_in(dir.path()), ["det.txt"], "nothing is written, no temporary file is left");
 }
+
+/// The `--timings` line on stderr: the four parts, each a duration, the
+/// parts inside the whole, and the same rows as a run without it (file and
+/// directory mode).
+#[test]
+fn timings_say_where_the_time_went_and_change_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let det = dir.path().join("det.txt");
+    write_detections(&det);
+    let plain = dir.path().join("plain.txt");
+    assert!(track(&det, &plain).status.success());
+
+    let timed = dir.path().join("timed.txt");
+    let run = cylindtrack()
+        .args(["track", "--detections", det.to_str().unwrap(), "--width", "2048", "--height", "480"])
+        .args(["--timings", "--out", timed.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    assert_eq!(std::fs::read(&timed).unwrap(), std::fs::read(&plain).unwrap());
+    let parts = timings_line(&run.stderr);
+    let [read, tracking, finishing, total] =
+        ["read_seconds", "tracking_seconds", "finishing_seconds", "total_seconds"].map(|k| parts[k].as_f64().unwrap());
+    for part in [read, tracking, finishing, total] {
+        assert!(part.is_finite() && part >= 0.0, "{parts}");
+    }
+    assert!(tracking > 0.0, "30 frames were stepped: {parts}");
+    assert!(read + tracking + finishing <= total, "the parts are disjoint pieces of the whole: {parts}");
+
+    // Directory mode: the sequences' steps summed.
+    let root = dir.path().join("mot");
+    std::fs::create_dir_all(root.join("seq").join("det")).unwrap();
+    std::fs::copy(&det, root.join("seq").join("det").join("det.txt")).unwrap();
+    std::fs::write(root.join("seq").join("seqinfo.ini"), "[Sequence]\nimWidth=2048\nimHeight=480\nframeRate=30\n")
+        .unwrap();
+    let out = dir.path().join("out");
+    let run = cylindtrack()
+        .args(["track", "--timings", "--detections", root.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    assert_eq!(std::fs::read(out.join("seq.txt")).unwrap(), std::fs::read(&plain).unwrap());
+    let parts = timings_line(&run.stderr);
+    assert!(parts["tracking_seconds"].as_f64().unwrap() > 0.0);
+    assert!(parts["tracking_seconds"].as_f64().unwrap() <= parts["total_seconds"].as_f64().unwrap());
+}
+
+fn timings_line(stderr: &[u8]) -> serde_json::Value {
+    let stderr = String::from_utf8_lossy(stderr);
+    let line = stderr.lines().find(|l| l.starts_with('{')).unwrap_or_else(|| panic!("no JSON line in {stderr:?}"));
+    serde_json::from_str(line).unwrap()
+}

@@ -12,7 +12,9 @@ file. The goal: ``track`` within 1.5x of its steps.
 The machine's speed drifts (a shared VM): the process and the steps are timed in
 ``--rounds`` alternating rounds and each keeps its best. Two floors are timed the
 same way, for reading the figures: a process that does nothing (``/bin/true``)
-and ``cylindtrack --version`` (loading the binary, no work).
+and ``cylindtrack --version`` (loading the binary, no work). The fastest track
+process's ``--timings`` split its time: reading the file, the tracker's steps,
+finishing the output, and the whole inside ``main``.
 
 Usage (after ``make build`` and ``tools/setup_venv.sh``):
 
@@ -33,12 +35,27 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def best_process_seconds(cmd, repeats):
-    best = float("inf")
+    return best_process(cmd, repeats)[0]
+
+
+def best_process(cmd, repeats):
+    """The fastest of ``repeats`` runs: its seconds and its stderr."""
+    best, stderr = float("inf"), b""
     for _ in range(repeats):
         start = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True)
-        best = min(best, time.perf_counter() - start)
-    return best
+        run = subprocess.run(cmd, check=True, capture_output=True)
+        took = time.perf_counter() - start
+        if took < best:
+            best, stderr = took, run.stderr
+    return best, stderr
+
+
+def timings_of(stderr):
+    """The JSON line ``track --timings`` prints."""
+    for line in stderr.decode().splitlines():
+        if line.startswith("{"):
+            return json.loads(line)
+    raise SystemExit(f"no --timings line in {stderr!r}")
 
 
 def main():
@@ -58,12 +75,14 @@ def main():
             subprocess.run([args.bin, "bench", "scene", "--objects", str(n), "--frames", str(args.frames), "--out", scene],
                            check=True, capture_output=True)
             track_cmd = [args.bin, "track", "--preset", args.preset, "--detections", scene, "--width", "3840",
-                         "--height", "1920", "--out", out]
+                         "--height", "1920", "--out", out, "--timings"]
             speed_cmd = [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames",
                          str(args.frames), "--repeats", "3"]
             track_s = steps_s = float("inf")
             for _ in range(args.rounds):
-                track_s = min(track_s, best_process_seconds(track_cmd, args.repeats))
+                took, stderr = best_process(track_cmd, args.repeats)
+                if took < track_s:
+                    track_s, parts = took, timings_of(stderr)
                 speed = json.loads(subprocess.run(speed_cmd, check=True, capture_output=True, text=True).stdout)
                 steps_s = min(steps_s, speed["us_per_frame"] * args.frames / 1e6)
             empty_s = best_process_seconds(["/bin/true"], 3 * args.repeats)
@@ -77,6 +96,9 @@ def main():
                 "process_over_steps": round(track_s / steps_s, 2),
                 "empty_process_seconds": round(empty_s, 4),
                 "version_process_seconds": round(start_s, 4),
+                # Where the fastest track process's time went (--timings); the
+                # rest of track_process_seconds is before main and after it.
+                "track_parts_seconds": {k.removesuffix("_seconds"): round(v, 4) for k, v in parts.items()},
             }
             if not args.no_bytetrack:
                 ref_out = os.path.join(work, f"ref{n}.txt")

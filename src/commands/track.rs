@@ -8,6 +8,7 @@ use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::SyncSender;
+use std::time::{Duration, Instant};
 
 /// What `track` needs beyond the file paths.
 #[derive(Debug, Clone)]
@@ -20,6 +21,36 @@ pub struct TrackOptions {
     pub fps: f64,
     /// Directory mode: sequences tracked at once (default: the cores).
     pub threads: Option<usize>,
+    /// Print where the run's time went on stderr ([`Timings`]).
+    pub timings: bool,
+}
+
+/// Where a `track` run's time went, printed by `--timings` as JSON on
+/// stderr. `tracking_seconds` is the time inside the tracker's steps (what
+/// `bench speed` times, plus handing each output to the formatter); the
+/// rest of `total_seconds` is reading, waiting for the first frames,
+/// finishing the output and putting it in place.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct Timings {
+    /// Single-file mode: the detections file into memory (its rows are parsed
+    /// while the tracker steps). Directory mode: reading and parsing, summed
+    /// over the sequences.
+    pub read_seconds: f64,
+    /// Summed over the sequences in directory mode.
+    pub tracking_seconds: f64,
+    /// From the tracker's last step until the output is in place (directory
+    /// mode: writing the outputs once every sequence is tracked).
+    pub finishing_seconds: f64,
+    /// From the command's start to the output in place.
+    pub total_seconds: f64,
+}
+
+/// What a run of the steps wrote, the time spent in the steps, and when the
+/// last step ended.
+pub struct Tracked<S> {
+    pub sink: S,
+    pub tracking: Duration,
+    pub finished: Instant,
 }
 
 impl TrackOptions {
@@ -98,7 +129,7 @@ pub fn track_sequence<S: RowSink>(
     length: Option<u64>,
     progress: &ProgressBar,
     sink: S,
-) -> Result<S> {
+) -> Result<Tracked<S>> {
     let mut tracker = Tracker::new(config, frame, fps)?;
     let first = detections.keys().next().copied().unwrap_or(1).min(1);
     let last = detections.keys().next_back().copied().unwrap_or(0).max(length.unwrap_or(0));
@@ -109,6 +140,7 @@ pub fn track_sequence<S: RowSink>(
     std::thread::scope(|scope| {
         let (mut outputs, formatter) = spawn_formatter(scope, sink);
         let empty = Vec::new();
+        let mut tracking = Duration::ZERO;
         let stepped = step_frames(
             &mut tracker,
             first..=last,
@@ -116,18 +148,35 @@ pub fn track_sequence<S: RowSink>(
             ego,
             progress,
             &mut outputs,
+            &mut tracking,
         );
+        let finished = Instant::now();
         outputs.flush();
         drop(outputs);
         let written = formatter.join().expect("formatting does not panic");
-        stepped.and(written)
+        stepped.and(written).map(|sink| Tracked { sink, tracking, finished })
     })
 }
 
-/// Steps `frames` in order and queues each output for the formatter; false
-/// when the formatter has stopped (its sink failed, and its error is the one
-/// to report), which ends the steps.
+/// Steps `frames` in order and queues each output for the formatter, adding
+/// the time it took to `tracking`; false when the formatter has stopped (its
+/// sink failed, and its error is the one to report), which ends the steps.
 fn step_frames<'d>(
+    tracker: &mut Tracker,
+    frames: std::ops::RangeInclusive<u64>,
+    detections: impl Fn(u64) -> &'d Vec<Detection>,
+    ego: &BTreeMap<u64, f64>,
+    progress: &ProgressBar,
+    outputs: &mut Batches<StepOutput>,
+    tracking: &mut Duration,
+) -> Result<bool> {
+    let started = Instant::now();
+    let stepped = step_each(tracker, frames, detections, ego, progress, outputs);
+    *tracking += started.elapsed();
+    stepped
+}
+
+fn step_each<'d>(
     tracker: &mut Tracker,
     frames: std::ops::RangeInclusive<u64>,
     detections: impl Fn(u64) -> &'d Vec<Detection>,
@@ -174,19 +223,38 @@ fn progress_bar(label: String) -> ProgressBar {
 /// Single file: `detections` is a det.txt, `out` the tracks file.
 /// Directory: `detections` is a MOTChallenge tree, `out` a directory.
 pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOptions) -> Result<Vec<PathBuf>> {
-    let config = options.config()?;
-    if detections.is_dir() {
-        return run_tree(detections, out, &config, options.threads);
+    let started = Instant::now();
+    let (written, mut timings) = if detections.is_dir() {
+        run_tree(detections, out, &options.config()?, options.threads)?
+    } else {
+        let (path, timings) = run_file(detections, ego, out, options, started)?;
+        (vec![path], timings)
+    };
+    timings.total_seconds = started.elapsed().as_secs_f64();
+    if options.timings {
+        eprintln!("{}", serde_json::to_string(&timings).expect("plain numbers serialise"));
     }
+    Ok(written)
+}
+
+fn run_file(
+    detections: &Path,
+    ego: Option<&Path>,
+    out: &Path,
+    options: &TrackOptions,
+    started: Instant,
+) -> Result<(PathBuf, Timings)> {
+    let config = options.config()?;
     let (Some(w), Some(h)) = (options.width, options.height) else {
         return Err(Error::invalid("--width/--height", "required when --detections is a file"));
     };
     let frame = ErpFrame::new(w, h)?;
     let input = io::read_text(detections)?;
+    let read_seconds = started.elapsed().as_secs_f64();
     let ego = ego.map(io::read_ego).transpose()?.unwrap_or_default();
     let bar = progress_bar(detections.display().to_string());
-    let file = match track_streamed(config.clone(), frame, options.fps, &input, detections, &ego, &bar, out)? {
-        Some(file) => file,
+    let tracked = match track_streamed(config.clone(), frame, options.fps, &input, detections, &ego, &bar, out)? {
+        Some(tracked) => tracked,
         // Frames out of order: the whole file as a map, then the steps.
         None => {
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -195,8 +263,14 @@ pub fn run(detections: &Path, ego: Option<&Path>, out: &Path, options: &TrackOpt
         }
     };
     bar.finish_and_clear();
-    file.commit()?;
-    Ok(vec![out.to_path_buf()])
+    tracked.sink.commit()?;
+    let timings = Timings {
+        read_seconds,
+        tracking_seconds: tracked.tracking.as_secs_f64(),
+        finishing_seconds: tracked.finished.elapsed().as_secs_f64(),
+        total_seconds: 0.0,
+    };
+    Ok((out.to_path_buf(), timings))
 }
 
 /// [`track_sequence`] while the file is still being read: one thread parses
@@ -217,7 +291,7 @@ fn track_streamed(
     ego: &BTreeMap<u64, f64>,
     progress: &ProgressBar,
     out: &Path,
-) -> Result<Option<io::AtomicFile>> {
+) -> Result<Option<Tracked<io::AtomicFile>>> {
     let mut tracker = Tracker::new(config, frame, fps)?;
     progress.set_length(io::last_frame_hint(text).unwrap_or(0));
     let file = io::AtomicFile::create(out)?;
@@ -235,6 +309,7 @@ fn track_streamed(
         let mut next: Option<u64> = None;
         let mut stepped: Result<bool> = Ok(true);
         let empty = Vec::new();
+        let mut tracking = Duration::ZERO;
         for (f, dets) in parsed.iter().flatten() {
             if !matches!(stepped, Ok(true)) {
                 // Keep reading: a bad line later in the file is the error.
@@ -248,20 +323,27 @@ fn track_streamed(
                 ego,
                 progress,
                 &mut outputs,
+                &mut tracking,
             );
             next = Some(f + 1);
         }
+        let finished = Instant::now();
         outputs.flush();
         drop(outputs);
         let written = formatter.join().expect("formatting does not panic");
         match parser.join().expect("the parser does not panic")? {
             io::Streamed::Unordered => Ok(None),
-            io::Streamed::Whole => stepped.and(written).map(Some),
+            io::Streamed::Whole => stepped.and(written).map(|sink| Some(Tracked { sink, tracking, finished })),
         }
     })
 }
 
-fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option<usize>) -> Result<Vec<PathBuf>> {
+fn run_tree(
+    root: &Path,
+    out_dir: &Path,
+    config: &TrackerConfig,
+    threads: Option<usize>,
+) -> Result<(Vec<PathBuf>, Timings)> {
     let mut sequences: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| Error::io(root, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -276,26 +358,35 @@ fn run_tree(root: &Path, out_dir: &Path, config: &TrackerConfig, threads: Option
     // all, and the first error in sequence order is the one reported, as a
     // run on one core would.
     let bars = indicatif::MultiProgress::new();
-    let track_one = |seq: &PathBuf| -> Result<(PathBuf, Vec<u8>)> {
+    let track_one = |seq: &PathBuf| -> Result<(PathBuf, Tracked<Vec<u8>>, Duration)> {
+        let reading = Instant::now();
         let info = io::read_seqinfo(&seq.join("seqinfo.ini"))?;
         let frame = ErpFrame::new(info.width, info.height)?;
         let dets = io::read_detections(&seq.join("det").join("det.txt"), &frame)?;
+        let read = reading.elapsed();
         let ego_path = seq.join("ego.txt");
         let ego = if ego_path.is_file() { io::read_ego(&ego_path)? } else { BTreeMap::new() };
         let name = seq.file_name().expect("read_dir entries have names").to_string_lossy().into_owned();
         let bar = bars.add(progress_bar(name.clone()));
-        let text = track_sequence(config.clone(), frame, info.fps, &dets, &ego, info.length, &bar, Vec::new())?;
+        let tracked = track_sequence(config.clone(), frame, info.fps, &dets, &ego, info.length, &bar, Vec::new())?;
         bar.finish_and_clear();
-        Ok((out_dir.join(format!("{name}.txt")), text))
+        Ok((out_dir.join(format!("{name}.txt")), tracked, read))
     };
     let workers = threads
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
         .min(sequences.len());
     let results = super::parallel(sequences, workers, track_one)?;
-    for (path, text) in &results {
-        io::write_atomically(path, text)?;
+    let finishing = Instant::now();
+    for (path, tracked, _) in &results {
+        io::write_atomically(path, &tracked.sink)?;
     }
-    Ok(results.into_iter().map(|(p, _)| p).collect())
+    let timings = Timings {
+        read_seconds: results.iter().map(|(_, _, read)| read.as_secs_f64()).sum(),
+        tracking_seconds: results.iter().map(|(_, tracked, _)| tracked.tracking.as_secs_f64()).sum(),
+        finishing_seconds: finishing.elapsed().as_secs_f64(),
+        total_seconds: 0.0,
+    };
+    Ok((results.into_iter().map(|(path, _, _)| path).collect(), timings))
 }
 
 #[cfg(test)]
@@ -344,11 +435,11 @@ mod tests {
         let bar = ProgressBar::hidden();
         let in_memory =
             track_sequence(config.clone(), frame, 30.0, &detections, &BTreeMap::new(), None, &bar, Vec::new());
-        assert!(in_memory.unwrap() == want, "the map's run");
+        assert!(in_memory.unwrap().sink == want, "the map's run");
 
         let out = dir.path().join("tracks.txt");
         let file = track_streamed(config.clone(), frame, 30.0, &text, &det, &BTreeMap::new(), &bar, &out).unwrap();
-        file.expect("frames in order").commit().unwrap();
+        file.expect("frames in order").sink.commit().unwrap();
         assert!(std::fs::read(&out).unwrap() == want, "the streamed run");
 
         // A bad score on the last line: an error, and neither the file nor

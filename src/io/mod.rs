@@ -398,7 +398,19 @@ pub struct AtomicFile {
     path: PathBuf,
     tmp: PathBuf,
     file: Option<std::fs::File>,
+    /// Bytes written since the kernel was last asked to start writing back.
+    unstarted: usize,
+    written: u64,
 }
+
+/// Dirty bytes after which [`AtomicFile`] asks the kernel to start writing
+/// them back. ext4 (with its default `auto_da_alloc`) flushes a file's
+/// unallocated dirty pages inside the `rename` that replaces an existing
+/// file: for `track`'s 0.9 MB output at 20 objects that took 0.2-2.6 ms of a
+/// 13 ms run, and 26 ms of 376 ms at 500 objects (docs/benchmarks.md,
+/// offline tracking). Started as the rows come, on the formatter's thread,
+/// the writeback overlaps the steps and the rename finds little to do.
+const WRITEBACK_CHUNK: usize = 256 << 10;
 
 impl AtomicFile {
     pub fn create(path: &Path) -> Result<Self> {
@@ -408,13 +420,20 @@ impl AtomicFile {
         let mut tmp = PathBuf::from(path);
         tmp.set_extension(format!("tmp{}", std::process::id()));
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        Ok(Self { path: path.to_path_buf(), tmp, file: Some(file) })
+        Ok(Self { path: path.to_path_buf(), tmp, file: Some(file), unstarted: 0, written: 0 })
     }
 
     pub fn write_all(&mut self, bytes: &[u8]) -> Result<()> {
         use std::io::Write as _;
         let file = self.file.as_mut().expect("open until committed");
-        file.write_all(bytes).map_err(|e| Error::io(&self.tmp, e))
+        file.write_all(bytes).map_err(|e| Error::io(&self.tmp, e))?;
+        self.written += bytes.len() as u64;
+        self.unstarted += bytes.len();
+        if self.unstarted >= WRITEBACK_CHUNK {
+            start_writeback(file, self.written - self.unstarted as u64, self.unstarted as u64);
+            self.unstarted = 0;
+        }
+        Ok(())
     }
 
     pub fn commit(mut self) -> Result<()> {
@@ -425,6 +444,22 @@ impl AtomicFile {
         })
     }
 }
+
+/// Asks the kernel to start writing `len` bytes at `offset` back, without
+/// waiting for them: advice only, so a file system that cannot (or a
+/// platform without the call) just writes them back later.
+#[cfg(target_os = "linux")]
+fn start_writeback(file: &std::fs::File, offset: u64, len: u64) {
+    use std::os::fd::AsRawFd as _;
+    // SAFETY: the descriptor is open for the call's duration (borrowed from
+    // `file`), and sync_file_range reads no memory of ours.
+    unsafe {
+        libc::sync_file_range(file.as_raw_fd(), offset as i64, len as i64, libc::SYNC_FILE_RANGE_WRITE);
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn start_writeback(_: &std::fs::File, _: u64, _: u64) {}
 
 impl Drop for AtomicFile {
     fn drop(&mut self) {
