@@ -481,7 +481,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
         }
         Command::Bench { command: BenchCommand::Scene { objects, frames, seed, out } } => {
             let scene = cylindtrack::sim::bench_scene(objects, frames, seed);
-            cylindtrack::io::write_atomically(&out, &scene.to_mot())?;
+            cylindtrack::io::write_atomically(&out, scene.to_mot())?;
         }
         Command::Bench {
             command: BenchCommand::Speed { objects, scene, frames, seed, preset, overrides, repeats },

@@ -47,6 +47,7 @@ pub struct Timings {
 
 /// What a run of the steps wrote, the time spent in the steps, and when the
 /// last step ended.
+#[derive(Debug)]
 pub struct Tracked<S> {
     pub sink: S,
     pub tracking: Duration,
@@ -417,7 +418,7 @@ mod tests {
             let frame: u64 = line.split(',').next().unwrap().parse().unwrap();
             // Frames 100-179 are empty and every 7th frame keeps only a
             // row now and then.
-            if !(100..180).contains(&frame) && (frame % 7 != 0 || k % 97 == 0) {
+            if !(100..180).contains(&frame) && (!frame.is_multiple_of(7) || k.is_multiple_of(97)) {
                 text.push_str(line);
                 text.push('\n');
             }

@@ -270,11 +270,11 @@ impl SimSequence {
     /// and returns the sequence directory.
     pub fn write_tree(&self, root: &Path) -> Result<PathBuf> {
         let dir = root.join(&self.name);
-        crate::io::write_atomically(&dir.join("seqinfo.ini"), &self.seqinfo())?;
-        crate::io::write_atomically(&dir.join("gt").join("gt.txt"), &self.gt_text())?;
-        crate::io::write_atomically(&dir.join("gt").join("range.txt"), &self.gt_range_text())?;
-        crate::io::write_atomically(&dir.join("det").join("det.txt"), &self.det_text())?;
-        crate::io::write_atomically(&dir.join("ego.txt"), &self.ego_text())?;
+        crate::io::write_atomically(&dir.join("seqinfo.ini"), self.seqinfo())?;
+        crate::io::write_atomically(&dir.join("gt").join("gt.txt"), self.gt_text())?;
+        crate::io::write_atomically(&dir.join("gt").join("range.txt"), self.gt_range_text())?;
+        crate::io::write_atomically(&dir.join("det").join("det.txt"), self.det_text())?;
+        crate::io::write_atomically(&dir.join("ego.txt"), self.ego_text())?;
         Ok(dir)
     }
 
