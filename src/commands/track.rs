@@ -32,9 +32,9 @@ pub struct TrackOptions {
 /// finishing the output and putting it in place.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Timings {
-    /// Single-file mode: the detections file into memory (its rows are parsed
-    /// while the tracker steps). Directory mode: reading and parsing, summed
-    /// over the sequences.
+    /// Single-file mode: from the command's start until the detections file
+    /// is in memory (its rows are parsed while the tracker steps). Directory
+    /// mode: reading and parsing, summed over the sequences.
     pub read_seconds: f64,
     /// Summed over the sequences in directory mode.
     pub tracking_seconds: f64,
