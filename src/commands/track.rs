@@ -30,7 +30,7 @@ pub struct TrackOptions {
 /// `bench speed` times, plus handing each output to the formatter); the
 /// rest of `total_seconds` is reading, waiting for the first frames,
 /// finishing the output and putting it in place.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, serde::Serialize)]
 pub struct Timings {
     /// Single-file mode: from the command's start until the detections file
     /// is in memory (its rows are parsed while the tracker steps). Directory
@@ -172,28 +172,19 @@ fn step_frames<'d>(
     tracking: &mut Duration,
 ) -> Result<bool> {
     let started = Instant::now();
-    let stepped = step_each(tracker, frames, detections, ego, progress, outputs);
+    let stepped = (|| {
+        for f in frames {
+            let step = tracker.step(f, detections(f), ego.get(&f).copied())?;
+            progress.inc(1);
+            let rows = step.tracks.len();
+            if !outputs.push(step, rows) {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    })();
     *tracking += started.elapsed();
     stepped
-}
-
-fn step_each<'d>(
-    tracker: &mut Tracker,
-    frames: std::ops::RangeInclusive<u64>,
-    detections: impl Fn(u64) -> &'d Vec<Detection>,
-    ego: &BTreeMap<u64, f64>,
-    progress: &ProgressBar,
-    outputs: &mut Batches<StepOutput>,
-) -> Result<bool> {
-    for f in frames {
-        let step = tracker.step(f, detections(f), ego.get(&f).copied())?;
-        progress.inc(1);
-        let rows = step.tracks.len();
-        if !outputs.push(step, rows) {
-            return Ok(false);
-        }
-    }
-    Ok(true)
 }
 
 /// A thread that writes each step's rows to `sink` as they come; the sink

@@ -398,9 +398,9 @@ pub struct AtomicFile {
     path: PathBuf,
     tmp: PathBuf,
     file: Option<std::fs::File>,
-    /// Bytes written since the kernel was last asked to start writing back.
-    unstarted: usize,
     written: u64,
+    /// Where the bytes the kernel has not yet been asked to write back begin.
+    writeback_from: u64,
 }
 
 /// Dirty bytes after which [`AtomicFile`] asks the kernel to start writing
@@ -410,7 +410,7 @@ pub struct AtomicFile {
 /// 13 ms run, and 26 ms of 376 ms at 500 objects (docs/benchmarks.md,
 /// offline tracking). Started as the rows come, on the formatter's thread,
 /// the writeback overlaps the steps and the rename finds little to do.
-const WRITEBACK_CHUNK: usize = 256 << 10;
+const WRITEBACK_CHUNK: u64 = 256 << 10;
 
 impl AtomicFile {
     pub fn create(path: &Path) -> Result<Self> {
@@ -420,7 +420,7 @@ impl AtomicFile {
         let mut tmp = PathBuf::from(path);
         tmp.set_extension(format!("tmp{}", std::process::id()));
         let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        Ok(Self { path: path.to_path_buf(), tmp, file: Some(file), unstarted: 0, written: 0 })
+        Ok(Self { path: path.to_path_buf(), tmp, file: Some(file), written: 0, writeback_from: 0 })
     }
 
     pub fn write_all(&mut self, bytes: &[u8]) -> Result<()> {
@@ -428,10 +428,9 @@ impl AtomicFile {
         let file = self.file.as_mut().expect("open until committed");
         file.write_all(bytes).map_err(|e| Error::io(&self.tmp, e))?;
         self.written += bytes.len() as u64;
-        self.unstarted += bytes.len();
-        if self.unstarted >= WRITEBACK_CHUNK {
-            start_writeback(file, self.written - self.unstarted as u64, self.unstarted as u64);
-            self.unstarted = 0;
+        if self.written - self.writeback_from >= WRITEBACK_CHUNK {
+            start_writeback(file, self.writeback_from, self.written - self.writeback_from);
+            self.writeback_from = self.written;
         }
         Ok(())
     }
