@@ -2,12 +2,12 @@
 
 use crate::geometry::ErpFrame;
 use crate::io::{self, FrameDetections};
-use crate::tracker::{Detection, StepOutput, Tracker, TrackerConfig};
+use crate::tracker::{Detection, Tracker, TrackerConfig};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::SyncSender;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::time::{Duration, Instant};
 
 /// What `track` needs beyond the file paths.
@@ -66,34 +66,121 @@ impl TrackOptions {
 /// tenth of the run (docs/benchmarks.md, offline tracking).
 const ROWS_PER_MESSAGE: usize = 512;
 
-/// Items sent to another thread in batches of about [`ROWS_PER_MESSAGE`]
-/// rows. The first batches are smaller, so that the receiver starts soon:
-/// the tracker waits for the first frames, and the whole run waits for the
-/// formatter's last batch.
-struct Batches<T> {
-    sender: SyncSender<Vec<T>>,
-    pending: Vec<T>,
-    rows: usize,
+/// Messages queued from one of `track`'s threads to the next. The parser
+/// runs far ahead of the tracker, and a full queue lets the tracker ride
+/// out the parser losing its core for a while (on two cores, three
+/// threads): with 4 the tracker waited 2-3 ms longer for frames at 20
+/// objects than with 16. The batches are reused, so the depth only bounds
+/// how much memory the run touches.
+const MESSAGES_IN_FLIGHT: usize = 16;
+
+/// The rows of one message. A receiver sends each batch back once it has
+/// used it, and the sender refills it: the rows are built in the same few
+/// buffers all run long, as `bench speed`'s steps are, not in memory
+/// allocated on one thread, freed on another and new to the cache each
+/// time (docs/benchmarks.md, offline tracking, fifth pass).
+trait Batch: Default + Send {
+    fn rows(&self) -> usize;
+    fn clear(&mut self);
+}
+
+impl Batch for Vec<io::TrackRow> {
+    fn rows(&self) -> usize {
+        self.len()
+    }
+
+    fn clear(&mut self) {
+        Vec::clear(self)
+    }
+}
+
+/// Consecutive frames' detections in one list: each frame with the end of
+/// its rows.
+#[derive(Default)]
+struct FrameBatch {
+    ends: Vec<(u64, usize)>,
+    detections: Vec<Detection>,
+}
+
+impl FrameBatch {
+    fn push(&mut self, frame: u64, rows: &mut Vec<Detection>) {
+        self.detections.append(rows);
+        self.ends.push((frame, self.detections.len()));
+    }
+
+    fn frames(&self) -> impl Iterator<Item = (u64, &[Detection])> {
+        let mut start = 0;
+        self.ends.iter().map(move |&(frame, end)| {
+            let rows = &self.detections[start..end];
+            start = end;
+            (frame, rows)
+        })
+    }
+}
+
+impl Batch for FrameBatch {
+    fn rows(&self) -> usize {
+        self.detections.len()
+    }
+
+    fn clear(&mut self) {
+        self.ends.clear();
+        self.detections.clear();
+    }
+}
+
+/// The sending end of a [`batch_channel`]: rows go into `pending`, which is
+/// sent once it holds about [`ROWS_PER_MESSAGE`] rows. The first batches
+/// are smaller, so that the receiver starts soon: the tracker waits for the
+/// first frames, and the whole run waits for the formatter's last batch.
+struct Outbox<B> {
+    sender: SyncSender<B>,
+    returned: Receiver<B>,
+    pending: B,
     limit: usize,
 }
 
-impl<T> Batches<T> {
-    fn new(sender: SyncSender<Vec<T>>) -> Self {
-        Self { sender, pending: Vec::new(), rows: 0, limit: 32 }
-    }
+/// The receiving end of a [`batch_channel`].
+struct Inbox<B> {
+    receiver: Receiver<B>,
+    giveback: SyncSender<B>,
+}
 
-    /// Queues `item` of `rows` rows; false once the receiver has gone.
-    fn push(&mut self, item: T, rows: usize) -> bool {
-        self.pending.push(item);
-        // An empty frame still counts: a long gap is sent in pieces too.
-        self.rows += rows.max(1);
-        self.rows < self.limit || self.flush()
+fn batch_channel<B: Batch>() -> (Outbox<B>, Inbox<B>) {
+    let (sender, receiver) = sync_channel(MESSAGES_IN_FLIGHT);
+    // Room for every buffer there is: those in flight, the one being
+    // filled and the one being read.
+    let (giveback, returned) = sync_channel(MESSAGES_IN_FLIGHT + 2);
+    (Outbox { sender, returned, pending: B::default(), limit: 32 }, Inbox { receiver, giveback })
+}
+
+impl<B: Batch> Outbox<B> {
+    /// Sends `pending` if it is full; false once the receiver has gone.
+    fn send_if_full(&mut self) -> bool {
+        self.pending.rows() < self.limit || self.flush()
     }
 
     fn flush(&mut self) -> bool {
-        self.rows = 0;
         self.limit = (2 * self.limit).min(ROWS_PER_MESSAGE);
-        self.pending.is_empty() || self.sender.send(std::mem::take(&mut self.pending)).is_ok()
+        if self.pending.rows() == 0 {
+            return true;
+        }
+        let refill = self.returned.try_recv().unwrap_or_default();
+        self.sender.send(std::mem::replace(&mut self.pending, refill)).is_ok()
+    }
+}
+
+impl<B: Batch> Inbox<B> {
+    /// The next batch, in the order sent; `None` once the sender is done.
+    fn next(&self) -> Option<B> {
+        self.receiver.recv().ok()
+    }
+
+    /// Sends a used batch back to be refilled (or drops it, if the sender
+    /// is done or has enough).
+    fn give_back(&self, mut batch: B) {
+        batch.clear();
+        let _ = self.giveback.try_send(batch);
     }
 }
 
@@ -140,12 +227,11 @@ pub fn track_sequence<S: RowSink>(
     // offline tracking), and the frames' outputs are independent.
     std::thread::scope(|scope| {
         let (mut outputs, formatter) = spawn_formatter(scope, sink);
-        let empty = Vec::new();
         let mut tracking = Duration::ZERO;
         let stepped = step_frames(
             &mut tracker,
             first..=last,
-            |f| detections.get(&f).unwrap_or(&empty),
+            |f| detections.get(&f).map_or(&[][..], Vec::as_slice),
             ego,
             progress,
             &mut outputs,
@@ -165,10 +251,10 @@ pub fn track_sequence<S: RowSink>(
 fn step_frames<'d>(
     tracker: &mut Tracker,
     frames: std::ops::RangeInclusive<u64>,
-    detections: impl Fn(u64) -> &'d Vec<Detection>,
+    detections: impl Fn(u64) -> &'d [Detection],
     ego: &BTreeMap<u64, f64>,
     progress: &ProgressBar,
-    outputs: &mut Batches<StepOutput>,
+    outputs: &mut Outbox<Vec<io::TrackRow>>,
     tracking: &mut Duration,
 ) -> Result<bool> {
     let started = Instant::now();
@@ -176,8 +262,8 @@ fn step_frames<'d>(
         for f in frames {
             let step = tracker.step(f, detections(f), ego.get(&f).copied())?;
             progress.inc(1);
-            let rows = step.tracks.len();
-            if !outputs.push(step, rows) {
+            outputs.pending.extend(step.tracks.iter().map(|t| io::TrackRow::of(step.frame, t)));
+            if !outputs.send_if_full() {
                 return Ok(false);
             }
         }
@@ -192,20 +278,19 @@ fn step_frames<'d>(
 fn spawn_formatter<'scope, S: RowSink + 'scope>(
     scope: &'scope std::thread::Scope<'scope, '_>,
     mut sink: S,
-) -> (Batches<StepOutput>, std::thread::ScopedJoinHandle<'scope, Result<S>>) {
-    let (outputs, inbox) = std::sync::mpsc::sync_channel::<Vec<StepOutput>>(16);
+) -> (Outbox<Vec<io::TrackRow>>, std::thread::ScopedJoinHandle<'scope, Result<S>>) {
+    let (outputs, inbox) = batch_channel::<Vec<io::TrackRow>>();
     let formatter = scope.spawn(move || {
-        let mut rows = Vec::with_capacity(io::tracks_text_capacity(2 * ROWS_PER_MESSAGE));
-        for batch in inbox {
-            rows.clear();
-            for step in &batch {
-                io::write_tracks(&mut rows, step);
-            }
-            sink.write_rows(&rows)?;
+        let mut text = Vec::with_capacity(io::tracks_text_capacity(2 * ROWS_PER_MESSAGE));
+        while let Some(rows) = inbox.next() {
+            text.clear();
+            io::write_track_rows(&mut text, &rows);
+            inbox.give_back(rows);
+            sink.write_rows(&text)?;
         }
         Ok(sink)
     });
-    (Batches::new(outputs), formatter)
+    (outputs, formatter)
 }
 
 fn progress_bar(label: String) -> ProgressBar {
@@ -288,36 +373,37 @@ fn track_streamed(
     progress.set_length(io::last_frame_hint(text).unwrap_or(0));
     let file = io::AtomicFile::create(out)?;
     std::thread::scope(|scope| {
-        let (runs, parsed) = std::sync::mpsc::sync_channel::<Vec<io::FrameRun>>(16);
+        let (mut runs, parsed) = batch_channel::<FrameBatch>();
         let parser = scope.spawn(move || {
-            let mut runs = Batches::new(runs);
-            let read = io::stream_detections(text, path, &frame, |run| {
-                let rows = run.1.len();
-                runs.push(run, rows)
+            let read = io::stream_detections(text, path, &frame, |f, rows| {
+                runs.pending.push(f, rows);
+                runs.send_if_full()
             });
             if runs.flush() { read } else { Ok(io::Streamed::Unordered) }
         });
         let (mut outputs, formatter) = spawn_formatter(scope, file);
         let mut next: Option<u64> = None;
         let mut stepped: Result<bool> = Ok(true);
-        let empty = Vec::new();
         let mut tracking = Duration::ZERO;
-        for (f, dets) in parsed.iter().flatten() {
-            if !matches!(stepped, Ok(true)) {
-                // Keep reading: a bad line later in the file is the error.
-                continue;
+        while let Some(batch) = parsed.next() {
+            for (f, dets) in batch.frames() {
+                if !matches!(stepped, Ok(true)) {
+                    // Keep reading: a bad line later in the file is the error.
+                    continue;
+                }
+                let first = next.unwrap_or(f.min(1));
+                stepped = step_frames(
+                    &mut tracker,
+                    first..=f,
+                    |g| if g == f { dets } else { &[] },
+                    ego,
+                    progress,
+                    &mut outputs,
+                    &mut tracking,
+                );
+                next = Some(f + 1);
             }
-            let first = next.unwrap_or(f.min(1));
-            stepped = step_frames(
-                &mut tracker,
-                first..=f,
-                |g| if g == f { &dets } else { &empty },
-                ego,
-                progress,
-                &mut outputs,
-                &mut tracking,
-            );
-            next = Some(f + 1);
+            parsed.give_back(batch);
         }
         let finished = Instant::now();
         outputs.flush();

@@ -2,7 +2,7 @@
 //! ego-yaw files. Every malformed line is an error naming the file and line.
 
 use crate::geometry::{BBox, ErpFrame};
-use crate::tracker::{Detection, StepOutput};
+use crate::tracker::{Detection, StepOutput, TrackOutput};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -197,46 +197,49 @@ pub enum Streamed {
     Unordered,
 }
 
-/// The rows of `text` as frame runs handed to `deliver` while they are
+/// The rows of `text` handed to `deliver` a frame at a time while they are
 /// read, for a consumer that works on frame `f` while `f + 1` is parsed.
-/// Errors are those of [`parse_detections`] (the first bad line) as long as
-/// the frames come in order; once they do not, reading stops with
-/// [`Streamed::Unordered`] and the caller reads the whole text again.
+/// `deliver` takes the frame's rows out of the list it is given (what it
+/// leaves is dropped); the list's room is kept for the next frame, so that
+/// reading allocates nothing per frame. Errors are those of
+/// [`parse_detections`] (the first bad line) as long as the frames come in
+/// order; once they do not, reading stops with [`Streamed::Unordered`] and
+/// the caller reads the whole text again.
 pub fn stream_detections(
     text: &str,
     path: &Path,
     frame: &ErpFrame,
-    mut deliver: impl FnMut(FrameRun) -> bool,
+    mut deliver: impl FnMut(u64, &mut Vec<Detection>) -> bool,
 ) -> Result<Streamed> {
-    let mut current: Option<FrameRun> = None;
+    let mut current: Option<u64> = None;
+    let mut rows: Vec<Detection> = Vec::new();
     let mut last_delivered: Option<u64> = None;
     let mut unordered = false;
     let read = each_detection(text, path, |line, f, det| {
-        if current.as_ref().is_none_or(|(cf, _)| *cf != f) {
-            let capacity = current.as_ref().map_or(0, |(_, list)| list.len());
-            if let Some(run) = current.take() {
-                last_delivered = Some(run.0);
-                if !deliver(run) {
+        if current != Some(f) {
+            if let Some(done) = current.take() {
+                last_delivered = Some(done);
+                if !deliver(done, &mut rows) {
                     unordered = true;
                 }
+                rows.clear();
             }
             if unordered || last_delivered.is_some_and(|l| f <= l) {
                 unordered = true;
                 return Err(Error::Internal("unordered".into()));
             }
-            current = Some((f, Vec::with_capacity(capacity)));
+            current = Some(f);
         }
-        let (_, list) = current.as_mut().expect("set above");
-        det.validate(list.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
-        list.push(det);
+        det.validate(rows.len(), frame).map_err(|e| parse_error(path, line, e.to_string()))?;
+        rows.push(det);
         Ok(())
     });
     if unordered {
         return Ok(Streamed::Unordered);
     }
     read?;
-    if let Some(run) = current
-        && !deliver(run)
+    if let Some(done) = current
+        && !deliver(done, &mut rows)
     {
         return Ok(Streamed::Unordered);
     }
@@ -349,28 +352,53 @@ pub fn format_tracks(out: &mut String, step: &StepOutput) {
 /// row is known to be ASCII, and checking each one as UTF-8 on its way into
 /// a `String` was a twentieth of the formatting.
 pub fn write_tracks(out: &mut Vec<u8>, step: &StepOutput) {
-    use std::io::Write as _;
     let mut row = fixed::Row::new();
     for t in &step.tracks {
-        let b = &t.bbox;
-        row.clear();
-        let fast = row.integer(step.frame)
-            && row.text(",")
-            && row.integer(t.id)
-            && [b.x, b.y, b.w, b.h].iter().all(|&v| row.text(",") && row.fixed::<2>(v))
-            && row.text(",")
-            && row.fixed::<4>(t.score)
-            && row.text(",-1,-1,-1\n");
-        if fast {
-            out.extend_from_slice(row.as_bytes());
-        } else {
-            writeln!(
-                out,
-                "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1",
-                step.frame, t.id, b.x, b.y, b.w, b.h, t.score
-            )
+        write_row(out, &mut row, &TrackRow::of(step.frame, t));
+    }
+}
+
+/// What a track's MOTChallenge row prints of it: the part of a
+/// [`StepOutput`] that `track` hands from the tracker to the thread that
+/// writes the text (a sixth of a [`TrackOutput`]'s bytes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackRow {
+    pub frame: u64,
+    pub id: u64,
+    pub bbox: BBox,
+    pub score: f64,
+}
+
+impl TrackRow {
+    pub fn of(frame: u64, track: &TrackOutput) -> Self {
+        Self { frame, id: track.id, bbox: track.bbox, score: track.score }
+    }
+}
+
+/// [`write_tracks`] for rows already taken out of their steps.
+pub fn write_track_rows(out: &mut Vec<u8>, rows: &[TrackRow]) {
+    let mut row = fixed::Row::new();
+    for r in rows {
+        write_row(out, &mut row, r);
+    }
+}
+
+fn write_row(out: &mut Vec<u8>, row: &mut fixed::Row, r: &TrackRow) {
+    use std::io::Write as _;
+    let b = &r.bbox;
+    row.clear();
+    let fast = row.integer(r.frame)
+        && row.text(",")
+        && row.integer(r.id)
+        && [b.x, b.y, b.w, b.h].iter().all(|&v| row.text(",") && row.fixed::<2>(v))
+        && row.text(",")
+        && row.fixed::<4>(r.score)
+        && row.text(",-1,-1,-1\n");
+    if fast {
+        out.extend_from_slice(row.as_bytes());
+    } else {
+        writeln!(out, "{},{},{:.2},{:.2},{:.2},{:.2},{:.4},-1,-1,-1", r.frame, r.id, b.x, b.y, b.w, b.h, r.score)
             .expect("writing to a Vec does not fail");
-        }
     }
 }
 
@@ -533,26 +561,35 @@ mod tests {
             }
         }
         let mut runs = Vec::new();
-        let streamed = stream_detections(&text, path, &frame, |run| {
-            runs.push(run);
+        let streamed = stream_detections(&text, path, &frame, |f, rows| {
+            runs.push((f, std::mem::take(rows)));
             true
         })
         .unwrap();
         assert_eq!(streamed, Streamed::Whole);
         let map: FrameDetections = runs.into_iter().collect();
         assert_eq!(map, parse_detections(&text, path, &frame).unwrap());
+        // Rows a receiver leaves in the list are dropped, not carried into
+        // the next frame's.
+        let mut counts = Vec::new();
+        stream_detections(&text, path, &frame, |f, rows| {
+            counts.push((f, rows.len()));
+            true
+        })
+        .unwrap();
+        assert_eq!(counts, map.iter().map(|(f, rows)| (*f, rows.len())).collect::<Vec<_>>());
         // Frame 2 again after 9: the stream stops and says so.
         let unordered = text.clone() + "2,-1,500,100,40,90,0.9\n";
-        let streamed = stream_detections(&unordered, path, &frame, |_| true).unwrap();
+        let streamed = stream_detections(&unordered, path, &frame, |_, _| true).unwrap();
         assert_eq!(streamed, Streamed::Unordered);
         // A bad line is the sequential read's error, word for word.
         let bad = text.replacen("5,-1,", "5,-1,x", 1);
         assert_eq!(
-            stream_detections(&bad, path, &frame, |_| true).unwrap_err().to_string(),
+            stream_detections(&bad, path, &frame, |_, _| true).unwrap_err().to_string(),
             parse_detections(&bad, path, &frame).unwrap_err().to_string()
         );
         // A receiver that stops early leaves the read unordered, not whole.
-        assert_eq!(stream_detections(&text, path, &frame, |_| false).unwrap(), Streamed::Unordered);
+        assert_eq!(stream_detections(&text, path, &frame, |_, _| false).unwrap(), Streamed::Unordered);
         assert_eq!(last_frame_hint(&text), Some(9));
     }
 
