@@ -22,6 +22,10 @@ and ``cylindtrack --version`` (loading the binary, no work). The fastest track
 process's ``--timings`` split its time: reading the file, the tracker's steps,
 finishing the output, and the whole inside ``main``.
 
+With ``--baseline OLD``, an earlier build's ``track`` runs alternate with this
+one's on the same scene, and the medians of both are reported: the figures for
+a before-and-after comparison in one session.
+
 Usage (after ``make build`` and ``tools/setup_venv.sh``):
 
     .venv/bin/python tools/bench_offline.py [--objects 20,100,500] [--repeats 5]
@@ -32,6 +36,7 @@ Prints one JSON object per scene size.
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -67,6 +72,24 @@ def timings_of(stderr):
     raise SystemExit(f"no --timings line in {stderr!r}")
 
 
+def alternated_medians(cmds, out, runs):
+    """``runs`` rounds of each command in turn, each writing a new ``out``:
+    per command, the median whole process and the median ``--timings``
+    steps, in seconds (a binary without ``--timings`` gives no steps)."""
+    took = {name: [] for name in cmds}
+    steps = {name: [] for name in cmds}
+    for _ in range(runs):
+        for name, cmd in cmds.items():
+            seconds, stderr = best_process(cmd, 1, remove=out)
+            took[name].append(seconds)
+            line = next((l for l in stderr.decode().splitlines() if l.startswith("{")), None)
+            if line is not None:
+                steps[name].append(json.loads(line)["tracking_seconds"])
+    return {name: {"process_seconds": round(statistics.median(took[name]), 4),
+                   "steps_seconds": round(statistics.median(steps[name]), 4) if steps[name] else None}
+            for name in cmds}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--bin", default=os.path.join(HERE, "..", "target", "release", "cylindtrack"))
@@ -76,6 +99,9 @@ def main():
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds of process and steps")
     p.add_argument("--no-bytetrack", action="store_true", help="skip the official ByteTrack process")
     p.add_argument("--preset", default="cylindtrack", help="the preset both `track` and `bench speed` run")
+    p.add_argument("--baseline", help="an earlier cylindtrack binary: its track runs alternate with --bin's "
+                   "(--ab-runs each, a new output every run) and both medians are reported")
+    p.add_argument("--ab-runs", type=int, default=50)
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as work:
         for n in [int(x) for x in args.objects.split(",")]:
@@ -113,6 +139,9 @@ def main():
                 # rest of track_process_seconds is before main and after it.
                 "track_parts_seconds": {k.removesuffix("_seconds"): round(v, 4) for k, v in parts.items()},
             }
+            if args.baseline:
+                row["alternated_medians"] = alternated_medians(
+                    {"baseline": [args.baseline] + track_cmd[1:], "bin": track_cmd}, out, args.ab_runs)
             if not args.no_bytetrack:
                 ref_out = os.path.join(work, f"ref{n}.txt")
                 row["bytetrack_process_seconds"] = round(best_process_seconds(

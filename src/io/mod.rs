@@ -360,7 +360,7 @@ pub fn write_tracks(out: &mut Vec<u8>, step: &StepOutput) {
 
 /// What a track's MOTChallenge row prints of it: the part of a
 /// [`StepOutput`] that `track` hands from the tracker to the thread that
-/// writes the text (a sixth of a [`TrackOutput`]'s bytes).
+/// writes the text (56 bytes of a [`TrackOutput`]'s 240).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackRow {
     pub frame: u64,
