@@ -16,9 +16,15 @@ which is the old file's cost rather than this run's. Runs over the previous
 output are timed too and reported beside them.
 
 The machine's speed drifts (a shared VM): the process and the steps are timed in
-``--rounds`` alternating rounds and each keeps its best. Two floors are timed the
-same way, for reading the figures: a process that does nothing (``/bin/true``)
-and ``cylindtrack --version`` (loading the binary, no work). The fastest track
+``--rounds`` alternating rounds and each keeps its best. Three floors are timed the
+same way, for reading the figures: a process that does nothing (``/bin/true``),
+``cylindtrack --version`` (loading the binary, no work) and ``track`` on a file of
+one row (everything but the rows' own work). A process takes at least that last
+floor plus one pass of the steps, so the 1.5x goal needs the floor under half the
+steps (``one_row_over_steps`` under 0.5). The steps' first pass in a fresh process
+(``bench speed --repeats 1``, best over the rounds) is reported beside their best
+warm pass, because the process runs one pass: a single first pass here took from
+the warm time to twice it, with the same page faults. The fastest track
 process's ``--timings`` split its time: reading the file, the tracker's steps,
 finishing the output, and the whole inside ``main``.
 
@@ -113,7 +119,12 @@ def main():
                          "--height", "1920", "--out", out, "--timings"]
             speed_cmd = [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames",
                          str(args.frames), "--repeats", "3"]
-            track_s = steps_s = replacing_s = float("inf")
+            one_row = os.path.join(work, "one_row.txt")
+            with open(scene) as full, open(one_row, "w") as first:
+                first.write(full.readline())
+            one_row_cmd = track_cmd[:5] + [one_row] + track_cmd[6:]
+            first_pass_cmd = speed_cmd[:-1] + ["1"]
+            track_s = steps_s = replacing_s = one_row_s = first_pass_s = float("inf")
             for _ in range(args.rounds):
                 took, stderr = best_process(track_cmd, args.repeats, remove=out)
                 if took < track_s:
@@ -121,6 +132,9 @@ def main():
                 replacing_s = min(replacing_s, best_process_seconds(track_cmd, args.repeats))
                 speed = json.loads(subprocess.run(speed_cmd, check=True, capture_output=True, text=True).stdout)
                 steps_s = min(steps_s, speed["us_per_frame"] * args.frames / 1e6)
+                first = json.loads(subprocess.run(first_pass_cmd, check=True, capture_output=True, text=True).stdout)
+                first_pass_s = min(first_pass_s, first["us_per_frame"] * args.frames / 1e6)
+                one_row_s = min(one_row_s, best_process(one_row_cmd, args.repeats, remove=out)[0])
             empty_s = best_process_seconds(["/bin/true"], 3 * args.repeats)
             start_s = best_process_seconds([args.bin, "--version"], 3 * args.repeats)
             row = {
@@ -133,6 +147,10 @@ def main():
                 "track_replacing_process_seconds": round(replacing_s, 4),
                 "tracker_steps_seconds": round(steps_s, 4),
                 "process_over_steps": round(track_s / steps_s, 2),
+                "tracker_first_pass_seconds": round(first_pass_s, 4),
+                "process_over_first_pass": round(track_s / first_pass_s, 2),
+                "one_row_process_seconds": round(one_row_s, 4),
+                "one_row_over_steps": round(one_row_s / steps_s, 2),
                 "empty_process_seconds": round(empty_s, 4),
                 "version_process_seconds": round(start_s, 4),
                 # Where the fastest track process's time went (--timings); the
