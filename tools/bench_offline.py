@@ -24,7 +24,7 @@ floor plus one pass of the steps, so the 1.5x goal needs the floor under half th
 steps (``one_row_over_steps`` under 0.5). The steps' first pass in a fresh process
 (``bench speed --repeats 1``, best over the rounds) is reported beside their best
 warm pass, because the process runs one pass: a single first pass here took from
-the warm time to twice it, with the same page faults. The fastest track
+the warm time to more than twice it, with the same page faults. The fastest track
 process's ``--timings`` split its time: reading the file, the tracker's steps,
 finishing the output, and the whole inside ``main``.
 
@@ -51,8 +51,8 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def best_process_seconds(cmd, repeats):
-    return best_process(cmd, repeats)[0]
+def best_process_seconds(cmd, repeats, remove=None):
+    return best_process(cmd, repeats, remove)[0]
 
 
 def best_process(cmd, repeats, remove=None):
@@ -70,12 +70,19 @@ def best_process(cmd, repeats, remove=None):
     return best, stderr
 
 
+def timings_in(stderr):
+    """The JSON line ``track --timings`` prints, or None (a binary without
+    the option)."""
+    line = next((l for l in stderr.decode().splitlines() if l.startswith("{")), None)
+    return None if line is None else json.loads(line)
+
+
 def timings_of(stderr):
-    """The JSON line ``track --timings`` prints."""
-    for line in stderr.decode().splitlines():
-        if line.startswith("{"):
-            return json.loads(line)
-    raise SystemExit(f"no --timings line in {stderr!r}")
+    """The JSON line ``track --timings`` prints, which must be there."""
+    parts = timings_in(stderr)
+    if parts is None:
+        raise SystemExit(f"no --timings line in {stderr!r}")
+    return parts
 
 
 def alternated_medians(cmds, out, runs):
@@ -88,9 +95,9 @@ def alternated_medians(cmds, out, runs):
         for name, cmd in cmds.items():
             seconds, stderr = best_process(cmd, 1, remove=out)
             took[name].append(seconds)
-            line = next((l for l in stderr.decode().splitlines() if l.startswith("{")), None)
-            if line is not None:
-                steps[name].append(json.loads(line)["tracking_seconds"])
+            parts = timings_in(stderr)
+            if parts is not None:
+                steps[name].append(parts["tracking_seconds"])
     return {name: {"process_seconds": round(statistics.median(took[name]), 4),
                    "steps_seconds": round(statistics.median(steps[name]), 4) if steps[name] else None}
             for name in cmds}
@@ -134,7 +141,7 @@ def main():
                 steps_s = min(steps_s, speed["us_per_frame"] * args.frames / 1e6)
                 first = json.loads(subprocess.run(first_pass_cmd, check=True, capture_output=True, text=True).stdout)
                 first_pass_s = min(first_pass_s, first["us_per_frame"] * args.frames / 1e6)
-                one_row_s = min(one_row_s, best_process(one_row_cmd, args.repeats, remove=out)[0])
+                one_row_s = min(one_row_s, best_process_seconds(one_row_cmd, args.repeats, remove=out))
             empty_s = best_process_seconds(["/bin/true"], 3 * args.repeats)
             start_s = best_process_seconds([args.bin, "--version"], 3 * args.repeats)
             row = {
