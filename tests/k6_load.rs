@@ -114,8 +114,12 @@ fn k6_stream_script_runs_clean_and_agrees_with_the_server() {
     assert_eq!(metric("track_stream_errors", "count"), 0.0, "streams ended with an error:\n{text}");
     assert_eq!(metric("track_frames_unanswered", "count"), 0.0, "frames without an answer:\n{text}");
     assert_eq!(metric("checks", "fails"), 0.0, "failed checks:\n{text}");
-    // Two checks per frame, one per stream (the CloseSession).
-    assert!(metric("checks", "passes") > 2.0 * answered, "too few checks ran:\n{text}");
+    // Two checks per frame and one per stream (its CloseSession): every
+    // stream was closed, also one whose `end` event k6 lost.
+    let streams = metric("iterations", "count");
+    assert!(streams > 0.0, "no stream ran:\n{text}");
+    assert_eq!(metric("checks", "passes"), 2.0 * answered + streams, "a stream without its checks:\n{text}");
+    assert!(metric("track_stream_ends_lost", "count") < streams, "k6 lost every stream's `end`:\n{text}");
     assert!(metric("track_frame_rtt", "count") == answered, "one round trip per answer:\n{text}");
 
     let metrics = metrics(&server.http_addr);

@@ -6,7 +6,8 @@
 // sent closed-loop (frame i+1 goes out when the answer to frame i is in, as
 // `cylindtrack loadgen` does), each answer checked (one per frame, in order,
 // for this session, no in-band `error`), then the half-close, and once the
-// server has ended the stream, CloseSession on the same id.
+// server has ended the stream, CloseSession on the same id (or END_GRACE_MS
+// after the half-close where k6 lost the stream's `end` event, see `finish`).
 //
 // Environment (k6 run -e NAME=value, or the process environment):
 //   TARGET      host:port of the gRPC door (127.0.0.1:50051)
@@ -26,12 +27,15 @@
 //   SESSION_PREFIX  first part of the session ids (k6)
 //   SHARED_DATA=1   one copy of DATA for all VUs (slower; for large files)
 //   DISCARD_RESPONSES=1   answers counted, not decoded nor checked (faster)
+//   END_GRACE_MS    how long a finished stream waits for k6's `end` event
+//               before it is wrapped up without it (5000)
 
 import grpc from 'k6/net/grpc';
 import { check } from 'k6';
 import exec from 'k6/execution';
 import { SharedArray } from 'k6/data';
 import { Counter, Trend } from 'k6/metrics';
+import { setTimeout, clearTimeout } from 'k6/timers';
 
 const env = __ENV;
 
@@ -59,6 +63,7 @@ const DATA = env.DATA ? fromCwd(env.DATA) : './frames.json';
 const PROTO_DIR = env.PROTO_DIR ? fromCwd(env.PROTO_DIR) : '../../proto';
 const API_KEY = env.API_KEY || env.CYLINDTRACK_API_KEY || '';
 const PREFIX = env.SESSION_PREFIX || 'k6';
+const END_GRACE_MS = int('END_GRACE_MS', 5000);
 
 // Each VU parses the file once. SHARED_DATA=1 keeps one copy for all VUs
 // (k6's SharedArray) at the price of a copy of the frame on every access:
@@ -115,6 +120,9 @@ const frameErrors = new Counter('track_frame_errors');
 const framesUnanswered = new Counter('track_frames_unanswered');
 // Streams that ended with a gRPC status other than OK (tagged with the code).
 const streamErrors = new Counter('track_stream_errors');
+// Streams wrapped up without k6's `end` event (see `finish` below). Not a
+// threshold: it counts a race in k6, not a fault of the server.
+const streamEndsLost = new Counter('track_stream_ends_lost');
 
 export const options = {
   scenarios: {
@@ -145,6 +153,7 @@ export default function (data) {
   frameErrors.add(0);
   framesUnanswered.add(0);
   streamErrors.add(0);
+  streamEndsLost.add(0);
   if (!connected) {
     try {
       client.connect(TARGET, TLS ? { plaintext: false, tls: TLS } : { plaintext: true });
@@ -179,7 +188,7 @@ export default function (data) {
     if (DISCARD) {
       next += 1;
       if (next < FRAMES) send();
-      else stream.end();
+      else halfClose();
       return;
     }
     check(r, {
@@ -193,15 +202,24 @@ export default function (data) {
     }
     next += 1;
     if (next < FRAMES) send();
-    else stream.end();
+    else halfClose();
   });
 
-  stream.on('error', (e) => {
-    streamErrors.add(1, { code: String(e.code) });
-    console.error(`${sessionId}: stream ended with code ${e.code}: ${e.message}`);
-  });
-
-  stream.on('end', () => {
+  // The stream's wrap-up: what it left unanswered, then CloseSession, once.
+  // It runs on k6's `end` event, and otherwise from a timer armed when the
+  // stream is half-closed or fails: k6 (v1.1.0, and its main branch as of
+  // 2026-12) can drop `end`, because its stream marks itself done before it
+  // queues the event, and the stream's own loop, woken by that, closes the
+  // task queue that then discards the event. Here about one stream in 3000
+  // lost it (2-frame streams, 8 VUs, 2 cores), and one of 71 in a CI run, which
+  // left that session open.
+  let finished = false;
+  let endTimer = null;
+  function finish(lost) {
+    if (finished) return;
+    finished = true;
+    if (endTimer !== null) clearTimeout(endTimer);
+    if (lost) streamEndsLost.add(1);
     framesUnanswered.add(FRAMES - answered);
     const res = client.invoke(
       'cylindtrack.v1.TrackingService/CloseSession',
@@ -209,7 +227,22 @@ export default function (data) {
       CALL_PARAMS,
     );
     check(res, { 'session closed': (x) => x.status === grpc.StatusOK && x.message && x.message.closed === true });
+  }
+  function awaitEnd() {
+    if (endTimer === null && !finished) endTimer = setTimeout(() => finish(true), END_GRACE_MS);
+  }
+  function halfClose() {
+    stream.end();
+    awaitEnd();
+  }
+
+  stream.on('error', (e) => {
+    streamErrors.add(1, { code: String(e.code) });
+    console.error(`${sessionId}: stream ended with code ${e.code}: ${e.message}`);
+    awaitEnd();
   });
+
+  stream.on('end', () => finish(false));
 
   stream.write({ open: Object.assign({ sessionId }, OPEN) });
   send();
