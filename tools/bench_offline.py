@@ -122,25 +122,31 @@ def main():
             out = os.path.join(work, f"tracks{n}.txt")
             subprocess.run([args.bin, "bench", "scene", "--objects", str(n), "--frames", str(args.frames), "--out", scene],
                            check=True, capture_output=True)
-            track_cmd = [args.bin, "track", "--preset", args.preset, "--detections", scene, "--width", "3840",
-                         "--height", "1920", "--out", out, "--timings"]
-            speed_cmd = [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames",
-                         str(args.frames), "--repeats", "3"]
+            def track_of(detections):
+                return [args.bin, "track", "--preset", args.preset, "--detections", detections, "--width", "3840",
+                        "--height", "1920", "--out", out, "--timings"]
+
+            def steps_of(repeats):
+                """`bench speed`'s answer and its steps over the scene, seconds."""
+                speed = json.loads(subprocess.run(
+                    [args.bin, "bench", "speed", "--preset", args.preset, "--objects", str(n), "--frames",
+                     str(args.frames), "--repeats", str(repeats)], check=True, capture_output=True, text=True).stdout)
+                return speed, speed["us_per_frame"] * args.frames / 1e6
+
+            track_cmd = track_of(scene)
             one_row = os.path.join(work, "one_row.txt")
             with open(scene) as full, open(one_row, "w") as first:
                 first.write(full.readline())
-            one_row_cmd = track_cmd[:5] + [one_row] + track_cmd[6:]
-            first_pass_cmd = speed_cmd[:-1] + ["1"]
+            one_row_cmd = track_of(one_row)
             track_s = steps_s = replacing_s = one_row_s = first_pass_s = float("inf")
             for _ in range(args.rounds):
                 took, stderr = best_process(track_cmd, args.repeats, remove=out)
                 if took < track_s:
                     track_s, parts = took, timings_of(stderr)
                 replacing_s = min(replacing_s, best_process_seconds(track_cmd, args.repeats))
-                speed = json.loads(subprocess.run(speed_cmd, check=True, capture_output=True, text=True).stdout)
-                steps_s = min(steps_s, speed["us_per_frame"] * args.frames / 1e6)
-                first = json.loads(subprocess.run(first_pass_cmd, check=True, capture_output=True, text=True).stdout)
-                first_pass_s = min(first_pass_s, first["us_per_frame"] * args.frames / 1e6)
+                speed, warm_s = steps_of(3)
+                steps_s = min(steps_s, warm_s)
+                first_pass_s = min(first_pass_s, steps_of(1)[1])
                 one_row_s = min(one_row_s, best_process_seconds(one_row_cmd, args.repeats, remove=out))
             empty_s = best_process_seconds(["/bin/true"], 3 * args.repeats)
             start_s = best_process_seconds([args.bin, "--version"], 3 * args.repeats)

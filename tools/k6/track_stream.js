@@ -185,24 +185,24 @@ export default function (data) {
     frameRtt.add(Date.now() - sentAt);
     answered += 1;
     framesAnswered.add(1);
-    if (DISCARD) {
-      next += 1;
-      if (next < FRAMES) send();
-      else halfClose();
-      return;
-    }
-    check(r, {
-      // uint64 fields arrive as strings (proto3 JSON).
-      'one answer per frame, in order': (m) => m.frameIndex === sentIndex && m.sessionId === sessionId,
-      'no in-band error': (m) => !m.error,
-    });
-    if (r.error) {
-      frameErrors.add(1, { code: r.error.code });
-      console.warn(`${sessionId} frame ${sentIndex}: ${r.error.code} ${r.error.message}`);
+    if (!DISCARD) {
+      check(r, {
+        // uint64 fields arrive as strings (proto3 JSON).
+        'one answer per frame, in order': (m) => m.frameIndex === sentIndex && m.sessionId === sessionId,
+        'no in-band error': (m) => !m.error,
+      });
+      if (r.error) {
+        frameErrors.add(1, { code: r.error.code });
+        console.warn(`${sessionId} frame ${sentIndex}: ${r.error.code} ${r.error.message}`);
+      }
     }
     next += 1;
-    if (next < FRAMES) send();
-    else halfClose();
+    if (next < FRAMES) {
+      send();
+    } else {
+      stream.end();
+      awaitEnd();
+    }
   });
 
   // The stream's wrap-up: what it left unanswered, then CloseSession, once.
@@ -210,9 +210,7 @@ export default function (data) {
   // stream is half-closed or fails: k6 (v1.1.0, and its main branch as of
   // 2026-12) can drop `end`, because its stream marks itself done before it
   // queues the event, and the stream's own loop, woken by that, closes the
-  // task queue that then discards the event. Here about one stream in 3000
-  // lost it (2-frame streams, 8 VUs, 2 cores), and one of 71 in a CI run, which
-  // left that session open.
+  // task queue that then discards the event (how often: tools/k6/README.md).
   let finished = false;
   let endTimer = null;
   function finish(lost) {
@@ -230,10 +228,6 @@ export default function (data) {
   }
   function awaitEnd() {
     if (endTimer === null && !finished) endTimer = setTimeout(() => finish(true), END_GRACE_MS);
-  }
-  function halfClose() {
-    stream.end();
-    awaitEnd();
   }
 
   stream.on('error', (e) => {
