@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: all build test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -9,8 +9,13 @@ build:
 	$(CARGO) build --release
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
-# reference parity against the Python references).
-test: fmt-check clippy python-env ort-runtime browser-env unit fuzz-smoke
+# reference parity against the Python references), the deploy files.
+test: doctor fmt-check clippy python-env deploy-check ort-runtime browser-env unit fuzz-smoke
+
+# What `make test` needs from the machine (README, Prerequisites): one line
+# per missing thing and how to get it, before the build spends its time.
+doctor:
+	bash tools/doctor.sh
 
 fmt-check:
 	$(CARGO) fmt --all -- --check
@@ -24,6 +29,13 @@ clippy:
 python-env:
 	bash tools/setup_venv.sh
 	bash tools/setup_eval_venv.sh
+
+# The deploy files (docker/) checked offline: Kubernetes and compose
+# schemas, Envoy's own validation, streaming routes without a timeout, the
+# health checks in the image's shell (.venv-deploy, idempotent).
+deploy-check:
+	bash tools/setup_deploy_venv.sh
+	.venv-deploy/bin/python tools/check_deploy.py
 
 # The ONNX Runtime library the detector loads (ort load-dynamic), from the
 # onnxruntime wheel on PyPI, under .ort/cpu/ (idempotent).

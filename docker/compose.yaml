@@ -26,10 +26,13 @@ x-replica: &replica
     CYLINDTRACK__STORE__URL: postgres://postgres@postgres:5432/cylindtrack
     CYLINDTRACK__STORE__LEASE_SECS: "10"
     CYLINDTRACK__STORE__HISTORY: all
+  # The binary probes /readyz itself: the image has no curl, and its /bin/sh
+  # is dash, which has no /dev/tcp (tools/check_deploy.py runs it to show).
+  # Its own 2 s timeout ends before Docker's, so the reason reaches the log.
   healthcheck:
-    test: ["CMD-SHELL", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && grep -q '200 OK' <&3"]
+    test: ["CMD", "/usr/local/bin/cylindtrack", "health", "--url", "http://127.0.0.1:8080/readyz", "--timeout", "2"]
     interval: 5s
-    timeout: 2s
+    timeout: 3s
     retries: 5
   stop_grace_period: 30s
 

@@ -2,6 +2,12 @@
 # that every frame of a session reaches the replica that holds its lease.
 # When a replica goes away, only its sessions move (ring hash), and the new
 # replica takes them over from their last checkpoint once the lease expires.
+# Both clusters hash the replicas' names, not their addresses
+# (use_hostname_for_hashing): the addresses differ by port between the gRPC
+# and the HTTP cluster, which would give them different rings and send a
+# session's HTTP requests (its event streams among them, served only by the
+# replica that tracks it) elsewhere than its gRPC stream. Names also keep the
+# ring when a container restarts with a new address.
 static_resources:
   listeners:
     - name: grpc
@@ -54,6 +60,10 @@ static_resources:
               typed_config:
                 "@type": type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager
                 stat_prefix: http
+                # The event streams (/v1/events, /v1/sessions/{id}/events, the
+                # web view's feed) send a keep-alive every events.keepalive_secs
+                # (15 s): an idle stream is a gone subscriber, never a quiet one.
+                stream_idle_timeout: 60s
                 route_config:
                   name: http
                   virtual_hosts:
@@ -63,6 +73,9 @@ static_resources:
                         - match: { prefix: "/" }
                           route:
                             cluster: cylindtrack_http
+                            # Event streams last as long as their subscriber:
+                            # Envoy's default (15 s) would cut every one.
+                            timeout: 0s
                             hash_policy:
                               - header: { header_name: x-session-id }
                 http_filters:
@@ -73,6 +86,8 @@ static_resources:
     - name: cylindtrack_grpc
       type: STRICT_DNS
       lb_policy: RING_HASH
+      common_lb_config:
+        consistent_hashing_lb_config: { use_hostname_for_hashing: true }
       typed_extension_protocol_options:
         envoy.extensions.upstreams.http.v3.HttpProtocolOptions:
           "@type": type.googleapis.com/envoy.extensions.upstreams.http.v3.HttpProtocolOptions
@@ -93,6 +108,8 @@ static_resources:
     - name: cylindtrack_http
       type: STRICT_DNS
       lb_policy: RING_HASH
+      common_lb_config:
+        consistent_hashing_lb_config: { use_hostname_for_hashing: true }
       health_checks:
         - timeout: 1s
           interval: 5s

@@ -1,7 +1,7 @@
 //! The `cylindtrack` command line: parse and dispatch, nothing else.
 
 use clap::{Parser, Subcommand};
-use cylindtrack::commands::{accuracy, bench, eval, render, simulate, track};
+use cylindtrack::commands::{accuracy, bench, eval, health, render, simulate, track};
 use cylindtrack::service::{self, config::ServiceConfig};
 use cylindtrack::tracker::Preset;
 use std::path::PathBuf;
@@ -163,6 +163,10 @@ enum Command {
     },
     /// Draw pictures of a sequence: space-time plot per preset, top-down lifted tracks, a frame with boxes.
     Render(render::RenderArgs),
+    /// GET a URL of a running server (default its /readyz): exit 0 on a 200,
+    /// 1 otherwise, with the reason on stderr. For container health checks:
+    /// no shell or curl needed.
+    Health(health::HealthArgs),
 }
 
 #[derive(Subcommand)]
@@ -496,6 +500,10 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             for path in render::run(&args)? {
                 eprintln!("wrote {}", path.display());
             }
+        }
+        Command::Health(args) => {
+            // Docker reads 1 as unhealthy and reserves 2, which errors exit with below.
+            std::process::exit(health::run(&args));
         }
         Command::Bench {
             command: BenchCommand::Events { sessions, subscribers, frames, detections, rounds, markdown },

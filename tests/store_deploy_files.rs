@@ -86,16 +86,19 @@ fn compose_runs_two_replicas_on_postgres_behind_a_ring_hash_envoy() {
 }
 
 #[test]
-fn kubernetes_manifests_have_the_four_kinds_and_a_valid_config() {
+fn kubernetes_manifests_have_their_kinds_and_a_valid_config() {
     let mut kinds = Vec::new();
     let mut files = Vec::new();
+    let mut service_configs = 0;
     yaml_files(&root().join("docker/k8s"), &mut files);
     for f in &files {
         for d in docs(f) {
             kinds.push(
                 d["kind"].as_str().unwrap_or_else(|| panic!("{}: a document without kind", f.display())).to_string(),
             );
-            if d["kind"].as_str() == Some("ConfigMap") {
+            // The router's ConfigMap holds Envoy's configuration instead.
+            if d["kind"].as_str() == Some("ConfigMap") && d["metadata"]["name"].as_str() == Some("cylindtrack") {
+                service_configs += 1;
                 let toml = d["data"]["cylindtrack.toml"].as_str().unwrap();
                 let dir = tempfile::tempdir().unwrap();
                 let path = dir.path().join("c.toml");
@@ -111,9 +114,11 @@ fn kubernetes_manifests_have_the_four_kinds_and_a_valid_config() {
             }
         }
     }
+    assert_eq!(service_configs, 1, "one ConfigMap named cylindtrack holds cylindtrack.toml");
     kinds.sort();
     kinds.dedup();
-    assert_eq!(kinds, ["ConfigMap", "Deployment", "PodDisruptionBudget", "Service"]);
+    // StatefulSet: the replicas; Deployment: the router in front of them.
+    assert_eq!(kinds, ["ConfigMap", "Deployment", "PodDisruptionBudget", "Service", "StatefulSet"]);
 }
 
 #[test]
@@ -136,4 +141,42 @@ fn the_dockerfile_builds_with_the_readme_setup_step_and_runs_flags_the_binary_ha
     for flag in args.iter().filter(|a| a.starts_with("--")) {
         assert!(help.contains(flag.as_str()), "serve has no {flag}");
     }
+}
+
+/// The replicas' health check: exec form, so it needs no shell in the image.
+fn compose_health_check() -> Vec<String> {
+    let compose = &merged(&docs(&root().join("docker/compose.yaml"))[0]);
+    let test = compose["services"]["replica-a"]["healthcheck"]["test"].as_vec().expect("a health check in exec form");
+    test.iter().map(|a| a.as_str().expect("string arguments").to_string()).collect()
+}
+
+#[test]
+fn the_compose_health_check_runs_the_binary_and_tells_a_ready_server_from_a_gone_one() {
+    let test = compose_health_check();
+    assert_eq!(&test[..3], ["CMD", "/usr/local/bin/cylindtrack", "health"], "{test:?}");
+    let dockerfile = std::fs::read_to_string(root().join("docker/Dockerfile")).unwrap();
+    assert!(dockerfile.contains(&format!(" {}\n", test[1])), "the image does not copy {}", test[1]);
+    // The check's own arguments, pointed at a server of this test's.
+    let health = |url: &str| {
+        let mut args = test[2..].to_vec();
+        let at = args.iter().position(|a| a == "--url").expect("the check names its URL") + 1;
+        args[at] = url.to_string();
+        std::process::Command::new(env!("CARGO_BIN_EXE_cylindtrack")).args(args).output().unwrap()
+    };
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let config = cylindtrack::service::config::ServiceConfig {
+        grpc_addr: "127.0.0.1:0".into(),
+        http_addr: "127.0.0.1:0".into(),
+        ..Default::default()
+    };
+    let server = rt.block_on(cylindtrack::service::start(config)).unwrap();
+    let url = format!("http://{}/readyz", server.http_addr);
+    let ready = health(&url);
+    assert_eq!(ready.status.code(), Some(0), "{}", String::from_utf8_lossy(&ready.stderr));
+    rt.block_on(server.shutdown()).unwrap();
+    // Docker reads 1 as unhealthy (2 is reserved).
+    let gone = health(&url);
+    let why = String::from_utf8_lossy(&gone.stderr);
+    assert_eq!(gone.status.code(), Some(1), "{why}");
+    assert!(why.starts_with("cylindtrack health: "), "{why}");
 }

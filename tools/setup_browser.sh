@@ -6,12 +6,18 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 if [ ! -x /usr/bin/chromium ]; then
+  apt=(env DEBIAN_FRONTEND=noninteractive apt-get)
   if [ "$(id -u)" -ne 0 ]; then
-    echo "setup_browser: /usr/bin/chromium is missing; install Debian's chromium and chromium-driver (as root)" >&2
-    exit 1
+    # Passwordless sudo will do (make doctor says which of the two is there).
+    if command -v sudo >/dev/null 2>&1 && sudo -n true 2>/dev/null; then
+      apt=(sudo -n "${apt[@]}")
+    else
+      echo "setup_browser: /usr/bin/chromium is missing; install Debian's chromium and chromium-driver (as root)" >&2
+      exit 1
+    fi
   fi
-  DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium chromium-driver \
-    || { apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends chromium chromium-driver; }
+  "${apt[@]}" install -y --no-install-recommends chromium chromium-driver \
+    || { "${apt[@]}" update && "${apt[@]}" install -y --no-install-recommends chromium chromium-driver; }
 fi
 
 pinned="$(node -p "require('./tests/ui/package.json').dependencies['playwright-core']")"

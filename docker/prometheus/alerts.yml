@@ -25,6 +25,34 @@ groups:
           severity: warning
         annotations:
           summary: "Database batches failing on {{ $labels.instance }} for 5 minutes"
+      - alert: CylindtrackBusEventsDropped
+        expr: sum by (instance, reason) (increase(cylindtrack_nats_dropped_total[5m])) > 0
+        for: 0m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value }} events not published to NATS in 5 minutes on {{ $labels.instance }} ({{ $labels.reason }})"
+      - alert: CylindtrackBusBacklog
+        expr: max by (instance) (cylindtrack_nats_queue_depth) > 1000
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Over 1000 events waiting for NATS on {{ $labels.instance }} for 5 minutes: the bus is down or slow"
+      - alert: CylindtrackKeysReloadFailed
+        expr: max by (instance) (cylindtrack_auth_keys_stale) > 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "auth.keys_file did not reload on {{ $labels.instance }}: the keys in force are older than the file (revocations included)"
+      - alert: CylindtrackQuotaRefusals
+        expr: sum by (instance, resource, scope) (rate(cylindtrack_quota_refusals_total[5m])) > 1
+        for: 10m
+        labels:
+          severity: info
+        annotations:
+          summary: "Over one request a second refused by the {{ $labels.scope }} quota on {{ $labels.resource }} on {{ $labels.instance }}"
       - alert: CylindtrackDetectorQueueSaturated
         expr: histogram_quantile(0.99, sum by (instance, le) (rate(cylindtrack_detector_queue_seconds_bucket[5m]))) > 0.1
         for: 5m

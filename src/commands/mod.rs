@@ -6,6 +6,7 @@ pub mod bench;
 pub mod bench_detector;
 pub mod eval;
 pub mod figure;
+pub mod health;
 pub mod map_accuracy;
 
 pub mod render;

@@ -1,15 +1,28 @@
+# A StatefulSet, not a Deployment: its pods keep their names
+# (cylindtrack-0, cylindtrack-1, ... under the headless Service
+# cylindtrack-pods), and the router (router.yaml) hashes sessions over those
+# names. So a session's gRPC and HTTP requests reach the same pod (its event
+# streams are served only there), and the ring stays the same when a pod
+# restarts with a new IP. A restarted pod keeps its replica id. To scale,
+# change replicas here and the router's endpoint lists together
+# (tools/check_deploy.py checks that they agree).
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: cylindtrack
   labels: { app.kubernetes.io/name: cylindtrack }
 spec:
   replicas: 2
+  serviceName: cylindtrack-pods
+  # Pods hold nothing on disk (the store is PostgreSQL): no need to start
+  # them one after another.
+  podManagementPolicy: Parallel
   selector:
     matchLabels: { app.kubernetes.io/name: cylindtrack }
-  strategy:
+  # One pod at a time: while it restarts, its sessions move to the others
+  # (drain, checkpoints, released leases), where the router's retry finds them.
+  updateStrategy:
     type: RollingUpdate
-    rollingUpdate: { maxUnavailable: 0, maxSurge: 1 }
   template:
     metadata:
       labels: { app.kubernetes.io/name: cylindtrack }
@@ -26,7 +39,8 @@ spec:
           envFrom:
             - secretRef: { name: cylindtrack-db, optional: true }
           env:
-            # The lease owner's name: the pod, so logs and the sessions table agree.
+            # The lease owner's name: the pod's stable name, so logs and the
+            # sessions table agree.
             - name: CYLINDTRACK__STORE__REPLICA_ID
               valueFrom: { fieldRef: { fieldPath: metadata.name } }
           ports:
