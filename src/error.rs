@@ -52,6 +52,11 @@ pub enum Error {
     #[error("{0}")]
     MethodNotAllowed(String),
 
+    /// A request this service does not implement at all (an unknown HTTP
+    /// method).
+    #[error("{0}")]
+    Unimplemented(String),
+
     /// No credential, or one that is malformed, unknown or revoked.
     #[error("{0}")]
     Unauthenticated(String),
@@ -97,7 +102,7 @@ impl Error {
             Error::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
             Error::NotFound(_) => tonic::Code::NotFound,
             Error::ResourceExhausted(_) | Error::TooLarge(_) => tonic::Code::ResourceExhausted,
-            Error::MethodNotAllowed(_) => tonic::Code::Unimplemented,
+            Error::MethodNotAllowed(_) | Error::Unimplemented(_) => tonic::Code::Unimplemented,
             Error::Unauthenticated(_) => tonic::Code::Unauthenticated,
             Error::PermissionDenied(_) => tonic::Code::PermissionDenied,
             Error::Unavailable(_) => tonic::Code::Unavailable,
@@ -113,6 +118,7 @@ impl Error {
             Error::UnsupportedMediaType(_) => 415,
             Error::TooLarge(_) => 413,
             Error::MethodNotAllowed(_) => 405,
+            Error::Unimplemented(_) => 501,
             Error::Unauthenticated(_) => 401,
             Error::PermissionDenied(_) => 403,
             Error::NotFound(_) => 404,

@@ -18,11 +18,41 @@ pub struct SessionKey {
 
 impl SessionKey {
     pub fn new(tenant: &str, id: &str) -> Result<Self> {
-        if id.is_empty() || id.len() > 256 || id.chars().any(char::is_control) {
-            return Err(Error::invalid("session_id", "must be 1-256 characters without control characters"));
+        if let Some(why) = id_problem(id, MAX_SESSION_ID_LEN) {
+            return Err(Error::invalid("session_id", why));
         }
         Ok(Self { tenant: tenant.to_string(), id: id.to_string() })
     }
+}
+
+pub const MAX_SESSION_ID_LEN: usize = 256;
+
+/// Why `id` cannot name a session or a tenant, if it cannot: empty, over
+/// `max_bytes`, or holding a character that is invisible or reorders or
+/// breaks text (controls, format characters such as U+202E, line and
+/// paragraph separators), which would let an id hide or forge what a log
+/// line or a listing shows.
+pub fn id_problem(id: &str, max_bytes: usize) -> Option<String> {
+    if id.is_empty() || id.len() > max_bytes {
+        return Some(format!("must be 1-{max_bytes} bytes, got {}", id.len()));
+    }
+    let bad = id.chars().find(|c| hides_text(*c))?;
+    Some(format!("must not hold control, format or separator characters (found U+{:04X})", bad as u32))
+}
+
+/// Whether `c` is invisible or reorders or breaks the text around it.
+pub fn hides_text(c: char) -> bool {
+    use unicode_properties::{GeneralCategory, UnicodeGeneralCategory};
+    matches!(
+        c.general_category(),
+        GeneralCategory::Control
+            | GeneralCategory::Format
+            | GeneralCategory::LineSeparator
+            | GeneralCategory::ParagraphSeparator
+            | GeneralCategory::Unassigned
+            | GeneralCategory::Surrogate
+            | GeneralCategory::PrivateUse
+    )
 }
 
 /// The kind of frames a session is fed.

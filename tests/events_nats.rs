@@ -16,6 +16,26 @@ use tokio_stream::wrappers::ReceiverStream;
 
 const NATS: &str = "nats://127.0.0.1:4222";
 
+/// Fails naming NATS and what to do when no server with JetStream answers:
+/// without this check the first test's failure is a count that never says
+/// why nothing arrived.
+fn require_jetstream() {
+    use std::io::BufRead;
+    let addr: std::net::SocketAddr = NATS.trim_start_matches("nats://").parse().unwrap();
+    let help = "start it (`nats-server -a 127.0.0.1 -p 4222 -js`; `.ci/run` does) or run `make doctor`";
+    let stream = std::net::TcpStream::connect_timeout(&addr, Duration::from_secs(2))
+        .unwrap_or_else(|e| panic!("NATS with JetStream is not answering on {addr} ({e}): {help}"));
+    stream.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    // The server's first line is INFO {...}, with "jetstream":true when it is on.
+    let mut info = String::new();
+    let _ = std::io::BufReader::new(stream).read_line(&mut info);
+    assert!(
+        info.contains("\"jetstream\":true"),
+        "NATS on {addr} answers without JetStream (its first line: {}): {help}",
+        info.trim()
+    );
+}
+
 fn unique(prefix: &str) -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
     format!("{prefix}{}{nanos}", std::process::id())
@@ -79,6 +99,7 @@ async fn metric(server: &service::Server, name: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_frame_and_session_change_reaches_jetstream_once_under_the_documented_subjects() {
+    require_jetstream();
     let (prefix, stream_name) = (unique("cttest"), unique("CTTEST"));
     let server = service::start(config(&prefix, &stream_name)).await.unwrap();
     let answers = feed(&server, "robot-7/cam.0", 40).await;
@@ -92,7 +113,7 @@ async fn every_frame_and_session_change_reaches_jetstream_once_under_the_documen
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(metric(&server, "cylindtrack_nats_published_total").await, 43.0, "40 frames and 3 changes");
-    assert_eq!(metric(&server, "cylindtrack_nats_dropped_total").await, 0.0);
+    assert_eq!(metric(&server, "cylindtrack_nats_dropped_total{reason=\"queue_full\"}").await, 0.0);
 
     let client = async_nats::connect(NATS).await.unwrap();
     let js = jetstream::new(client);
@@ -110,7 +131,9 @@ async fn every_frame_and_session_change_reaches_jetstream_once_under_the_documen
             // `.` and `/` are not token characters: percent-encoded.
             assert_eq!(m.subject.as_str(), format!("{prefix}.default.robot-7%2Fcam%2E0.frames"));
             assert!(
-                id.starts_with("default/robot-7/cam.0/") && id.ends_with(&format!("/{}", v["frame_index"])),
+                // Ids escaped as subject tokens are: a `/` inside an id
+                // cannot make two events' ids equal.
+                id.starts_with("default/robot-7%2Fcam%2E0/") && id.ends_with(&format!("/{}", v["frame_index"])),
                 "{id}"
             );
             frames.push(v);
@@ -158,12 +181,80 @@ async fn a_bus_that_is_down_never_holds_a_frame_back() {
     assert_eq!(answers.len(), 60);
     assert_eq!(metric(&server, "cylindtrack_nats_published_total").await, 0.0);
     let queued = metric(&server, "cylindtrack_nats_queue_depth").await;
-    let dropped = metric(&server, "cylindtrack_nats_dropped_total").await;
+    let dropped = metric(&server, "cylindtrack_nats_dropped_total{reason=\"queue_full\"}").await;
     assert_eq!(queued, 16.0, "the queue holds its bound");
     assert_eq!(queued + dropped, 61.0, "60 frames and the session's opening, queued or counted");
+    let (status, ready) = http_common::json(&server, "GET", "/readyz", "").await;
+    assert_eq!(status, 200, "a bus outage keeps the replica in rotation: {ready}");
+    assert_eq!(ready["degraded"], true, "{ready}");
+    assert!(ready["components"]["bus"].as_str().unwrap().contains("not connected"), "{ready}");
     tokio::time::timeout(Duration::from_secs(60), server.shutdown()).await.expect("shutdown ends").unwrap();
 }
 
 async fn http(server: &service::Server, method: &str, path: &str, body: &str) -> u16 {
     http_common::request_with(server.http_addr, method, path, &["content-type: application/json"], body).await.0
+}
+
+/// One frame whose event is over the server's `max_payload` (1 MiB by
+/// default): 4 096 people side by side in a 65536x4096 panorama. Before,
+/// the publisher sent it again forever and no other event was published.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_event_over_the_bus_limit_is_capped_and_every_other_event_still_publishes() {
+    require_jetstream();
+    let (prefix, stream_name) = (unique("cttest"), unique("CTTEST"));
+    let server = service::start(config(&prefix, &stream_name)).await.unwrap();
+    let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
+    let open = pb::SessionOpen { session_id: "wide".into(), width: 65536, height: 4096, ..Default::default() };
+    client.create_session(pb::CreateSessionRequest { open: Some(open) }).await.unwrap();
+    let items = (0..4096)
+        .map(|i| pb::Detection {
+            r#box: Some(pb::Box { x: 16.0 * i as f64, y: 1000.0, w: 10.0, h: 100.0 }),
+            score: 0.9,
+            ..Default::default()
+        })
+        .collect();
+    let wide = pb::Frame {
+        frame_index: 1,
+        input: Some(pb::frame::Input::Detections(pb::Detections { items })),
+        ..Default::default()
+    };
+    let answer = client
+        .track_frame(pb::TrackFrameRequest { session_id: "wide".into(), frame: Some(wide) })
+        .await
+        .unwrap()
+        .into_inner();
+    let tracks = answer.tracks.len();
+    assert!(tracks > 3000, "{tracks} tracks");
+    // Then a well-behaved session: its frames must all reach the bus.
+    feed(&server, "small", 20).await;
+    let want = 1.0 + 1.0 + 1.0 + 20.0;
+    for _ in 0..200 {
+        if metric(&server, "cylindtrack_nats_published_total").await >= want {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(metric(&server, "cylindtrack_nats_published_total").await, want, "2 openings, 21 frames");
+    assert_eq!(metric(&server, "cylindtrack_nats_retries_total").await, 0.0, "nothing was sent again");
+    assert_eq!(
+        metric(&server, "cylindtrack_nats_dropped_total{reason=\"too_large\"}").await,
+        0.0,
+        "capped, not dropped"
+    );
+    let (_, ready) = http_common::json(&server, "GET", "/readyz", "").await;
+    assert_eq!((ready["degraded"].as_bool(), ready["components"]["bus"].as_str()), (Some(false), Some("connected")));
+
+    let js = jetstream::new(async_nats::connect(NATS).await.unwrap());
+    let stream = js.get_stream(&stream_name).await.unwrap();
+    let subject = format!("{prefix}.default.wide.frames");
+    let stored = stream.get_last_raw_message_by_subject(&subject).await.unwrap();
+    assert!(stored.payload.len() <= 1024 * 1024, "{} bytes", stored.payload.len());
+    let v: serde_json::Value = serde_json::from_slice(&stored.payload).unwrap();
+    assert_eq!(v["tracks_total"].as_u64(), Some(tracks as u64));
+    let sent = v["tracks"].as_array().unwrap();
+    assert!(!sent.is_empty() && sent.len() < tracks, "{} of {tracks}", sent.len());
+    // The first tracks, as answered.
+    assert_eq!(sent[0]["id"].as_u64(), Some(answer.tracks[0].id));
+    server.shutdown().await.unwrap();
+    js.delete_stream(&stream_name).await.unwrap();
 }

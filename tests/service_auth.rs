@@ -181,7 +181,8 @@ fn table() -> Vec<(&'static str, [&'static str; 8])> {
         ("http GET /healthz", ["200"; 8]),
         ("http GET /readyz", ["200"; 8]),
         ("http GET /openapi.json", ["200"; 8]),
-        ("http GET /metrics", row(H401, ["200"; 4])),
+        // The whole service's figures: an admin's (auth.metrics = "admin").
+        ("http GET /metrics", row(H401, ["403", "403", "403", "200"])),
         ("http GET /v1/sessions", row(H401, ["200"; 4])),
         ("http GET /v1/sessions/{id}", row(H401, ["404", "200", "200", "200"])),
         ("http GET /v1/sessions/{id}/tracks", row(H401, ["404", "200", "200", "200"])),
@@ -436,7 +437,7 @@ async fn two_tenants_share_a_session_id_and_never_see_each_other() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_key_revoked_while_streams_run_fails_its_new_requests_only() {
+async fn a_key_revoked_while_streams_run_ends_its_open_streams_and_no_other() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("keys.toml"), keys_file(true)).unwrap();
     let server = service::start(config(dir.path())).await.unwrap();
@@ -475,14 +476,25 @@ async fn a_key_revoked_while_streams_run_fails_its_new_requests_only() {
     added.metadata_mut().insert("x-api-key", "key-new".parse().unwrap());
     let mut c2 = c.clone();
     assert!(c2.list_sessions(added).await.is_ok(), "the added key works at once");
-    // The other key's stream goes on untouched, and so does the revoked
-    // key's open stream: its identity was resolved when it opened.
+    // The revoked key's open stream ends with UNAUTHENTICATED, although it
+    // was opened while the key was good and keeps sending; the other
+    // key's stream goes on untouched.
+    let ended = tokio::time::timeout(Duration::from_secs(5), async {
+        loop {
+            match rx_old.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => break "ended with OK".to_string(),
+                Err(status) => break format!("{:?}: {}", status.code(), status.message()),
+            }
+        }
+    })
+    .await
+    .expect("the revoked key's stream ends within the reload interval");
+    assert!(ended.starts_with("Unauthenticated") && ended.contains("revoked"), "{ended}");
     for f in 11..=20 {
         send(&tx_b, f).await;
         assert_same(&rx_b.message().await.unwrap().unwrap(), &want[f as usize - 1]);
     }
-    send(&tx_old, 11).await;
-    assert_same(&rx_old.message().await.unwrap().unwrap(), &want[10]);
     assert_eq!(track(&mut c2, Cred::Revoked, "old-key", 12).await, "UNAUTHENTICATED", "a new stream is refused");
     drop((tx_old, tx_b));
     server.shutdown().await.unwrap();

@@ -11,11 +11,13 @@ use crate::{Error, Result};
 use arc_swap::ArcSwap;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::Mutex;
 use std::time::{Instant, SystemTime};
 use subtle::ConstantTimeEq;
+use tokio_util::sync::CancellationToken;
 
 /// What an identity may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
@@ -73,7 +75,11 @@ pub enum AuthMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Exposure {
-    /// Any caller with a valid credential (the default when auth is on).
+    /// An admin's credential (the default for `/metrics`): the figures
+    /// are the whole service's, every tenant's traffic together, which no
+    /// tenant's reader should see.
+    Admin,
+    /// Any caller with a valid credential (the default for reflection).
     #[default]
     Authenticated,
     /// Anyone who reaches the port (e.g. a scraper inside the cluster).
@@ -119,7 +125,7 @@ pub struct CertIdentity {
 }
 
 /// `[auth]` in the service configuration.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AuthSettings {
     pub mode: AuthMode,
@@ -134,6 +140,19 @@ pub struct AuthSettings {
     pub metrics: Exposure,
     /// gRPC server reflection.
     pub reflection: Exposure,
+}
+
+impl Default for AuthSettings {
+    fn default() -> Self {
+        Self {
+            mode: AuthMode::default(),
+            keys: Vec::new(),
+            keys_file: None,
+            certs: Vec::new(),
+            metrics: Exposure::Admin,
+            reflection: Exposure::Authenticated,
+        }
+    }
 }
 
 /// The keys file's shape.
@@ -180,6 +199,10 @@ pub struct Identity {
     pub limits: IdentityLimits,
     /// The frame budget of `limits.max_fps`, shared by the identity's requests.
     bucket: Option<Mutex<Bucket>>,
+    /// Cancelled when a reload removes or changes this identity, so that
+    /// the streams it opened end instead of outliving the credential.
+    revoked: CancellationToken,
+    keyed: bool,
 }
 
 #[derive(Debug)]
@@ -192,12 +215,41 @@ impl Identity {
     fn new(name: &str, tenant: &str, role: Role, limits: &IdentityLimits) -> Self {
         // Full at the start: one second's worth, and at least one frame.
         let bucket = limits.max_fps.map(|fps| Mutex::new(Bucket { tokens: fps.max(1.0), at: Instant::now() }));
-        Self { name: name.into(), tenant: tenant.into(), role, limits: limits.clone(), bucket }
+        Self {
+            name: name.into(),
+            tenant: tenant.into(),
+            role,
+            limits: limits.clone(),
+            bucket,
+            revoked: CancellationToken::new(),
+            keyed: true,
+        }
+    }
+
+    /// Whether the same entry (name, tenant, role, limits) describes this
+    /// identity, so that a reload keeps it, its frame budget and its streams.
+    fn same_entry(&self, name: &str, tenant: &str, role: Role, limits: &IdentityLimits) -> bool {
+        self.name == name && self.tenant == tenant && self.role == role && &self.limits == limits
+    }
+
+    /// Resolves when a reload has removed or changed this identity.
+    pub async fn revoked(&self) {
+        self.revoked.cancelled().await
+    }
+
+    /// Whether a credential stands behind this identity (not the anonymous
+    /// caller of a service without credentials).
+    pub fn is_keyed(&self) -> bool {
+        self.keyed
+    }
+
+    pub fn is_revoked(&self) -> bool {
+        self.revoked.is_cancelled()
     }
 
     /// The identity of every caller when credentials are off.
     pub fn anonymous(tenant: &str) -> Self {
-        Self::new("anonymous", tenant, Role::Writer, &IdentityLimits::default())
+        Self { keyed: false, ..Self::new("anonymous", tenant, Role::Writer, &IdentityLimits::default()) }
     }
 
     /// Takes one frame from the identity's budget.
@@ -218,36 +270,77 @@ impl Identity {
     }
 }
 
-/// Hashed keys and certificate subjects, swapped whole on a reload.
+/// Hashed keys and certificate subjects, swapped whole on a reload. Keys
+/// are found by their hash: a bad key costs one hash and one lookup however
+/// many keys there are.
 #[derive(Default)]
 struct Credentials {
-    keys: Vec<([u8; 32], Arc<Identity>)>,
-    certs: Vec<(String, Arc<Identity>)>,
+    keys: HashMap<[u8; 32], Arc<Identity>>,
+    certs: HashMap<String, Arc<Identity>>,
 }
 
 impl Credentials {
-    fn build(keys: &[KeyEntry], certs: &[CertIdentity]) -> Result<Self> {
+    /// Builds the credentials of `keys` and `certs`; an identity whose entry
+    /// is unchanged in `previous` is carried over as it is.
+    fn build(keys: &[KeyEntry], certs: &[CertIdentity], previous: &Credentials) -> Result<Self> {
         let mut out = Credentials::default();
         for k in keys {
             let digest = hex::decode(k.sha256.trim())
                 .ok()
                 .and_then(|d| <[u8; 32]>::try_from(d).ok())
                 .ok_or_else(|| Error::Config(format!("auth key {:?}: sha256 must be 64 hex digits", k.name)))?;
-            if k.tenant.is_empty() {
-                return Err(Error::Config(format!("auth key {:?}: tenant must not be empty", k.name)));
-            }
+            validate_tenant(&format!("auth key {:?}", k.name), &k.tenant)?;
             validate_limits(&k.name, &k.limits)?;
-            out.keys.push((digest, Arc::new(Identity::new(&k.name, &k.tenant, k.role, &k.limits))));
+            let identity = match previous.keys.get(&digest) {
+                Some(kept) if kept.same_entry(&k.name, &k.tenant, k.role, &k.limits) => kept.clone(),
+                _ => Arc::new(Identity::new(&k.name, &k.tenant, k.role, &k.limits)),
+            };
+            if let Some(first) = out.keys.insert(digest, identity) {
+                return Err(Error::Config(format!(
+                    "auth keys {:?} and {:?} have the same sha256: one key would be two identities; remove one",
+                    first.name, k.name
+                )));
+            }
         }
         for c in certs {
-            if c.subject.is_empty() || c.tenant.is_empty() {
-                return Err(Error::Config(format!("auth cert {:?}: subject and tenant must not be empty", c.name)));
+            if c.subject.is_empty() {
+                return Err(Error::Config(format!("auth cert {:?}: subject must not be empty", c.name)));
             }
+            validate_tenant(&format!("auth cert {:?}", c.name), &c.tenant)?;
             validate_limits(&c.name, &c.limits)?;
-            out.certs.push((c.subject.clone(), Arc::new(Identity::new(&c.name, &c.tenant, c.role, &c.limits))));
+            let identity = match previous.certs.get(&c.subject) {
+                Some(kept) if kept.same_entry(&c.name, &c.tenant, c.role, &c.limits) => kept.clone(),
+                _ => Arc::new(Identity::new(&c.name, &c.tenant, c.role, &c.limits)),
+            };
+            if let Some(first) = out.certs.insert(c.subject.clone(), identity) {
+                return Err(Error::Config(format!(
+                    "auth certs {:?} and {:?} have the same subject {:?}; remove one",
+                    first.name, c.name, c.subject
+                )));
+            }
         }
         Ok(out)
     }
+
+    /// Ends the streams of every identity of `self` that `next` does not keep.
+    fn revoke_missing_from(&self, next: &Credentials) {
+        let kept: std::collections::HashSet<*const Identity> =
+            next.keys.values().chain(next.certs.values()).map(Arc::as_ptr).collect();
+        for id in self.keys.values().chain(self.certs.values()) {
+            if !kept.contains(&Arc::as_ptr(id)) {
+                id.revoked.cancel();
+            }
+        }
+    }
+}
+
+/// Tenants are subject tokens on the bus and labels in the store: bounded,
+/// and free of characters that would hide or forge text in a log.
+pub const MAX_TENANT_LEN: usize = 128;
+
+fn validate_tenant(whose: &str, tenant: &str) -> Result<()> {
+    crate::session::id_problem(tenant, MAX_TENANT_LEN)
+        .map_or(Ok(()), |why| Err(Error::Config(format!("{whose}: tenant {why}"))))
 }
 
 fn validate_limits(name: &str, limits: &IdentityLimits) -> Result<()> {
@@ -268,7 +361,8 @@ pub struct Authenticator {
     required: bool,
     credentials: ArcSwap<Credentials>,
     anonymous: Arc<Identity>,
-    /// The keys file's modification time at the last load.
+    /// The keys file's modification time at the last load, or at the last
+    /// failed one: a broken file is reported once, not at every poll.
     loaded: Mutex<Option<SystemTime>>,
 }
 
@@ -281,7 +375,7 @@ impl Authenticator {
             anonymous: Arc::new(Identity::anonymous(default_tenant)),
             loaded: Mutex::new(None),
         };
-        let credentials = auth.read_credentials()?;
+        let credentials = auth.read_credentials(&Credentials::default())?;
         let configured = !credentials.keys.is_empty() || !credentials.certs.is_empty();
         let required = match settings.mode {
             AuthMode::None => false,
@@ -301,24 +395,28 @@ impl Authenticator {
         &self.settings
     }
 
-    fn read_credentials(&self) -> Result<Credentials> {
+    fn read_credentials(&self, previous: &Credentials) -> Result<Credentials> {
         let mut keys = self.settings.keys.clone();
         let mut certs = self.settings.certs.clone();
         if let Some(path) = &self.settings.keys_file {
-            let (file, modified) = read_keys_file(path)?;
+            let modified = std::fs::metadata(path).and_then(|m| m.modified()).ok();
+            *self.loaded.lock().expect("keys file time") = modified;
+            let file = read_keys_file(path)?;
             keys.extend(file.keys);
             certs.extend(file.certs);
-            *self.loaded.lock().expect("keys file time") = modified;
         }
-        Credentials::build(&keys, &certs)
+        Credentials::build(&keys, &certs, previous)
     }
 
     /// Reads the keys file again (SIGHUP, or it changed). On an error the
-    /// keys in force stay and the error is returned for the log.
+    /// keys in force stay and the error is returned for the log; otherwise
+    /// the open streams of every identity removed or changed are ended.
     pub fn reload(&self) -> Result<usize> {
-        let credentials = self.read_credentials()?;
+        let previous = self.credentials.load_full();
+        let credentials = Arc::new(self.read_credentials(&previous)?);
         let n = credentials.keys.len() + credentials.certs.len();
-        self.credentials.store(Arc::new(credentials));
+        self.credentials.store(credentials.clone());
+        previous.revoke_missing_from(&credentials);
         Ok(n)
     }
 
@@ -341,30 +439,25 @@ impl Authenticator {
         match presented_key(headers)? {
             Some(key) => {
                 let digest: [u8; 32] = Sha256::digest(key.as_bytes()).into();
-                // Every stored hash is compared, in constant time, so that
-                // the time taken says nothing of which key came close.
-                let mut found: Option<&Arc<Identity>> = None;
-                for (stored, identity) in &credentials.keys {
-                    if bool::from(stored.ct_eq(&digest)) {
-                        found = Some(identity);
-                    }
-                }
-                found.cloned().ok_or_else(|| unauthenticated("the API key is not valid"))
+                // The lookup by hash says nothing an attacker can use (the
+                // hash of a random key leaks nothing of it); the found
+                // entry is still compared in constant time.
+                credentials
+                    .keys
+                    .get_key_value(&digest)
+                    .filter(|(stored, _)| bool::from(stored.ct_eq(&digest)))
+                    .map(|(_, identity)| identity.clone())
+                    .ok_or_else(|| unauthenticated("the API key is not valid"))
             }
             None => {
                 let subjects = peer_subjects.unwrap_or_default();
-                credentials
-                    .certs
-                    .iter()
-                    .find(|(subject, _)| subjects.iter().any(|s| s == subject))
-                    .map(|(_, identity)| identity.clone())
-                    .ok_or_else(|| {
-                        unauthenticated(if subjects.is_empty() {
-                            "no credential: send `authorization: Bearer <key>` or `x-api-key`"
-                        } else {
-                            "the client certificate names no configured identity"
-                        })
+                subjects.iter().find_map(|s| credentials.certs.get(s)).cloned().ok_or_else(|| {
+                    unauthenticated(if subjects.is_empty() {
+                        "no credential: send `authorization: Bearer <key>` or `x-api-key`"
+                    } else {
+                        "the client certificate names no configured identity"
                     })
+                })
             }
         }
     }
@@ -375,32 +468,53 @@ fn unauthenticated(why: &str) -> Error {
     Error::Unauthenticated(why.to_string())
 }
 
-fn presented_key(headers: &http::HeaderMap) -> Result<Option<&str>> {
-    let malformed = || unauthenticated("malformed credential: expected `authorization: Bearer <key>`");
-    if let Some(value) = headers.get(http::header::AUTHORIZATION) {
-        let value = value.to_str().map_err(|_| malformed())?;
-        let (scheme, key) = value.split_once(' ').ok_or_else(malformed)?;
-        if !scheme.eq_ignore_ascii_case("bearer") || key.trim().is_empty() {
-            return Err(malformed());
-        }
-        return Ok(Some(key.trim()));
+/// The one value of `name`, if any; two are refused, since a proxy and the
+/// service could each read a different one.
+fn single_header<'h>(headers: &'h http::HeaderMap, name: &str) -> Result<Option<&'h http::HeaderValue>> {
+    let mut values = headers.get_all(name).iter();
+    let first = values.next();
+    if values.next().is_some() {
+        return Err(unauthenticated(&format!("{name} is sent more than once: send one credential")));
     }
-    if let Some(value) = headers.get("x-api-key") {
-        let key = value.to_str().map_err(|_| malformed())?.trim();
-        if key.is_empty() {
-            return Err(malformed());
-        }
-        return Ok(Some(key));
-    }
-    Ok(None)
+    Ok(first)
 }
 
-fn read_keys_file(path: &Path) -> Result<(KeysFile, Option<SystemTime>)> {
-    let modified = std::fs::metadata(path).and_then(|m| m.modified()).ok();
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let file: KeysFile =
-        parse_keys_file(&text).map_err(|e| Error::Config(format!("auth.keys_file {}: {e}", path.display())))?;
-    Ok((file, modified))
+fn presented_key(headers: &http::HeaderMap) -> Result<Option<&str>> {
+    let malformed = || unauthenticated("malformed credential: expected `authorization: Bearer <key>`");
+    let bearer = match single_header(headers, http::header::AUTHORIZATION.as_str())? {
+        Some(value) => {
+            let value = value.to_str().map_err(|_| malformed())?;
+            let (scheme, key) = value.split_once(' ').ok_or_else(malformed)?;
+            if !scheme.eq_ignore_ascii_case("bearer") || key.trim().is_empty() {
+                return Err(malformed());
+            }
+            Some(key.trim())
+        }
+        None => None,
+    };
+    let api_key = match single_header(headers, "x-api-key")? {
+        Some(value) => {
+            let key = value.to_str().map_err(|_| malformed())?.trim();
+            if key.is_empty() {
+                return Err(malformed());
+            }
+            Some(key)
+        }
+        None => None,
+    };
+    match (bearer, api_key) {
+        (Some(a), Some(b)) if a != b => {
+            Err(unauthenticated("authorization and x-api-key carry different keys: send one credential"))
+        }
+        (Some(key), _) | (None, Some(key)) => Ok(Some(key)),
+        (None, None) => Ok(None),
+    }
+}
+
+fn read_keys_file(path: &Path) -> Result<KeysFile> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::Config(format!("auth.keys_file {}: cannot be read: {e}", path.display())))?;
+    parse_keys_file(&text).map_err(|e| Error::Config(format!("auth.keys_file {}: {e}", path.display())))
 }
 
 /// TOML through figment's parser, which the configuration already uses.

@@ -46,6 +46,21 @@ pub struct ServiceConfig {
 pub struct Limits {
     /// Sessions held at once, all tenants together.
     pub max_sessions: usize,
+    /// Sessions one tenant holds at once, under `max_sessions`, so that one
+    /// tenant cannot fill the replica; unset: only `max_sessions`.
+    pub max_sessions_per_tenant: Option<usize>,
+    /// Per-tenant overrides of `max_sessions_per_tenant`
+    /// (`[limits.tenant_max_sessions]`, `fleet-a = 500`).
+    pub tenant_max_sessions: std::collections::BTreeMap<String, usize>,
+    /// Bytes of decoded images and their preprocessing held at once, all
+    /// sessions together; an image frame that does not fit waits for room
+    /// up to `decode_wait_secs`, then gets RESOURCE_EXHAUSTED.
+    pub decode_memory_bytes: usize,
+    /// How long an image frame waits for decode memory.
+    pub decode_wait_secs: f64,
+    /// Pixels (width x height) of a session fed images, at most; unset: 16
+    /// times the model's input, at least 3840x1920.
+    pub max_image_pixels: Option<u64>,
     /// Detections in one frame.
     pub max_detections_per_frame: usize,
     /// Largest gRPC message, either direction (images need more than 4 MiB).
@@ -117,6 +132,11 @@ impl Default for Limits {
     fn default() -> Self {
         Self {
             max_sessions: 20_000,
+            max_sessions_per_tenant: None,
+            tenant_max_sessions: Default::default(),
+            decode_memory_bytes: 1024 * 1024 * 1024,
+            decode_wait_secs: 2.0,
+            max_image_pixels: None,
             max_detections_per_frame: 4096,
             max_message_bytes: 64 * 1024 * 1024,
             max_inflight_frames: 1024,
@@ -204,6 +224,8 @@ impl ServiceConfig {
             ("limits.stream_buffer", l.stream_buffer),
             ("limits.max_concurrent_streams", l.max_concurrent_streams as usize),
             ("limits.max_body_bytes_in_flight", l.max_body_bytes_in_flight),
+            ("limits.decode_memory_bytes", l.decode_memory_bytes),
+            ("limits.max_sessions_per_tenant", l.max_sessions_per_tenant.unwrap_or(1)),
         ] {
             if v == 0 {
                 return Err(Error::Config(format!("{name} must be at least 1")));
@@ -225,9 +247,15 @@ impl ServiceConfig {
             ("limits.keepalive_interval_secs", l.keepalive_interval_secs),
             ("limits.keepalive_timeout_secs", l.keepalive_timeout_secs),
             ("limits.request_timeout_secs", l.request_timeout_secs),
+            ("limits.decode_wait_secs", l.decode_wait_secs),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(Error::Config(format!("{name} must be a positive number of seconds, got {v}")));
+            }
+        }
+        for (tenant, n) in &l.tenant_max_sessions {
+            if *n == 0 {
+                return Err(Error::Config(format!("limits.tenant_max_sessions.{tenant} must be at least 1")));
             }
         }
         self.store.validate()?;

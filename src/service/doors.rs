@@ -220,15 +220,24 @@ pub fn handshake(tls: Arc<Tls>, mut accepted: mpsc::Receiver<Conn>) -> mpsc::Rec
 /// certificate's subjects.
 pub trait HttpIo: AsyncRead + AsyncWrite + Unpin + Send + 'static {
     fn subjects(&self) -> PeerSubjects;
+    fn remote(&self) -> Option<SocketAddr>;
 }
 
 impl HttpIo for Conn {
     fn subjects(&self) -> PeerSubjects {
         PeerSubjects::default()
     }
+
+    fn remote(&self) -> Option<SocketAddr> {
+        self.remote
+    }
 }
 
 impl HttpIo for TlsStream<Conn> {
+    fn remote(&self) -> Option<SocketAddr> {
+        self.get_ref().0.remote
+    }
+
     fn subjects(&self) -> PeerSubjects {
         let (_, session) = self.get_ref();
         let subjects =
@@ -236,6 +245,9 @@ impl HttpIo for TlsStream<Conn> {
         PeerSubjects(Arc::new(subjects))
     }
 }
+
+/// The request line and headers of one request, at most, on both doors.
+pub const MAX_REQUEST_HEAD_BYTES: usize = 64 * 1024;
 
 /// Serves the HTTP door (HTTP/1.1 and h2c or h2) on the connections from
 /// `incoming` until `stop`; then lets open requests finish for up to `drain`.
@@ -247,9 +259,17 @@ pub async fn serve_http<IO: HttpIo>(
     drain: Duration,
 ) -> io::Result<()> {
     let mut builder = auto::Builder::new(TokioExecutor::new());
-    builder.http1().timer(TokioTimer::new()).header_read_timeout(secs(limits.header_read_timeout_secs));
+    // The request line and headers are bounded (hyper answers 431 past
+    // it): a method or a path of 60 000 bytes is no request this service
+    // serves, and must not be read into memory for each connection.
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(secs(limits.header_read_timeout_secs))
+        .max_buf_size(MAX_REQUEST_HEAD_BYTES);
     builder
         .http2()
+        .max_header_list_size(MAX_REQUEST_HEAD_BYTES as u32)
         .timer(TokioTimer::new())
         .keep_alive_interval(Some(secs(limits.keepalive_interval_secs)))
         .keep_alive_timeout(secs(limits.keepalive_timeout_secs))
@@ -264,9 +284,13 @@ pub async fn serve_http<IO: HttpIo>(
             },
         };
         let subjects = ConnectInfo(io.subjects());
+        let client = io.remote().map(super::layers::ClientAddr);
         let app = app.clone();
         let service = hyper::service::service_fn(move |mut request: hyper::Request<hyper::body::Incoming>| {
             request.extensions_mut().insert(subjects.clone());
+            if let Some(client) = client {
+                request.extensions_mut().insert(client);
+            }
             let mut app = app.clone();
             async move { tower::Service::call(&mut app, request.map(axum::body::Body::new)).await }
         });

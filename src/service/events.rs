@@ -16,7 +16,9 @@
 //! reconnects, and it needs no extra protocol crate.
 
 use crate::map::Pose;
+use crate::service::auth::Identity;
 use crate::service::frames::Timings;
+use crate::service::layers::Caller;
 use crate::service::metrics::Metrics;
 use crate::service::wire::json::{FrameEventJson, TrackJson};
 use crate::tracker::StepOutput;
@@ -38,11 +40,24 @@ pub struct EventSettings {
     pub keepalive_secs: f64,
     /// Subscribers held at once, all streams together.
     pub max_subscribers: usize,
+    /// Subscribers one tenant holds at once, under `max_subscribers`, so
+    /// that one tenant's readers cannot lock the others out.
+    pub max_subscribers_per_tenant: usize,
+    /// Subscribers one identity (key or certificate) holds at once, under
+    /// its tenant's share. Without credentials every caller is the one
+    /// anonymous identity, and only the tenant's share applies.
+    pub max_subscribers_per_identity: usize,
 }
 
 impl Default for EventSettings {
     fn default() -> Self {
-        Self { buffer: 64, keepalive_secs: 15.0, max_subscribers: 4096 }
+        Self {
+            buffer: 64,
+            keepalive_secs: 15.0,
+            max_subscribers: 4096,
+            max_subscribers_per_tenant: 1024,
+            max_subscribers_per_identity: 256,
+        }
     }
 }
 
@@ -57,8 +72,11 @@ impl EventSettings {
                 self.keepalive_secs
             )));
         }
-        if self.max_subscribers == 0 {
-            return Err(Error::Config("events.max_subscribers must be at least 1".into()));
+        if self.max_subscribers == 0 || self.max_subscribers_per_tenant == 0 || self.max_subscribers_per_identity == 0 {
+            return Err(Error::Config(
+                "events.max_subscribers, max_subscribers_per_tenant and max_subscribers_per_identity must be at least 1"
+                    .into(),
+            ));
         }
         Ok(())
     }
@@ -111,20 +129,47 @@ impl FrameEvent {
     /// The JSON of the event (the HTTP frame answer's fields, with the
     /// frame size and whether `/image` has this frame), made once.
     pub fn json(&self) -> &str {
-        self.json.get_or_init(|| {
-            let body = FrameEventJson {
-                session_id: &self.session_id,
-                frame_index: self.step.frame,
-                tracks: self.step.tracks.iter().map(TrackJson::from).collect(),
-                removed: &self.step.removed,
-                timings: self.timings,
-                pose: self.pose,
-                has_image: self.has_image,
-                width: self.width,
-                height: self.height,
-            };
-            serde_json::to_string(&body).expect("a frame event serializes")
-        })
+        self.json.get_or_init(|| self.json_of(self.step.tracks.len()))
+    }
+
+    /// The JSON with the first `kept` tracks only (`tracks_total` says how
+    /// many there were when that is fewer).
+    fn json_of(&self, kept: usize) -> String {
+        let total = self.step.tracks.len();
+        let body = FrameEventJson {
+            session_id: &self.session_id,
+            frame_index: self.step.frame,
+            tracks: self.step.tracks.iter().take(kept).map(TrackJson::from).collect(),
+            tracks_total: (kept < total).then_some(total),
+            removed: &self.step.removed,
+            timings: self.timings,
+            pose: self.pose,
+            has_image: self.has_image,
+            width: self.width,
+            height: self.height,
+        };
+        serde_json::to_string(&body).expect("a frame event serializes")
+    }
+
+    /// The JSON with as many of the first tracks as fit in `max_bytes`, if
+    /// the event fits at all (for a bus that takes messages of a bounded
+    /// size). A binary search over the count: a track's JSON varies in size.
+    pub fn json_within(&self, max_bytes: usize) -> Option<String> {
+        if self.json().len() <= max_bytes {
+            return Some(self.json().to_string());
+        }
+        let (mut fits, mut over) = (0usize, self.step.tracks.len());
+        let mut best = Some(self.json_of(0)).filter(|j| j.len() <= max_bytes)?;
+        while over - fits > 1 {
+            let mid = fits + (over - fits) / 2;
+            let candidate = self.json_of(mid);
+            if candidate.len() <= max_bytes {
+                (fits, best) = (mid, candidate);
+            } else {
+                over = mid;
+            }
+        }
+        Some(best)
     }
 
     /// The whole SSE record of the event (compact JSON holds no newline, so
@@ -197,21 +242,52 @@ pub struct EventHub {
     /// Tenant subscribers that want frames: the frame path looks at the
     /// tenant map only when there are any.
     frame_subscribers: AtomicUsize,
-    subscribers: AtomicUsize,
+    /// Subscribers held: all of them, and per tenant and per identity.
+    places: Mutex<Places>,
     /// Ends every stream at shutdown (SSE streams never end by themselves).
     pub shutdown: CancellationToken,
     pub bus: Option<super::nats::NatsPublisher>,
+}
+
+#[derive(Default)]
+struct Places {
+    all: usize,
+    tenants: HashMap<Arc<str>, usize>,
+    /// By (tenant, identity name).
+    identities: HashMap<(Arc<str>, String), usize>,
+}
+
+/// Takes one from a count, forgetting keys that reach zero (so the maps
+/// hold only who subscribes now).
+fn release<K: std::hash::Hash + Eq>(counts: &mut HashMap<K, usize>, key: &K) {
+    if let Some(n) = counts.get_mut(key) {
+        *n -= 1;
+        if *n == 0 {
+            counts.remove(key);
+        }
+    }
 }
 
 /// Holds one subscriber's place until its stream is dropped.
 pub struct Subscription {
     hub: Arc<EventHub>,
     wants_frames: bool,
+    tenant: Arc<str>,
+    /// Whose place it is: its stream ends when a reload revokes it.
+    identity: Arc<Identity>,
+    counted_identity: bool,
 }
 
 impl Drop for Subscription {
     fn drop(&mut self) {
-        self.hub.subscribers.fetch_sub(1, Ordering::SeqCst);
+        {
+            let mut places = self.hub.places.lock().expect("subscriber places");
+            places.all -= 1;
+            release(&mut places.tenants, &self.tenant);
+            if self.counted_identity {
+                release(&mut places.identities, &(self.tenant.clone(), self.identity.name.clone()));
+            }
+        }
         if self.wants_frames {
             self.hub.frame_subscribers.fetch_sub(1, Ordering::SeqCst);
         }
@@ -232,7 +308,7 @@ impl EventHub {
             metrics,
             tenants: Mutex::new(HashMap::new()),
             frame_subscribers: AtomicUsize::new(0),
-            subscribers: AtomicUsize::new(0),
+            places: Mutex::new(Places::default()),
             shutdown: CancellationToken::new(),
             bus: None,
         }
@@ -246,33 +322,80 @@ impl EventHub {
         &self.metrics
     }
 
-    fn admit(self: &Arc<Self>, wants_frames: bool) -> Result<Subscription> {
-        let max = self.settings.max_subscribers;
-        if self.subscribers.fetch_add(1, Ordering::SeqCst) >= max {
-            self.subscribers.fetch_sub(1, Ordering::SeqCst);
-            return Err(Error::ResourceExhausted(format!("events.max_subscribers ({max}) reached")));
+    /// A place for `caller`'s subscriber, under the service's, the tenant's
+    /// and the identity's caps (checked and taken in one step).
+    fn admit(self: &Arc<Self>, caller: &Caller, wants_frames: bool) -> Result<Subscription> {
+        let s = &self.settings;
+        let counted_identity = caller.identity.is_keyed();
+        let identity_key = (caller.tenant.clone(), caller.identity.name.clone());
+        {
+            let mut places = self.places.lock().expect("subscriber places");
+            let tenant_n = places.tenants.get(&caller.tenant).copied().unwrap_or(0);
+            let identity_n =
+                if counted_identity { places.identities.get(&identity_key).copied().unwrap_or(0) } else { 0 };
+            let refused = if identity_n >= s.max_subscribers_per_identity {
+                Some((
+                    "identity",
+                    format!(
+                        "identity {:?} holds events.max_subscribers_per_identity ({}) streams",
+                        caller.identity.name, s.max_subscribers_per_identity
+                    ),
+                ))
+            } else if tenant_n >= s.max_subscribers_per_tenant {
+                Some((
+                    "tenant",
+                    format!(
+                        "tenant {:?} holds events.max_subscribers_per_tenant ({}) streams",
+                        &*caller.tenant, s.max_subscribers_per_tenant
+                    ),
+                ))
+            } else if places.all >= s.max_subscribers {
+                Some(("service", format!("events.max_subscribers ({}) reached", s.max_subscribers)))
+            } else {
+                None
+            };
+            if let Some((scope, why)) = refused {
+                self.metrics.quota_refusals.with_label_values(&["subscribers", scope]).inc();
+                return Err(Error::ResourceExhausted(why));
+            }
+            places.all += 1;
+            *places.tenants.entry(caller.tenant.clone()).or_default() += 1;
+            if counted_identity {
+                *places.identities.entry(identity_key).or_default() += 1;
+            }
         }
         if wants_frames {
             self.frame_subscribers.fetch_add(1, Ordering::SeqCst);
         }
         self.metrics.event_subscribers.inc();
-        Ok(Subscription { hub: self.clone(), wants_frames })
+        Ok(Subscription {
+            hub: self.clone(),
+            wants_frames,
+            tenant: caller.tenant.clone(),
+            identity: caller.identity.clone(),
+            counted_identity,
+        })
     }
 
     /// A subscriber to one session's frames.
     pub fn subscribe_session(
         self: &Arc<Self>,
         events: &SessionEvents,
+        caller: &Caller,
     ) -> Result<(Subscription, broadcast::Receiver<SessionEvent>)> {
-        let place = self.admit(false)?;
+        let place = self.admit(caller, false)?;
         Ok((place, events.subscribe(self.settings.buffer)))
     }
 
     /// A subscriber to a tenant's session changes, and its frames if asked.
-    pub fn subscribe_tenant(self: &Arc<Self>, tenant: &str, frames: bool) -> Result<(Subscription, TenantReceivers)> {
-        let place = self.admit(frames)?;
+    pub fn subscribe_tenant(
+        self: &Arc<Self>,
+        caller: &Caller,
+        frames: bool,
+    ) -> Result<(Subscription, TenantReceivers)> {
+        let place = self.admit(caller, frames)?;
         let mut tenants = self.tenants.lock().expect("tenants lock");
-        let channels = tenants.entry(tenant.into()).or_insert_with(|| TenantChannels {
+        let channels = tenants.entry(caller.tenant.clone()).or_insert_with(|| TenantChannels {
             changes: broadcast::channel(self.settings.buffer).0,
             frames: broadcast::channel(self.settings.buffer).0,
         });
@@ -346,6 +469,13 @@ pub mod sse {
 
     const KEEP_ALIVE: &[u8] = b":\n\n";
 
+    /// The last record of a stream whose credential a reload revoked.
+    fn revoked_record() -> Bytes {
+        Bytes::from_static(
+            b"event: error\ndata: {\"code\":\"UNAUTHENTICATED\",\"message\":\"the credential of this stream was revoked\"}\n\n",
+        )
+    }
+
     fn skipped_record(hub: &EventHub, n: u64) -> Bytes {
         hub.skipped(n);
         Bytes::from(format!("event: skipped\ndata: {{\"skipped\":{n}}}\n\n"))
@@ -356,6 +486,7 @@ pub mod sse {
         Event(std::result::Result<T, RecvError>),
         Quiet,
         Stop,
+        Revoked,
     }
 
     /// A keep-alive tick every `events.keepalive_secs`, whether or not
@@ -370,11 +501,12 @@ pub mod sse {
 
     async fn next<T: Clone>(
         rx: &mut broadcast::Receiver<T>,
-        hub: &EventHub,
+        place: &Subscription,
         keepalive: &mut tokio::time::Interval,
     ) -> Next<T> {
         tokio::select! {
-            _ = hub.shutdown.cancelled() => Next::Stop,
+            _ = place.hub.shutdown.cancelled() => Next::Stop,
+            _ = place.identity.revoked() => Next::Revoked,
             _ = keepalive.tick() => Next::Quiet,
             event = rx.recv() => Next::Event(event),
         }
@@ -405,8 +537,12 @@ pub mod sse {
                 return Some((Ok(first.sse().clone()), s));
             }
             let hub = s.place.hub.clone();
-            let out = match next(&mut s.rx, &hub, &mut s.keepalive).await {
+            let out = match next(&mut s.rx, &s.place, &mut s.keepalive).await {
                 Next::Stop => return None,
+                Next::Revoked => {
+                    s.done = true;
+                    revoked_record()
+                }
                 Next::Quiet => Bytes::from_static(KEEP_ALIVE),
                 Next::Event(Ok(SessionEvent::Frame(e))) => e.sse().clone(),
                 Next::Event(Ok(SessionEvent::Closed(reason))) => {
@@ -427,8 +563,12 @@ pub mod sse {
         receivers: TenantReceivers,
     ) -> impl Stream<Item = std::result::Result<Bytes, Infallible>> {
         let ticks = keepalive(&place.hub);
-        futures_util::stream::unfold((place, receivers, ticks), |(place, mut r, mut ticks)| async move {
+        futures_util::stream::unfold((place, receivers, ticks, false), |(place, mut r, mut ticks, done)| async move {
+            if done {
+                return None;
+            }
             let hub = place.hub.clone();
+            let mut revoked = false;
             let out = loop {
                 let frame = async {
                     match r.frames.as_mut() {
@@ -438,6 +578,10 @@ pub mod sse {
                 };
                 tokio::select! {
                     _ = hub.shutdown.cancelled() => return None,
+                    _ = place.identity.revoked() => {
+                        revoked = true;
+                        break revoked_record();
+                    }
                     _ = ticks.tick() => break Bytes::from_static(KEEP_ALIVE),
                     change = r.changes.recv() => match change {
                         Ok(c) => break Bytes::from(format!("event: session\ndata: {}\n\n", c.json())),
@@ -454,7 +598,7 @@ pub mod sse {
                     },
                 }
             };
-            Some((Ok(out), (place, r, ticks)))
+            Some((Ok(out), (place, r, ticks, revoked)))
         })
     }
 }

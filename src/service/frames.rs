@@ -295,8 +295,21 @@ impl SessionManager {
                 previous: stream.continued(state.detector_state.as_ref(), frame_index),
             })
         };
+        let (w, h) = (session.spec.width, session.spec.height);
+        let max_pixels = self.config.limits.max_image_pixels.unwrap_or_else(|| default_max_image_pixels(pool.spec()));
+        if u64::from(w) * u64::from(h) > max_pixels {
+            return Err(Error::invalid(
+                "frame.image",
+                format!(
+                    "the session's frame is {w}x{h} = {} pixels; image sessions may have at most {max_pixels} \
+                     (limits.max_image_pixels; the default is 16 times the model's input, at least 3840x1920)",
+                    u64::from(w) * u64::from(h)
+                ),
+            ));
+        }
         let _slot = self.acquire_inflight()?;
-        pool.detect(image, (session.spec.width, session.spec.height), step).await.map(ImageStep::Detected)
+        let _room = self.decode_budget.reserve(decode_bytes(&image, (w, h), pool.spec()), &self.metrics).await?;
+        pool.detect(image, (w, h), step).await.map(ImageStep::Detected)
     }
 
     /// Whether anyone reads this session's frames now (its own stream, the
@@ -385,4 +398,83 @@ fn replay_or_reject(session: &Session, state: &SessionState, frame_index: u64) -
         )));
     }
     Ok(None)
+}
+
+/// The pixels an image session may have when `limits.max_image_pixels` is
+/// unset: a detector sees the model's input, so a frame far larger only
+/// costs memory; 3840x1920 (a 4K panorama) is always allowed.
+pub fn default_max_image_pixels(spec: &crate::detector::ModelSpec) -> u64 {
+    let model = spec.input_len() as u64 / 3;
+    (16 * model).max(3840 * 1920)
+}
+
+/// What one image frame holds at its peak: the bytes as sent, the decoder's
+/// pixels (RGBA before the RGB8 copy: 4 + 3 bytes a pixel) and the model's
+/// input tensor.
+pub fn decode_bytes(image: &crate::detector::ImageInput, (w, h): (u32, u32), spec: &crate::detector::ModelSpec) -> u64 {
+    image.data.len() as u64 + u64::from(w) * u64::from(h) * 7 + spec.input_len() as u64 * 4
+}
+
+/// One memory budget for every image being decoded and preprocessed, all
+/// sessions together (`limits.decode_memory_bytes`): a frame waits for room
+/// up to `limits.decode_wait_secs`, then is refused. Counted in KiB, the
+/// semaphore's permits being u32 a request.
+pub struct DecodeBudget {
+    room: Arc<tokio::sync::Semaphore>,
+    total_kib: u32,
+    wait: std::time::Duration,
+}
+
+/// Held while a frame's decode memory is in use.
+pub struct DecodeRoom {
+    _permit: tokio::sync::OwnedSemaphorePermit,
+    bytes: i64,
+    gauge: prometheus::IntGauge,
+}
+
+impl Drop for DecodeRoom {
+    fn drop(&mut self) {
+        self.gauge.sub(self.bytes);
+    }
+}
+
+impl DecodeBudget {
+    pub fn new(limits: &super::config::Limits) -> Self {
+        let total_kib = u32::try_from(limits.decode_memory_bytes.div_ceil(1024)).unwrap_or(u32::MAX);
+        Self {
+            room: Arc::new(tokio::sync::Semaphore::new(total_kib as usize)),
+            total_kib,
+            wait: std::time::Duration::from_secs_f64(limits.decode_wait_secs),
+        }
+    }
+
+    pub async fn reserve(&self, bytes: u64, metrics: &super::metrics::Metrics) -> Result<DecodeRoom> {
+        let kib = bytes.div_ceil(1024).max(1);
+        let refuse = |why: String| {
+            metrics.quota_refusals.with_label_values(&["decode_memory", "service"]).inc();
+            Err(Error::ResourceExhausted(why))
+        };
+        if kib > u64::from(self.total_kib) {
+            return refuse(format!(
+                "this image needs about {} MiB to decode; limits.decode_memory_bytes is {} MiB",
+                bytes >> 20,
+                self.total_kib >> 10
+            ));
+        }
+        let acquired = tokio::time::timeout(self.wait, self.room.clone().acquire_many_owned(kib as u32)).await;
+        match acquired {
+            Ok(Ok(permit)) => {
+                let gauge = metrics.decode_memory_bytes.clone();
+                gauge.add(bytes as i64);
+                Ok(DecodeRoom { _permit: permit, bytes: bytes as i64, gauge })
+            }
+            Ok(Err(_)) => Err(Error::Unavailable("the decode budget is closed".into())),
+            Err(_) => refuse(format!(
+                "no decode memory free within limits.decode_wait_secs ({} s): the images in flight hold \
+                 limits.decode_memory_bytes ({} MiB)",
+                self.wait.as_secs_f64(),
+                self.total_kib >> 10
+            )),
+        }
+    }
 }

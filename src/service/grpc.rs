@@ -126,6 +126,12 @@ impl TrackingService for GrpcService {
                             let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
                             break;
                         }
+                        // A reload removed or changed this stream's
+                        // credential: it ends, as a new call would be refused.
+                        _ = caller.identity.revoked() => {
+                            let _ = tx.send(Err(Status::unauthenticated("the credential of this stream was revoked"))).await;
+                            break;
+                        }
                         next = inbound.message() => next,
                     };
                     let reply = match next {

@@ -200,6 +200,30 @@ pub fn router(state: HttpState) -> axum::Router {
             auth,
             manager.config().limits.max_message_bytes,
         ))
+        .layer(axum::middleware::map_response(security_headers))
+}
+
+/// The content security policy of every response: the page loads only
+/// its own script, style and the API's images, and no one may frame it.
+const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; \
+     connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
+
+/// Headers that keep a browser from framing the page, sniffing a JSON body
+/// into a script, or sending the page's address (which may hold a key in
+/// its fragment until the page removes it) elsewhere; on every response,
+/// refusals included.
+async fn security_headers(mut response: Response) -> Response {
+    use axum::http::HeaderValue;
+    let headers = response.headers_mut();
+    for (name, value) in [
+        ("content-security-policy", CONTENT_SECURITY_POLICY),
+        ("x-frame-options", "DENY"),
+        ("x-content-type-options", "nosniff"),
+        ("referrer-policy", "no-referrer"),
+    ] {
+        headers.entry(name).or_insert(HeaderValue::from_static(value));
+    }
+    response
 }
 
 /// The credentials the API takes (`authorization: Bearer`, `x-api-key`),
@@ -239,6 +263,9 @@ fn key(caller: &Caller, id: &str) -> Result<SessionKey, ApiError> {
 async fn healthz() -> &'static str {
     "ok"
 }
+
+/// How long a dropped bus event keeps `/readyz` degraded.
+const BUS_DROP_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
 
 /// Readiness with the state of each component; 503 until ready and while draining.
 #[utoipa::path(get, path = "/readyz", responses(
@@ -285,8 +312,25 @@ async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>)
             components.insert("store".into(), text);
         }
     }
-    // A database outage does not take the replica out of rotation: tracking
-    // goes on without it.
+    if let Some(bus) = &state.manager.events().bus {
+        let health = bus.health();
+        let text = match (health.connected(), health.recent_drop(BUS_DROP_WINDOW)) {
+            (false, _) => {
+                "degraded: not connected to NATS; events queue up to nats.queue, then are dropped".to_string()
+            }
+            (true, Some(reason)) => {
+                format!(
+                    "degraded: events dropped ({}) in the last minute; see cylindtrack_nats_dropped_total",
+                    reason.name()
+                )
+            }
+            (true, None) => "connected".to_string(),
+        };
+        degraded |= text.starts_with("degraded");
+        components.insert("bus".into(), text);
+    }
+    // A database or bus outage does not take the replica out of rotation:
+    // tracking goes on without them.
     let ok = ready && !draining;
     let status = if ok { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(ReadyJson { ready: ok, draining, degraded, components }))
@@ -535,7 +579,7 @@ async fn session_events(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let session = state.manager.get(&key(&caller, &id)?)?;
-    let (place, rx) = session.subscribe(state.manager.events())?;
+    let (place, rx) = session.subscribe(state.manager.events(), &caller)?;
     let first = session.latest_event();
     Ok(sse_response(super::events::sse::session_stream(place, rx, id, first)))
 }
@@ -551,7 +595,7 @@ async fn tenant_events(
     Extension(caller): Extension<Caller>,
     Query(q): Query<TenantEventsQuery>,
 ) -> Result<Response, ApiError> {
-    let (place, receivers) = state.manager.events().subscribe_tenant(&caller.tenant, q.frames)?;
+    let (place, receivers) = state.manager.events().subscribe_tenant(&caller, q.frames)?;
     Ok(sse_response(super::events::sse::tenant_stream(place, receivers)))
 }
 

@@ -108,22 +108,43 @@ pub fn authorize(
     let needed = match access {
         Access::Read => Some(Role::Reader),
         Access::Write => Some(Role::Writer),
+        // Without credentials there are no admins: everything is open.
+        Access::Exposed(Exposure::Admin) if auth.required() => Some(Role::Admin),
         _ => None,
     };
     if let Some(needed) = needed
         && identity.role < needed
     {
-        return Err(Error::PermissionDenied(format!(
-            "identity {:?} is a {}; this needs a {} or an admin",
-            identity.name,
-            identity.role.name(),
-            needed.name()
-        )));
+        return Err(Error::PermissionDenied(if needed == Role::Admin {
+            format!(
+                "identity {:?} is a {}; /metrics needs an admin (auth.metrics = \"admin\"; set it to \"authenticated\" or \"open\" for a scraper without one)",
+                identity.name,
+                identity.role.name()
+            )
+        } else {
+            format!(
+                "identity {:?} is a {}; this needs a {} or an admin",
+                identity.name,
+                identity.role.name(),
+                needed.name()
+            )
+        }));
     }
-    let tenant: Arc<str> = match headers.get(TENANT_HEADER).map(|v| v.to_str()) {
+    let mut named = headers.get_all(TENANT_HEADER).iter();
+    let (first, second) = (named.next(), named.next());
+    if second.is_some() {
+        return Err(Error::invalid(TENANT_HEADER, "is sent more than once: name one tenant"));
+    }
+    let tenant: Arc<str> = match first.map(|v| v.to_str()) {
         None => identity.tenant.as_str().into(),
         Some(Ok(t)) if t == identity.tenant => identity.tenant.as_str().into(),
-        Some(Ok(t)) if identity.role == Role::Admin && !t.is_empty() => t.into(),
+        Some(Ok(t)) if identity.role == Role::Admin => {
+            if let Some(why) = crate::session::id_problem(t, super::auth::MAX_TENANT_LEN) {
+                return Err(Error::invalid(TENANT_HEADER, why));
+            }
+            t.into()
+        }
+        Some(Err(_)) => return Err(Error::invalid(TENANT_HEADER, "must be visible ASCII")),
         Some(_) => {
             return Err(Error::PermissionDenied(format!(
                 "only an admin may name a tenant ({TENANT_HEADER}); identity {:?} is in tenant {:?}",
@@ -158,12 +179,83 @@ pub struct RequestLayer {
     auth: Arc<Authenticator>,
     /// `limits.max_message_bytes`, named when tonic refuses a unary request.
     max_message_bytes: usize,
+    refusals: Arc<RefusalLog>,
 }
 
 impl RequestLayer {
     pub fn new(door: Door, metrics: Arc<Metrics>, auth: Arc<Authenticator>, max_message_bytes: usize) -> Self {
-        Self { door, metrics, auth, max_message_bytes }
+        Self { door, metrics, auth, max_message_bytes, refusals: Arc::new(RefusalLog::new(REFUSALS_LOGGED_PER_SECOND)) }
     }
+}
+
+/// Refusals written to the audit log each second, at most: a caller without
+/// a key must not be able to fill the disk with lines about itself. The
+/// rest are counted, and the count is logged when the next second begins
+/// (every refusal is still counted in `cylindtrack_requests_total`).
+pub const REFUSALS_LOGGED_PER_SECOND: u32 = 20;
+
+pub struct RefusalLog {
+    per_second: u32,
+    window: std::sync::Mutex<RefusalWindow>,
+}
+
+struct RefusalWindow {
+    started: Instant,
+    logged: u32,
+    suppressed: u64,
+}
+
+impl RefusalLog {
+    pub fn new(per_second: u32) -> Self {
+        Self {
+            per_second,
+            window: std::sync::Mutex::new(RefusalWindow { started: Instant::now(), logged: 0, suppressed: 0 }),
+        }
+    }
+
+    /// Whether this refusal may be logged, and how many were left out
+    /// since the last line that was.
+    pub fn admit(&self) -> Option<u64> {
+        let mut w = self.window.lock().expect("refusal log window");
+        if w.started.elapsed() >= std::time::Duration::from_secs(1) {
+            w.started = Instant::now();
+            w.logged = 0;
+        }
+        if w.logged >= self.per_second {
+            w.suppressed += 1;
+            return None;
+        }
+        w.logged += 1;
+        Some(std::mem::take(&mut w.suppressed))
+    }
+}
+
+/// The HTTP methods the service knows. Any other is answered 501 before
+/// anything else is done with it, and labelled `other`.
+const HTTP_METHODS: &[http::Method] = &[
+    http::Method::GET,
+    http::Method::HEAD,
+    http::Method::POST,
+    http::Method::PUT,
+    http::Method::DELETE,
+    http::Method::PATCH,
+    http::Method::OPTIONS,
+];
+
+/// Where a request came from, for the audit log: the doors put it in the
+/// request's extensions.
+#[derive(Debug, Clone, Copy)]
+pub struct ClientAddr(pub std::net::SocketAddr);
+
+fn client_addr<B>(request: &Request<B>) -> Option<std::net::SocketAddr> {
+    use tonic::transport::server::{TcpConnectInfo, TlsConnectInfo};
+    if let Some(addr) = request.extensions().get::<ClientAddr>() {
+        return Some(addr.0);
+    }
+    if let Some(info) = request.extensions().get::<TcpConnectInfo>() {
+        return info.remote_addr();
+    }
+    request.extensions().get::<TlsConnectInfo<TcpConnectInfo>>().and_then(|i| i.get_ref().remote_addr())
 }
 
 /// A unary request tonic could not read is answered trailers-only, in
@@ -294,9 +386,21 @@ where
                 (method, grpc_access(path, auth))
             }
             Door::Http => {
+                let Some(known) = HTTP_METHODS.iter().find(|m| *m == request.method()) else {
+                    let outcome = Outcome {
+                        metrics: self.layer.metrics.clone(),
+                        door: door.name(),
+                        method: "other".into(),
+                        start: Instant::now(),
+                    };
+                    let error = Error::Unimplemented("the HTTP method is not one this service serves".into());
+                    let response = refusal_response(door, &error);
+                    outcome.record(response.status().as_str());
+                    return Box::pin(async move { Ok(response.map(|body| Recorded::refused(body))) });
+                };
                 let route = request.extensions().get::<axum::extract::MatchedPath>().map(|p| p.as_str());
                 let access = http_access(request.method(), route, auth);
-                (format!("{} {}", request.method(), route.unwrap_or("unmatched")), access)
+                (format!("{} {}", known.as_str(), route.unwrap_or("unmatched")), access)
             }
         };
         let outcome = Outcome { metrics: self.layer.metrics.clone(), door: door.name(), method, start: Instant::now() };
@@ -317,8 +421,16 @@ where
                 } else {
                     "none"
                 };
-                warn!(target: "audit", event = "auth_failure", door = door.name(), method = %outcome.method,
-                    credential = presented, code = error.code_name(), reason = %error, "request refused");
+                if let Some(suppressed) = self.layer.refusals.admit() {
+                    let client = client_addr(&request).map(|a| a.to_string()).unwrap_or_else(|| "unknown".into());
+                    if suppressed > 0 {
+                        warn!(target: "audit", event = "auth_failures_suppressed", door = door.name(), count = suppressed,
+                            "refusals not logged (over {REFUSALS_LOGGED_PER_SECOND} a second)");
+                    }
+                    warn!(target: "audit", event = "auth_failure", door = door.name(), method = %outcome.method,
+                        client = %client, credential = presented, code = error.code_name(), reason = %error,
+                        "request refused");
+                }
                 let response = refusal_response(door, &error);
                 match door {
                     Door::Http => outcome.record(response.status().as_str()),

@@ -51,8 +51,22 @@ pub struct Metrics {
     /// than it holds).
     pub nats_published: IntCounter,
     pub nats_retries: IntCounter,
-    pub nats_dropped: IntCounter,
+    /// Events not published, by reason (`queue_full`, `too_large`,
+    /// `subject_too_long`, `refused`).
+    pub nats_dropped: IntCounterVec,
     pub nats_queue_depth: IntGauge,
+    /// Reloads of the keys file that failed (the keys in force stayed).
+    pub auth_reload_failures: IntCounter,
+    /// 1 while the keys in force are not the keys file's (its last reload
+    /// failed, or it is gone).
+    pub auth_keys_stale: IntGauge,
+    /// Requests refused by a quota, by resource (`sessions`,
+    /// `subscribers`, `decode_memory`) and scope (`identity`, `tenant`,
+    /// `service`).
+    pub quota_refusals: IntCounterVec,
+    /// Bytes of decoded images and their preprocessing held now, under
+    /// `limits.decode_memory_bytes`.
+    pub decode_memory_bytes: IntGauge,
 }
 
 /// Microseconds to seconds: the tracker step sits at 10 us - 2 ms.
@@ -104,6 +118,30 @@ impl Metrics {
         )
         .expect("valid metric");
         registry.register(Box::new(requests.clone())).expect("unique metric");
+        let nats_dropped = IntCounterVec::new(
+            Opts::new(
+                "cylindtrack_nats_dropped_total",
+                "Events not published, by reason: queue_full (the bus unreachable for longer than the queue holds), \
+                 too_large (over the server's max_payload with tracks capped), subject_too_long, refused (by the server)",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
+        for reason in super::nats::DropReason::ALL {
+            nats_dropped.with_label_values(&[reason.name()]);
+        }
+        registry.register(Box::new(nats_dropped.clone())).expect("unique metric");
+        let quota_refusals = IntCounterVec::new(
+            Opts::new("cylindtrack_quota_refusals_total", "Requests refused by a quota, by resource and scope"),
+            &["resource", "scope"],
+        )
+        .expect("valid metric");
+        for resource in ["sessions", "subscribers", "decode_memory"] {
+            for scope in ["identity", "tenant", "service"] {
+                quota_refusals.with_label_values(&[resource, scope]);
+            }
+        }
+        registry.register(Box::new(quota_refusals.clone())).expect("unique metric");
         let request_seconds = HistogramVec::new(
             HistogramOpts::new(
                 "cylindtrack_request_seconds",
@@ -157,11 +195,21 @@ impl Metrics {
             ),
             nats_published: counter("cylindtrack_nats_published_total", "Events acknowledged by NATS JetStream"),
             nats_retries: counter("cylindtrack_nats_retries_total", "NATS publishes sent again after a failure"),
-            nats_dropped: counter(
-                "cylindtrack_nats_dropped_total",
-                "Events dropped because the NATS queue was full (the bus was unreachable for longer than it holds)",
-            ),
+            nats_dropped,
             nats_queue_depth: gauge("cylindtrack_nats_queue_depth", "Events waiting for NATS"),
+            auth_reload_failures: counter(
+                "cylindtrack_auth_reload_failures_total",
+                "Reloads of auth.keys_file that failed; the keys in force stayed",
+            ),
+            auth_keys_stale: gauge(
+                "cylindtrack_auth_keys_stale",
+                "1 while the keys in force are not auth.keys_file's (its last reload failed)",
+            ),
+            quota_refusals,
+            decode_memory_bytes: gauge(
+                "cylindtrack_decode_memory_bytes",
+                "Bytes of decoded images and their preprocessing held now (limits.decode_memory_bytes)",
+            ),
             frames: counter("cylindtrack_frames_total", "Frames tracked"),
             frame_errors,
             active_sessions: gauge("cylindtrack_active_sessions", "Sessions held in memory"),

@@ -10,6 +10,7 @@ pub mod frames;
 pub mod grpc;
 pub mod http;
 pub mod layers;
+pub mod log_fields;
 pub mod metrics;
 pub mod nats;
 pub mod proto;
@@ -108,6 +109,7 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
     let l = &config.limits;
     let body_limits = doors::BodyLimits::new(l);
     let router = tonic::transport::Server::builder()
+        .http2_max_header_list_size(Some(doors::MAX_REQUEST_HEAD_BYTES as u32))
         .http2_keepalive_interval(Some(Duration::from_secs_f64(l.keepalive_interval_secs)))
         .http2_keepalive_timeout(Some(Duration::from_secs_f64(l.keepalive_timeout_secs)))
         .max_concurrent_streams(Some(l.max_concurrent_streams))
@@ -158,7 +160,7 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
             }
         }
     };
-    let reloader = tls::spawn_reloader(tls.clone(), auth.clone());
+    let reloader = tls::spawn_reloader(tls.clone(), auth.clone(), metrics.clone());
     let sweeper = {
         let manager = manager.clone();
         let every = Duration::from_secs_f64(config.sessions.sweep_interval_secs);
@@ -299,5 +301,5 @@ pub fn init_logging(log: &config::LogSettings) {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal());
-    let _ = if log.json { builder.json().try_init() } else { builder.try_init() };
+    let _ = if log.json { builder.json().try_init() } else { builder.fmt_fields(log_fields::QuotedFields).try_init() };
 }

@@ -13,11 +13,20 @@
 //!
 //! Delivery is at least once: a message is sent again until JetStream
 //! acknowledges it, and each carries `Nats-Msg-Id`
-//! (`<tenant>/<session>/<opened_ms>/<frame>` for frames), so that JetStream
-//! drops the copies within its duplicate window. The queue to the publisher
-//! is bounded (`nats.queue` events): while the bus is unreachable for
-//! longer than it holds, new events are dropped and counted
-//! (`cylindtrack_nats_dropped_total`) rather than slowing the robots.
+//! (`<tenant>/<session>/<opened_ms>/<frame>` for frames, each id escaped as
+//! its subject token is), so that JetStream drops the copies within its
+//! duplicate window. The queue to the publisher is bounded (`nats.queue`
+//! events): while the bus is unreachable for longer than it holds, new
+//! events are dropped and counted (`cylindtrack_nats_dropped_total`,
+//! `reason="queue_full"`) rather than slowing the robots.
+//!
+//! An event the bus will never take is not retried, since one such event
+//! at the head of the window would stop every tenant's publishing: a frame
+//! event over the server's announced `max_payload` is sent with its tracks
+//! capped to fit (and `tracks_total` saying how many there were); what
+//! still does not fit, a subject over `MAX_SUBJECT_BYTES` or a message the
+//! server refuses outright is dropped, counted by reason and warned about
+//! at most once per `WARN_EVERY`.
 
 use super::events::{FrameEvent, SessionChange};
 use super::metrics::Metrics;
@@ -25,7 +34,8 @@ use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
@@ -81,9 +91,9 @@ impl NatsSettings {
         }
         let token_ok =
             |t: &str| !t.is_empty() && t.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-        if !token_ok(&self.subject_prefix) {
+        if !token_ok(&self.subject_prefix) || self.subject_prefix.len() > MAX_PREFIX_BYTES {
             return Err(Error::Config(format!(
-                "nats.subject_prefix {:?} must be one subject token of letters, digits, _ and -",
+                "nats.subject_prefix {:?} must be one subject token of at most 64 letters, digits, _ and -",
                 self.subject_prefix
             )));
         }
@@ -105,6 +115,86 @@ impl NatsSettings {
         }
         Ok(())
     }
+}
+
+/// The longest subject this service publishes to. Tenants (128 bytes) and
+/// session ids (256 bytes) escaped as tokens stay under it; NATS servers
+/// close the connection on a control line over `max_control_line` (4 KiB
+/// by default), so a longer subject would take every tenant's publishing
+/// down with it.
+pub const MAX_SUBJECT_BYTES: usize = 1536;
+const MAX_PREFIX_BYTES: usize = 64;
+/// A refusal of the same reason is warned about at most this often.
+const WARN_EVERY: Duration = Duration::from_secs(60);
+/// What `Nats-Msg-Id`'s header line adds to a message, beside the id.
+const HEADER_OVERHEAD: usize = 64;
+
+/// Why an event was not published.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropReason {
+    /// The queue to the publisher was full (the bus down for too long).
+    QueueFull,
+    /// Over the server's `max_payload`, even with its tracks capped.
+    TooLarge,
+    /// A subject or message id over `MAX_SUBJECT_BYTES`.
+    SubjectTooLong,
+    /// The server or client refused the message itself (not the link).
+    Refused,
+}
+
+impl DropReason {
+    pub const ALL: [DropReason; 4] =
+        [DropReason::QueueFull, DropReason::TooLarge, DropReason::SubjectTooLong, DropReason::Refused];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::QueueFull => "queue_full",
+            DropReason::TooLarge => "too_large",
+            DropReason::SubjectTooLong => "subject_too_long",
+            DropReason::Refused => "refused",
+        }
+    }
+}
+
+/// The bus as `/readyz` reports it.
+#[derive(Default)]
+pub struct BusHealth {
+    connected: AtomicBool,
+    /// Unix ms of the last event dropped, 0 for none.
+    last_drop_ms: AtomicU64,
+    last_drop_reason: std::sync::Mutex<Option<DropReason>>,
+    /// Per reason, when it was last warned about.
+    warned: std::sync::Mutex<[Option<Instant>; 4]>,
+}
+
+impl BusHealth {
+    pub fn connected(&self) -> bool {
+        self.connected.load(Ordering::SeqCst)
+    }
+
+    /// The last drop, if one happened within `within`.
+    pub fn recent_drop(&self, within: Duration) -> Option<DropReason> {
+        let at = self.last_drop_ms.load(Ordering::SeqCst);
+        let recent = at > 0 && unix_ms().saturating_sub(at) <= within.as_millis() as u64;
+        if recent { *self.last_drop_reason.lock().expect("bus health") } else { None }
+    }
+
+    fn dropped(&self, metrics: &Metrics, reason: DropReason, what: &dyn std::fmt::Display) {
+        metrics.nats_dropped.with_label_values(&[reason.name()]).inc();
+        self.last_drop_ms.store(unix_ms(), Ordering::SeqCst);
+        *self.last_drop_reason.lock().expect("bus health") = Some(reason);
+        let mut warned = self.warned.lock().expect("bus health");
+        let slot = &mut warned[DropReason::ALL.iter().position(|r| *r == reason).unwrap_or(0)];
+        if slot.is_none_or(|at| at.elapsed() >= WARN_EVERY) {
+            *slot = Some(Instant::now());
+            tracing::warn!(reason = reason.name(), event = %what,
+                "NATS event dropped, not retried; further drops of this kind are counted in cylindtrack_nats_dropped_total and warned about once a minute");
+        }
+    }
+}
+
+fn unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
 
 /// What goes on the bus.
@@ -137,17 +227,45 @@ impl BusEvent {
         }
     }
 
+    /// Escaped like subject tokens, so that `/` inside an id cannot make
+    /// two events' ids equal (tenant `a/b` + session `c` against tenant `a`
+    /// + session `b/c`), which JetStream would take for one message.
     fn message_id(&self) -> String {
         match self {
-            BusEvent::Frame(e) => format!("{}/{}/{}/{}", e.tenant, e.session_id, e.opened_ms, e.step.frame),
-            BusEvent::Session(c) => format!("{}/{}/{}/{}", c.tenant, c.session_id, c.kind, c.unix_ms),
+            BusEvent::Frame(e) => format!(
+                "{}/{}/{}/{}",
+                subject_token(&e.tenant),
+                subject_token(&e.session_id),
+                e.opened_ms,
+                e.step.frame
+            ),
+            BusEvent::Session(c) => {
+                format!("{}/{}/{}/{}", subject_token(&c.tenant), subject_token(&c.session_id), c.kind, c.unix_ms)
+            }
         }
     }
 
-    fn payload(&self) -> bytes::Bytes {
-        match self {
+    /// The message, within `max_bytes` where a frame's tracks can be capped
+    /// to fit; `None` when it cannot be made to fit.
+    fn payload(&self, max_bytes: usize) -> Option<bytes::Bytes> {
+        let bytes: bytes::Bytes = match self {
+            BusEvent::Frame(e) if e.json().len() > max_bytes => e.json_within(max_bytes)?.into(),
             BusEvent::Frame(e) => bytes::Bytes::copy_from_slice(e.json().as_bytes()),
             BusEvent::Session(c) => c.json().into(),
+        };
+        (bytes.len() <= max_bytes).then_some(bytes)
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            BusEvent::Frame(e) => format!(
+                "frame {} of session {:?} of tenant {:?} ({} tracks)",
+                e.step.frame,
+                e.session_id,
+                &*e.tenant,
+                e.step.tracks.len()
+            ),
+            BusEvent::Session(c) => format!("{} of session {:?} of tenant {:?}", c.kind, c.session_id, &*c.tenant),
         }
     }
 }
@@ -160,6 +278,7 @@ pub struct NatsPublisher {
     frames: bool,
     /// Events offered and not yet acknowledged, for the flush at shutdown.
     outstanding: Arc<std::sync::atomic::AtomicUsize>,
+    health: Arc<BusHealth>,
 }
 
 impl NatsPublisher {
@@ -168,8 +287,10 @@ impl NatsPublisher {
     pub fn start(settings: &NatsSettings, metrics: Arc<Metrics>) -> Result<(Self, JoinHandle<()>)> {
         let (tx, rx) = mpsc::channel(settings.queue);
         let outstanding = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let task = tokio::spawn(publish_loop(settings.clone(), rx, metrics.clone(), outstanding.clone()));
-        Ok((Self { tx, metrics, frames: settings.frames, outstanding }, task))
+        let health = Arc::new(BusHealth::default());
+        let task =
+            tokio::spawn(publish_loop(settings.clone(), rx, metrics.clone(), outstanding.clone(), health.clone()));
+        Ok((Self { tx, metrics, frames: settings.frames, outstanding, health }, task))
     }
 
     pub fn wants_frames(&self) -> bool {
@@ -182,8 +303,12 @@ impl NatsPublisher {
                 self.outstanding.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 self.metrics.nats_queue_depth.inc();
             }
-            Err(_) => self.metrics.nats_dropped.inc(),
+            Err(_) => self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc(),
         }
+    }
+
+    pub fn health(&self) -> &BusHealth {
+        &self.health
     }
 
     /// Waits until every offered event is acknowledged, at most `limit`
@@ -197,13 +322,28 @@ impl NatsPublisher {
     }
 }
 
-async fn connect(settings: &NatsSettings) -> std::result::Result<async_nats::jetstream::Context, String> {
+async fn connect(
+    settings: &NatsSettings,
+    health: &Arc<BusHealth>,
+) -> std::result::Result<async_nats::jetstream::Context, String> {
+    let watched = health.clone();
     let client = async_nats::ConnectOptions::new()
         .name("cylindtrack")
         .connection_timeout(Duration::from_secs(5))
+        .event_callback(move |event| {
+            let watched = watched.clone();
+            async move {
+                match event {
+                    async_nats::Event::Connected => watched.connected.store(true, Ordering::SeqCst),
+                    async_nats::Event::Disconnected => watched.connected.store(false, Ordering::SeqCst),
+                    _ => {}
+                }
+            }
+        })
         .connect(settings.url.as_str())
         .await
         .map_err(|e| format!("cannot connect to NATS at {}: {e}", settings.url))?;
+    health.connected.store(true, Ordering::SeqCst);
     let js = async_nats::jetstream::new(client);
     if settings.create_stream {
         let config = async_nats::jetstream::stream::Config {
@@ -221,16 +361,19 @@ async fn connect(settings: &NatsSettings) -> std::result::Result<async_nats::jet
 }
 
 /// Sends the queue's events, at most `in_flight` awaiting their acks, each
-/// sent again (same `Nats-Msg-Id`) until acknowledged.
+/// sent again (same `Nats-Msg-Id`) until acknowledged, unless the bus will
+/// never take it.
 async fn publish_loop(
     settings: NatsSettings,
     mut rx: mpsc::Receiver<BusEvent>,
     metrics: Arc<Metrics>,
     outstanding: Arc<std::sync::atomic::AtomicUsize>,
+    health: Arc<BusHealth>,
 ) {
+    let done = |outstanding: &std::sync::atomic::AtomicUsize| outstanding.fetch_sub(1, Ordering::SeqCst);
     let mut backoff = Duration::from_millis(100);
     let mut js = loop {
-        match connect(&settings).await {
+        match connect(&settings, &health).await {
             Ok(js) => break js,
             Err(e) => {
                 tracing::warn!(error = %e, "NATS unavailable; events queue until it is back");
@@ -262,10 +405,28 @@ async fn publish_loop(
                     Err(_) => break,
                 },
             };
+            let subject = event.subject(&settings.subject_prefix);
+            let id = event.message_id();
+            if subject.len() > MAX_SUBJECT_BYTES || id.len() > MAX_SUBJECT_BYTES {
+                health.dropped(&metrics, DropReason::SubjectTooLong, &event.describe());
+                done(&outstanding);
+                continue;
+            }
+            // Announced by the server at each connect (1 MiB by default).
+            let max_payload = js.client().server_info().max_payload.saturating_sub(id.len() + HEADER_OVERHEAD);
+            let Some(payload) = event.payload(max_payload) else {
+                health.dropped(&metrics, DropReason::TooLarge, &event.describe());
+                done(&outstanding);
+                continue;
+            };
             let mut headers = async_nats::HeaderMap::new();
-            headers.insert("Nats-Msg-Id", event.message_id().as_str());
-            match js.publish_with_headers(event.subject(&settings.subject_prefix), headers, event.payload()).await {
+            headers.insert("Nats-Msg-Id", id.as_str());
+            match js.publish_with_headers(subject, headers, payload).await {
                 Ok(ack) => pending.push_back((event, ack)),
+                Err(e) if matches!(e.kind(), async_nats::jetstream::context::PublishErrorKind::MaxPayloadExceeded) => {
+                    health.dropped(&metrics, DropReason::TooLarge, &event.describe());
+                    done(&outstanding);
+                }
                 Err(e) => {
                     tracing::debug!(error = %e, "NATS publish failed; sending again");
                     metrics.nats_retries.inc();
@@ -280,8 +441,14 @@ async fn publish_loop(
         match ack.await {
             Ok(_) => {
                 metrics.nats_published.inc();
-                outstanding.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+                done(&outstanding);
                 backoff = Duration::from_millis(100);
+            }
+            // JetStream answered, and said no for this message: sending it
+            // again would get the same answer.
+            Err(e) if refused_for_good(&e) => {
+                health.dropped(&metrics, DropReason::Refused, &format!("{} ({e})", event.describe()));
+                done(&outstanding);
             }
             Err(e) => {
                 tracing::debug!(error = %e, "no JetStream ack; sending again");
@@ -289,13 +456,20 @@ async fn publish_loop(
                 retry.push_back(event);
                 if matches!(e.kind(), async_nats::jetstream::context::PublishErrorKind::StreamNotFound)
                     && settings.create_stream
-                    && let Ok(again) = connect(&settings).await
+                    && let Ok(again) = connect(&settings, &health).await
                 {
                     js = again;
                 }
             }
         }
     }
+}
+
+/// An acknowledgement that refuses the message itself, not one lost with
+/// the link (time-outs, a broken pipe) or a missing stream (remade).
+fn refused_for_good(e: &async_nats::jetstream::context::PublishError) -> bool {
+    use async_nats::jetstream::context::PublishErrorKind as Kind;
+    matches!(e.kind(), Kind::MaxPayloadExceeded | Kind::WrongLastMessageId | Kind::WrongLastSequence)
 }
 
 #[cfg(test)]
@@ -311,6 +485,22 @@ mod tests {
             let t = subject_token(id);
             assert!(!t.contains(['.', '*', '>', ' ', '\t']), "{t}");
         }
+    }
+
+    #[test]
+    fn message_ids_of_different_tenant_and_session_pairs_differ() {
+        let change = |tenant: &str, session: &str| {
+            BusEvent::Session(Arc::new(SessionChange {
+                kind: "opened",
+                tenant: tenant.into(),
+                session_id: session.into(),
+                unix_ms: 7,
+            }))
+        };
+        let a = change("a/robot-17", "cam-0").message_id();
+        let b = change("a", "robot-17/cam-0").message_id();
+        assert_ne!(a, b);
+        assert_eq!(a.matches('/').count(), 3, "{a}");
     }
 
     #[test]

@@ -34,7 +34,7 @@ struct Origin {
     /// The checkpoint it was restored from, and the counters it carried.
     resumed_from: Option<u64>,
     counters: SessionCounters,
-    opened_by: Option<Arc<str>>,
+    opened_by: Option<Quota>,
 }
 
 pub(super) struct SessionState {
@@ -115,6 +115,12 @@ impl RateMeter {
 pub struct LastImage {
     pub frame: u64,
     pub image: ImageInput,
+}
+
+/// Who opens a session, for the identity's `max_sessions`.
+pub(super) struct Quota {
+    pub identity: Arc<str>,
+    pub max_sessions: Option<usize>,
 }
 
 pub struct Session {
@@ -223,8 +229,9 @@ impl Session {
     pub fn subscribe(
         &self,
         hub: &Arc<EventHub>,
+        caller: &super::layers::Caller,
     ) -> Result<(super::events::Subscription, tokio::sync::broadcast::Receiver<SessionEvent>)> {
-        hub.subscribe_session(&self.events)
+        hub.subscribe_session(&self.events, caller)
     }
 
     /// The kind of frames the session was fed last, or its declared kind.
@@ -296,6 +303,8 @@ pub struct SessionManager {
     pub(super) metrics: Arc<Metrics>,
     draining: AtomicBool,
     pub(super) inflight: AtomicUsize,
+    /// `limits.decode_memory_bytes`, shared by every image frame in flight.
+    pub(super) decode_budget: super::frames::DecodeBudget,
     pub(super) store: Option<Arc<Store>>,
     /// Held from the memory check to the insert of a claimed session: a
     /// second claim of the same session would make the first one's epoch stale.
@@ -319,6 +328,7 @@ impl SessionManager {
             sessions: RwLock::new(HashMap::new()),
             draining: AtomicBool::new(false),
             inflight: AtomicUsize::new(0),
+            decode_budget: super::frames::DecodeBudget::new(&config.limits),
             store: None,
             attach_lock: tokio::sync::Mutex::new(()),
             detector: DetectorState::Off,
@@ -389,7 +399,7 @@ impl SessionManager {
     /// `open`, recording who opened it.
     fn open_by(
         &self,
-        opened_by: Option<Arc<str>>,
+        opened_by: Option<Quota>,
         key: SessionKey,
         requested: SessionSpec,
     ) -> Result<(Arc<Session>, bool)> {
@@ -419,17 +429,8 @@ impl SessionManager {
         spec: SessionSpec,
     ) -> Result<(Arc<Session>, bool)> {
         let identity = &caller.identity;
-        if let Some(max) = identity.limits.max_sessions {
-            let sessions = self.sessions.read().expect("sessions lock");
-            let held = sessions.values().filter(|s| s.opened_by.as_deref() == Some(identity.name.as_str())).count();
-            if held >= max && !sessions.contains_key(&key) {
-                return Err(Error::ResourceExhausted(format!(
-                    "identity {:?} holds {held} sessions; its max_sessions is {max}",
-                    identity.name
-                )));
-            }
-        }
-        let (session, attached, taken_from) = self.attach_by(Some(identity.name.as_str().into()), key, spec).await?;
+        let quota = Quota { identity: identity.name.as_str().into(), max_sessions: identity.limits.max_sessions };
+        let (session, attached, taken_from) = self.attach_by(Some(quota), key, spec).await?;
         tracing::info!(target: "audit", event = "session_open", identity = %identity.name, tenant = %session.key.tenant,
             session = %session.key.id, attached, resumed_from = ?session.resumed_from,
             taken_over_from = taken_from.as_deref(), "session opened");
@@ -454,7 +455,7 @@ impl SessionManager {
     /// session over from.
     async fn attach_by(
         &self,
-        opened_by: Option<Arc<str>>,
+        opened_by: Option<Quota>,
         key: SessionKey,
         requested: SessionSpec,
     ) -> Result<(Arc<Session>, bool, Option<String>)> {
@@ -466,11 +467,15 @@ impl SessionManager {
         }
         let spec = requested.clone().with_defaults();
         let fresh = spec.tracker();
+        // Every new session of the store path is inserted under this lock,
+        // so the quotas checked here still hold at the insert: the check
+        // and the claim are one step, and nothing is claimed in the store
+        // that the quotas then refuse.
         let _one_claim_at_a_time = self.attach_lock.lock().await;
         if let Some(live) = self.live(&key, &requested)? {
             return Ok((live, true, None));
         }
-        self.check_capacity(self.len())?;
+        self.check_capacity(&self.sessions.read().expect("sessions lock"), &key, opened_by.as_ref())?;
         let claim = match store.claim(&key, &spec, &requested, fresh.is_ok()).await {
             Ok(claim) => claim,
             // Nothing to attach to, and the spec cannot create a session: its
@@ -501,11 +506,45 @@ impl SessionManager {
         Ok((s, attached, claim.taken_from))
     }
 
-    /// The capacity rule, for a registry holding `held` sessions.
-    fn check_capacity(&self, held: usize) -> Result<()> {
-        let max = self.config.limits.max_sessions;
-        if held >= max {
-            return Err(Error::ResourceExhausted(format!("limits.max_sessions ({max}) reached")));
+    /// The capacity rules for a new session `key` opened by `opener`: the
+    /// service's `max_sessions`, the tenant's share and the identity's
+    /// `max_sessions`. Called with the registry locked, so that the check
+    /// and the insert are one step.
+    fn check_capacity(
+        &self,
+        sessions: &HashMap<SessionKey, Arc<Session>>,
+        key: &SessionKey,
+        opener: Option<&Quota>,
+    ) -> Result<()> {
+        let l = &self.config.limits;
+        let refuse = |scope: &str, why: String| {
+            self.metrics.quota_refusals.with_label_values(&["sessions", scope]).inc();
+            Err(Error::ResourceExhausted(why))
+        };
+        if let Some(Quota { identity, max_sessions: Some(max) }) = opener {
+            let held = sessions.values().filter(|s| s.opened_by.as_deref() == Some(&**identity)).count();
+            if held >= *max {
+                return refuse(
+                    "identity",
+                    format!("identity {identity:?} holds {held} sessions; its max_sessions is {max}"),
+                );
+            }
+        }
+        let tenant_max = l.tenant_max_sessions.get(&key.tenant).copied().or(l.max_sessions_per_tenant);
+        if let Some(max) = tenant_max {
+            let held = sessions.keys().filter(|k| k.tenant == key.tenant).count();
+            if held >= max {
+                return refuse(
+                    "tenant",
+                    format!(
+                        "tenant {:?} holds {held} sessions; its share (limits.max_sessions_per_tenant or limits.tenant_max_sessions) is {max}",
+                        key.tenant
+                    ),
+                );
+            }
+        }
+        if sessions.len() >= l.max_sessions {
+            return refuse("service", format!("limits.max_sessions ({}) reached", l.max_sessions));
         }
         Ok(())
     }
@@ -534,7 +573,8 @@ impl SessionManager {
         if let Some(existing) = sessions.get(&key) {
             return Ok((existing.clone(), true));
         }
-        self.check_capacity(sessions.len())?;
+        self.check_capacity(&sessions, &key, opened_by.as_ref())?;
+        let opened_by = opened_by.map(|q| q.identity);
         let session = Arc::new(Session {
             key: key.clone(),
             spec,

@@ -177,7 +177,11 @@ pub fn certificate_subjects(cert: &CertificateDer<'_>) -> Vec<String> {
 pub struct PeerSubjects(pub Arc<Vec<String>>);
 
 /// Watches for SIGHUP and for changed files, and reloads what changed.
-pub fn spawn_reloader(tls: Option<Arc<Tls>>, auth: Arc<super::auth::Authenticator>) -> tokio::task::JoinHandle<()> {
+pub fn spawn_reloader(
+    tls: Option<Arc<Tls>>,
+    auth: Arc<super::auth::Authenticator>,
+    metrics: Arc<super::metrics::Metrics>,
+) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         #[cfg(unix)]
         let mut hangup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
@@ -200,9 +204,16 @@ pub fn spawn_reloader(tls: Option<Arc<Tls>>, auth: Arc<super::auth::Authenticato
                 false
             };
             if forced || auth.keys_file_changed() {
+                // A failed reload is reported once: the file is read again
+                // only when it changes (or on SIGHUP).
                 match auth.reload() {
-                    Ok(n) => info!(target: "audit", event = "keys_reloaded", identities = n, "keys reloaded"),
+                    Ok(n) => {
+                        metrics.auth_keys_stale.set(0);
+                        info!(target: "audit", event = "keys_reloaded", identities = n, "keys reloaded")
+                    }
                     Err(e) => {
+                        metrics.auth_reload_failures.inc();
+                        metrics.auth_keys_stale.set(1);
                         warn!(target: "audit", event = "keys_reload_failed", error = %e, "keys file not reloaded; the keys in force stay")
                     }
                 }

@@ -264,6 +264,10 @@ pub struct FrameEventJson<'a> {
     pub session_id: &'a str,
     pub frame_index: u64,
     pub tracks: Vec<TrackJson>,
+    /// Only where `tracks` was capped to fit the bus's message size: how
+    /// many tracks the frame had (`tracks` holds the first ones).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracks_total: Option<usize>,
     pub removed: &'a [u64],
     pub timings: TimingsJson,
     pub pose: Option<Pose>,
