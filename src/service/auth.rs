@@ -649,4 +649,83 @@ mod tests {
         assert!(auth.reload().is_err());
         assert!(auth.resolve(&headers(&[("x-api-key", "k2")]), None).is_ok(), "still in force");
     }
+
+    #[test]
+    fn a_duplicate_hash_or_subject_refuses_the_load_naming_both_entries() {
+        let mut s = settings();
+        s.keys.push(KeyEntry { name: "admin-b".into(), tenant: "b".into(), role: Role::Admin, ..s.keys[0].clone() });
+        let e = Authenticator::new(&s, "d").err().expect("refused").to_string();
+        assert!(e.contains("fleet-a") && e.contains("admin-b") && e.contains("same sha256"), "{e}");
+        let mut s = settings();
+        s.certs.push(CertIdentity { name: "other".into(), ..s.certs[0].clone() });
+        let e = Authenticator::new(&s, "d").err().expect("refused").to_string();
+        assert!(e.contains("robot-17") && e.contains("other"), "{e}");
+        let mut s = settings();
+        s.keys[0].tenant = "a\u{2028}b".into();
+        assert!(Authenticator::new(&s, "d").err().expect("refused").to_string().contains("tenant"));
+    }
+
+    #[test]
+    fn a_deleted_keys_file_is_an_error_naming_the_setting_and_the_keys_stay() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keys.toml");
+        std::fs::write(&path, new_key("one", "b", Role::Reader).unwrap().1).unwrap();
+        let auth =
+            Authenticator::new(&AuthSettings { keys_file: Some(path.clone()), ..Default::default() }, "d").unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert!(auth.keys_file_changed());
+        let e = auth.reload().unwrap_err().to_string();
+        assert!(e.contains("auth.keys_file") && e.contains("cannot be read"), "{e}");
+        assert!(!auth.keys_file_changed(), "a failed reload is not tried again until the file changes");
+        assert_eq!(auth.credentials.load().keys.len(), 1, "the keys in force stay");
+    }
+
+    #[test]
+    fn a_reload_keeps_unchanged_identities_and_revokes_the_others() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("keys.toml");
+        let entry = |name: &str, key: &str, role: &str| {
+            format!("[[keys]]\nname = \"{name}\"\nsha256 = \"{}\"\ntenant = \"b\"\nrole = \"{role}\"\n", hash_key(key))
+        };
+        std::fs::write(&path, entry("kept", "k1", "reader") + &entry("gone", "k2", "reader") + &entry("demoted", "k3", "writer")).unwrap();
+        let auth =
+            Authenticator::new(&AuthSettings { keys_file: Some(path.clone()), ..Default::default() }, "d").unwrap();
+        let id = |key: &str| auth.resolve(&headers(&[("x-api-key", key)]), None).unwrap();
+        let (kept, gone, demoted) = (id("k1"), id("k2"), id("k3"));
+        std::fs::write(&path, entry("kept", "k1", "reader") + &entry("demoted", "k3", "reader")).unwrap();
+        auth.reload().unwrap();
+        assert!(!kept.is_revoked() && Arc::ptr_eq(&kept, &id("k1")), "the same identity, budget and streams");
+        assert!(gone.is_revoked(), "removed");
+        assert!(demoted.is_revoked(), "changed: its streams were opened with the old role");
+        assert_eq!(id("k3").role, Role::Reader);
+    }
+
+    #[test]
+    fn keys_are_found_by_hash_among_many() {
+        let keys: Vec<KeyEntry> = (0..20_000)
+            .map(|i| KeyEntry {
+                name: format!("k{i}"),
+                sha256: hash_key(&format!("key-{i}")),
+                tenant: "t".into(),
+                role: Role::Reader,
+                limits: IdentityLimits::default(),
+            })
+            .collect();
+        let auth = Authenticator::new(&AuthSettings { keys, ..Default::default() }, "d").unwrap();
+        assert_eq!(auth.resolve(&headers(&[("x-api-key", "key-12345")]), None).unwrap().name, "k12345");
+        assert!(auth.resolve(&headers(&[("x-api-key", "key-20000")]), None).is_err());
+    }
+
+    #[test]
+    fn duplicated_or_conflicting_credentials_are_refused() {
+        let auth = Authenticator::new(&settings(), "default").unwrap();
+        let mut two = http::HeaderMap::new();
+        two.append(http::header::AUTHORIZATION, "Bearer secret-a".parse().unwrap());
+        two.append(http::header::AUTHORIZATION, "Bearer secret-a".parse().unwrap());
+        assert!(auth.resolve(&two, None).unwrap_err().to_string().contains("more than once"));
+        let conflicting = headers(&[("authorization", "Bearer secret-a"), ("x-api-key", "other")]);
+        assert!(auth.resolve(&conflicting, None).unwrap_err().to_string().contains("different keys"));
+        let same = headers(&[("authorization", "Bearer secret-a"), ("x-api-key", "secret-a")]);
+        assert_eq!(auth.resolve(&same, None).unwrap().name, "fleet-a");
+    }
 }

@@ -478,3 +478,52 @@ impl DecodeBudget {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::config::Limits;
+
+    fn budget(kib: usize, wait_secs: f64) -> DecodeBudget {
+        DecodeBudget::new(&Limits { decode_memory_bytes: kib * 1024, decode_wait_secs: wait_secs, ..Default::default() })
+    }
+
+    #[tokio::test]
+    async fn frames_share_one_budget_wait_for_room_and_give_it_back() {
+        let metrics = crate::service::metrics::Metrics::new();
+        let budget = budget(10, 0.2);
+        let first = budget.reserve(6 * 1024, &metrics).await.unwrap();
+        assert_eq!(metrics.decode_memory_bytes.get(), 6 * 1024);
+        // A second frame does not fit beside the first: it waits, then is
+        // refused naming the setting.
+        let refused = budget.reserve(6 * 1024, &metrics).await.err().expect("no room");
+        assert_eq!(refused.code_name(), "RESOURCE_EXHAUSTED");
+        assert!(refused.to_string().contains("limits.decode_memory_bytes"), "{refused}");
+        // One that fits beside it goes in at once.
+        let small = budget.reserve(3 * 1024, &metrics).await.unwrap();
+        drop((first, small));
+        assert_eq!(metrics.decode_memory_bytes.get(), 0);
+        // A waiting frame takes the room as soon as it is given back.
+        let held = budget.reserve(8 * 1024, &metrics).await.unwrap();
+        let waiting = {
+            let budget = &budget;
+            let metrics = &metrics;
+            async move { budget.reserve(8 * 1024, metrics).await }
+        };
+        let (got, ()) = tokio::join!(waiting, async {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            drop(held);
+        });
+        assert!(got.is_ok());
+    }
+
+    #[tokio::test]
+    async fn a_frame_larger_than_the_whole_budget_is_refused_at_once() {
+        let metrics = crate::service::metrics::Metrics::new();
+        let budget = budget(4, 30.0);
+        let started = std::time::Instant::now();
+        let e = budget.reserve(5 * 1024 * 1024, &metrics).await.err().expect("refused");
+        assert!(e.to_string().contains("limits.decode_memory_bytes"), "{e}");
+        assert!(started.elapsed() < std::time::Duration::from_secs(30), "it did not wait for room that cannot come");
+    }
+}
