@@ -95,9 +95,14 @@ enum Command {
         /// The session to open or attach to (default: a fresh `stream-<unix time>-<pid>`).
         #[arg(long)]
         session: Option<String>,
-        /// Close the session once every frame is answered.
+        /// Close the session once every frame is answered (otherwise it stays
+        /// until the server's idle timeout, and stored after it).
         #[arg(long)]
         close: bool,
+        /// Send the frames at --fps, as the camera would, so that the web view
+        /// (/ui) can be watched live; without it frames go as fast as answered.
+        #[arg(long)]
+        realtime: bool,
         /// Write the tracks here instead of stdout.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -131,6 +136,12 @@ enum Command {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
+        /// Leave the sessions open on the server (default: close each after its last frame).
+        #[arg(long, conflicts_with = "purge")]
+        keep_sessions: bool,
+        /// Close each session with purge: its stored history is deleted too.
+        #[arg(long)]
+        purge: bool,
         #[command(flatten)]
         client: cylindtrack::client::ClientOptions,
     },
@@ -334,7 +345,20 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
         }
-        Command::Stream { target, detections, images, width, height, fps, preset, session, close, out, client } => {
+        Command::Stream {
+            target,
+            detections,
+            images,
+            width,
+            height,
+            fps,
+            preset,
+            session,
+            close,
+            realtime,
+            out,
+            client,
+        } => {
             let source = match (&detections, &images) {
                 (Some(d), _) => cylindtrack::client::stream::StreamSource::Detections(d),
                 (None, Some(i)) => cylindtrack::client::stream::StreamSource::Images(i),
@@ -352,6 +376,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 preset: &preset,
                 session_id: &session,
                 close,
+                realtime,
                 client: &client,
             };
             let summary = runtime()?.block_on(cylindtrack::client::stream::stream_file(&options))?;
@@ -372,8 +397,11 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             width,
             height,
             json,
+            keep_sessions,
+            purge,
             client,
         } => {
+            use cylindtrack::client::loadgen::SessionEnd;
             let images =
                 images.as_deref().map(cylindtrack::client::loadgen::load_images).transpose()?.map(std::sync::Arc::new);
             let options = cylindtrack::client::loadgen::LoadOptions {
@@ -388,6 +416,11 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 prefix: format!("loadgen-{}", std::process::id()),
                 images,
                 client,
+                end: match (keep_sessions, purge) {
+                    (true, _) => SessionEnd::Keep,
+                    (false, true) => SessionEnd::Purge,
+                    (false, false) => SessionEnd::Close,
+                },
             };
             let report = runtime()?.block_on(cylindtrack::client::loadgen::run(options))?;
             if json {

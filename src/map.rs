@@ -72,6 +72,13 @@ impl Pose {
     }
 }
 
+/// `yaw 0.1 rad, x 0.2 m, y 0 m`, the words of messages about a mounting.
+impl std::fmt::Display for Mounting {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "yaw {} rad, x {} m, y {} m", self.yaw, self.x, self.y)
+    }
+}
+
 impl Mounting {
     pub fn validate(&self, field: &str) -> Result<()> {
         finite_within(&format!("{field}.yaw"), self.yaw, MAX_YAW)?;

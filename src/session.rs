@@ -149,8 +149,11 @@ impl SessionSpec {
         }
         if requested.mounting.is_some() && requested.mounting != self.mounting {
             return Err(Error::FailedPrecondition(format!(
-                "session {id:?} exists with mounting {:?}; the request asks for {:?}; leave mounting out to attach",
-                self.mounting, requested.mounting
+                "session {id:?} exists with {}; the request asks for mounting {}; leave mounting out to attach",
+                self.mounting.map_or("no mounting (the robot's origin, facing forward)".to_string(), |m| format!(
+                    "mounting {m}"
+                )),
+                requested.mounting.map_or(String::new(), |m| m.to_string()),
             )));
         }
         if !requested.settings.is_empty() && requested.settings != self.settings {

@@ -201,8 +201,17 @@ where
 }
 
 async fn http_post(server: &Server, path: &str, content_type: &str, body: &[u8]) -> (u16, serde_json::Value) {
+    http_post_to(server.http_addr, path, content_type, body).await
+}
+
+async fn http_post_to(
+    addr: std::net::SocketAddr,
+    path: &str,
+    content_type: &str,
+    body: &[u8],
+) -> (u16, serde_json::Value) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(server.http_addr).await.unwrap();
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
     let head = format!(
         "POST {path} HTTP/1.1\r\nhost: x\r\ncontent-type: {content_type}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
         body.len()
@@ -435,5 +444,77 @@ async fn a_watched_image_session_keeps_its_latest_image_for_the_page() {
     assert!(status == 200 && head.contains("content-type: image/png") && head.contains("x-frame-index: 3"), "{head}");
     let png = image::load_from_memory(&body).unwrap().to_rgb8();
     assert_eq!(png.as_raw(), raw.as_raw());
+    server.shutdown().await.unwrap();
+}
+
+fn gauge(metrics: &str, name: &str) -> f64 {
+    metrics
+        .lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|rest| rest.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in /metrics"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn image_sessions_have_a_pixel_limit_and_decodes_share_one_memory_budget() {
+    let mut config = config_with_detector();
+    // Room for one frame of 2048x480 at a time (about 7 MiB with its
+    // preprocessing buffers), so four sessions posting at once must queue.
+    config.limits.decode_memory_bytes = 12 << 20;
+    config.limits.decode_wait_secs = 30.0;
+    let server = service::start(config).await.unwrap();
+    let frames = rendered(3);
+
+    // A session declared far larger than the model's input is refused per
+    // frame, before anything is decoded, naming the setting.
+    let huge = br#"{"session_id":"bomb/cam-0","width":8192,"height":8192,"input":"images"}"#;
+    let (status, made) = http_post(&server, "/v1/sessions", "application/json", huge).await;
+    assert_eq!(status, 200, "{made}");
+    let (status, body) =
+        http_post(&server, "/v1/sessions/bomb%2Fcam-0/images?frame_index=1", "image/jpeg", &frames[0]).await;
+    assert_eq!((status, body["code"].as_str()), (400, Some("INVALID_ARGUMENT")), "{body}");
+    assert!(body["message"].as_str().unwrap().contains("limits.max_image_pixels"), "{body}");
+
+    // Four sessions at once through a budget that holds one: every frame is
+    // answered, none is refused, and the budget is all given back.
+    let posts = (0..4).map(|k| {
+        let addr = server.http_addr;
+        let frames = frames.clone();
+        async move {
+            let create = format!(r#"{{"session_id":"fair-{k}","width":{W},"height":{H},"input":"images"}}"#);
+            let (status, made) = http_post_to(addr, "/v1/sessions", "application/json", create.as_bytes()).await;
+            assert_eq!(status, 200, "{made}");
+            let mut statuses = Vec::new();
+            for (i, data) in frames.iter().enumerate() {
+                let path = format!("/v1/sessions/fair-{k}/images?frame_index={}", i + 1);
+                statuses.push(http_post_to(addr, &path, "image/jpeg", data).await.0);
+            }
+            statuses
+        }
+    });
+    let statuses = futures_join_all(posts.collect()).await;
+    assert!(statuses.iter().flatten().all(|&s| s == 200), "{statuses:?}");
+    let (_, metrics) = http_get(&server, "/metrics").await;
+    assert_eq!(gauge(&metrics, "cylindtrack_decode_memory_bytes"), 0.0, "the budget is given back");
+    server.shutdown().await.unwrap();
+
+    // A budget below one frame refuses it with RESOURCE_EXHAUSTED naming the
+    // setting, and the session goes on taking frames that fit.
+    let mut config = config_with_detector();
+    config.limits.decode_memory_bytes = 1 << 20;
+    let server = service::start(config).await.unwrap();
+    let create = format!(r#"{{"session_id":"tight","width":{W},"height":{H},"input":"images"}}"#);
+    assert_eq!(http_post(&server, "/v1/sessions", "application/json", create.as_bytes()).await.0, 200);
+    let (status, body) = http_post(&server, "/v1/sessions/tight/images?frame_index=1", "image/jpeg", &frames[0]).await;
+    assert_eq!((status, body["code"].as_str()), (429, Some("RESOURCE_EXHAUSTED")), "{body}");
+    assert!(body["message"].as_str().unwrap().contains("limits.decode_memory_bytes"), "{body}");
+    let (_, metrics) = http_get(&server, "/metrics").await;
+    assert_eq!(gauge(&metrics, "cylindtrack_decode_memory_bytes"), 0.0);
+    assert!(
+        metrics.contains(r#"cylindtrack_quota_refusals_total{resource="decode_memory",scope="service"} 1"#),
+        "the refusal is counted"
+    );
+    let frame = br#"{"frame_index":1,"detections":[]}"#;
+    let (status, body) = http_post(&server, "/v1/sessions/tight/frames", "application/json", frame).await;
+    assert_eq!(status, 200, "the refused image did not damage the session: {body}");
     server.shutdown().await.unwrap();
 }

@@ -191,6 +191,25 @@ async fn a_bus_that_is_down_never_holds_a_frame_back() {
     tokio::time::timeout(Duration::from_secs(60), server.shutdown()).await.expect("shutdown ends").unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bus_that_is_down_holds_at_most_queue_bytes_of_events() {
+    // The count bound alone let a few frames of thousands of tracks hold a
+    // gigabyte while the bus was away; the byte bound holds too.
+    let mut c = config(&unique("cttest"), &unique("CTTEST"));
+    c.nats.url = "nats://127.0.0.1:9".into();
+    c.nats.queue = 65_536;
+    c.nats.queue_bytes = 4096;
+    let server = service::start(c).await.unwrap();
+    let answers = feed(&server, "offline-bytes", 60).await;
+    assert_eq!(answers.len(), 60);
+    let queued = metric(&server, "cylindtrack_nats_queue_depth").await;
+    let dropped = metric(&server, "cylindtrack_nats_dropped_total{reason=\"queue_full\"}").await;
+    // Every event is estimated at 256 bytes or more.
+    assert!((1.0..=16.0).contains(&queued), "queued {queued}");
+    assert_eq!(queued + dropped, 61.0, "60 frames and the session's opening, queued or counted");
+    tokio::time::timeout(Duration::from_secs(60), server.shutdown()).await.expect("shutdown ends").unwrap();
+}
+
 async fn http(server: &service::Server, method: &str, path: &str, body: &str) -> u16 {
     http_common::request_with(server.http_addr, method, path, &["content-type: application/json"], body).await.0
 }

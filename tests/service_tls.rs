@@ -115,8 +115,22 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("cannot") && stderr.contains("--tls-ca"), "{stderr}");
 
-    // The `stream` command with the client certificate.
+    // TLS without the client certificate the server requires: the message
+    // names the setting and the flags, not only a transport error.
     let ca = dir.path().join("ca.pem");
+    let out = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
+        .args(["stream", "--target", &format!("localhost:{}", server.grpc_addr.port())])
+        .args(["--width", "3840", "--height", "1920", "--detections"])
+        .arg(&det)
+        .arg("--tls-ca")
+        .arg(&ca)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("client certificate") && stderr.contains("--tls-cert"), "{stderr}");
+
+    // The `stream` command with the client certificate.
     let out = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
         .args([
             "stream",

@@ -2,6 +2,7 @@
 //! with SIGKILL mid-stream resumes its sessions from the last checkpoint,
 //! and the track history is served over HTTP and gRPC.
 
+mod http_common;
 mod store_common;
 
 use cylindtrack::service::proto as pb;
@@ -242,6 +243,84 @@ async fn an_evicted_idle_session_is_checkpointed_and_restored_on_its_next_attach
         assert_same(&r, &want[f as usize - 1]);
     }
     drop(c);
+    server.shutdown().await.unwrap();
+}
+
+fn frame_json(frame: u64) -> String {
+    let dets: Vec<String> = scene(frame)
+        .into_iter()
+        .map(|(x, y, w, h, score, depth)| {
+            format!(r#"{{"box":{{"x":{x},"y":{y},"w":{w},"h":{h}}},"score":{score},"depth":{depth}}}"#)
+        })
+        .collect();
+    format!(r#"{{"frame_index":{frame},"detections":[{}]}}"#, dets.join(","))
+}
+
+/// A session only in the store (here after an eviction; after a restart the
+/// same) is attached by its first frame on either door, lists the frames it
+/// has tracked and the time it was first created, and an attach over HTTP
+/// may leave the geometry out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stored_session_is_attached_by_its_next_frame_and_keeps_its_created_time_and_frame_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = in_process(dir.path());
+    config.sessions.idle_timeout_secs = 0.2;
+    config.sessions.sweep_interval_secs = 0.05;
+    let server = cylindtrack::service::start(config).await.unwrap();
+    let body = r#"{"session_id":"fr","width":2048,"height":480,"preset":"cylindtrack","settings":{"track_buffer":30}}"#;
+    let (status, made) = http_common::json(&server, "POST", "/v1/sessions", body).await;
+    assert_eq!(status, 200, "a setting may be a JSON number: {made}");
+    let created = made["created_unix"].as_f64().unwrap();
+    for f in 1..=7 {
+        let (status, r) = http_common::json(&server, "POST", "/v1/sessions/fr/frames", &frame_json(f)).await;
+        assert_eq!(status, 200, "{r}");
+        assert_eq!(r["timings"]["detections"], 5, "the frame's own detections are counted: {r}");
+    }
+    let lister = connect(server.grpc_addr).await;
+    let stored = || {
+        let mut c = lister.clone();
+        async move {
+            let listed = c.list_sessions(pb::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+            matches!(listed.as_slice(), [s] if s.status == pb::SessionStatus::Stored as i32)
+        }
+    };
+    eventually(200, "eviction", stored).await;
+    let (_, listed) = http_common::json(&server, "GET", "/v1/sessions", "").await;
+    let row = &listed[0];
+    assert_eq!((row["frames"].as_u64(), row["last_frame"].as_u64()), (Some(7), Some(7)), "{listed}");
+    assert!((row["created_unix"].as_f64().unwrap() - created).abs() < 0.01, "{row} vs {created}");
+    // An event stream does not attach: it says how.
+    let (status, _, said) = http_common::request(server.http_addr, "GET", "/v1/sessions/fr/events", None, "").await;
+    assert_eq!(status, 404);
+    assert!(said.contains("stored") && said.contains("attach it first"), "{said}");
+
+    // The next frame over HTTP attaches it and resumes from its checkpoint.
+    let (status, r) = http_common::json(&server, "POST", "/v1/sessions/fr/frames", &frame_json(8)).await;
+    assert_eq!(status, 200, "{r}");
+    let (_, got) = http_common::json(&server, "GET", "/v1/sessions/fr", "").await;
+    assert_eq!((got["frames"].as_u64(), got["status"].as_str()), (Some(8), Some("active")), "{got}");
+    assert!((got["created_unix"].as_f64().unwrap() - created).abs() < 0.01, "restored, not new: {got}");
+
+    // Stored again; gRPC's TrackFrame attaches it the same way.
+    eventually(200, "eviction", stored).await;
+    let r = connect(server.grpc_addr)
+        .await
+        .track_frame(pb::TrackFrameRequest { session_id: "fr".into(), frame: Some(frame_msg(9)) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.frame_index, 9);
+
+    // An attach that leaves width and height out takes the session's.
+    eventually(200, "eviction", stored).await;
+    let (status, back) = http_common::json(&server, "POST", "/v1/sessions", r#"{"session_id":"fr"}"#).await;
+    assert_eq!(status, 200, "{back}");
+    assert_eq!((back["width"].as_u64(), back["frames"].as_u64()), (Some(2048), Some(9)), "{back}");
+    // A session that does not exist still needs them, and says so.
+    let (status, e) = http_common::json(&server, "POST", "/v1/sessions", r#"{"session_id":"new"}"#).await;
+    assert_eq!(status, 400, "{e}");
+    assert!(e["message"].as_str().unwrap().contains("width"), "{e}");
+    drop(lister);
     server.shutdown().await.unwrap();
 }
 

@@ -35,6 +35,20 @@ pub struct LoadOptions {
     pub images: Option<std::sync::Arc<Vec<pb::Image>>>,
     /// Credentials and TLS.
     pub client: super::ClientOptions,
+    /// What becomes of each session after its last frame.
+    pub end: SessionEnd,
+}
+
+/// What a load run does with the sessions it opened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SessionEnd {
+    /// Leave them to the server's idle timeout (and in its store).
+    #[default]
+    Keep,
+    /// `CloseSession`: gone from the listing, history kept.
+    Close,
+    /// `CloseSession` with purge: the history deleted too.
+    Purge,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -244,6 +258,13 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
     drop(tx);
     // Drain to the end of the stream so the server sees a clean half-close.
     while let Ok(Some(_)) = responses.message().await {}
+    if options.end != SessionEnd::Keep {
+        let request =
+            pb::CloseSessionRequest { session_id: session_id.clone(), purge: options.end == SessionEnd::Purge };
+        if let Err(status) = client.close_session(super::routed(request, &session_id)).await {
+            *outcome.errors.entry(format!("CLOSE_{}", crate::error::code_name(status.code()))).or_default() += 1;
+        }
+    }
     outcome
 }
 

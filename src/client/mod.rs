@@ -141,6 +141,16 @@ impl ClientOptions {
                     "cannot talk to the service at {uri} ({said}); if it serves TLS, pass --tls-ca with the CA that signed its certificate"
                 ))
             }
+            // A server that requires a client certificate ends the handshake
+            // of a client without one; tonic reports only a transport error.
+            tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled
+                if self.tls_cert.is_none() =>
+            {
+                Error::Unavailable(format!(
+                    "the TLS connection to the service at {uri} failed ({said}); if the service requires a client \
+                     certificate (tls.require_client_cert), pass --tls-cert and --tls-key"
+                ))
+            }
             _ => Error::Unavailable(format!("the service at {uri} answered {said}")),
         }
     }

@@ -30,6 +30,9 @@ pub struct StreamOptions<'a> {
     pub session_id: &'a str,
     /// Close the session once every frame is answered.
     pub close: bool,
+    /// Send frame k at `(k - 1) / fps` seconds after the first, as a camera
+    /// would; otherwise as fast as the stream takes them.
+    pub realtime: bool,
     pub client: &'a super::ClientOptions,
 }
 
@@ -88,8 +91,13 @@ pub async fn stream_file(o: &StreamOptions<'_>) -> Result<StreamSummary> {
     tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.ok();
     // Send from a task so that a slow reader never blocks the writer's
     // bounded channel forever.
+    let period = (o.realtime && o.fps > 0.0).then(|| std::time::Duration::from_secs_f64(1.0 / o.fps));
     let sender = tokio::spawn(async move {
-        for f in frames {
+        let first = tokio::time::Instant::now();
+        for (k, f) in frames.into_iter().enumerate() {
+            if let Some(period) = period {
+                tokio::time::sleep_until(first + period.mul_f64(k as f64)).await;
+            }
             let Ok(f) = f() else { break };
             if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(f)) }).await.is_err() {
                 break;

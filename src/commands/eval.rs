@@ -33,6 +33,9 @@ pub const COMBINED: &str = "COMBINED";
 
 /// What `eval` was asked.
 #[derive(clap::Args, Debug, Clone)]
+#[command(after_help = "The table's columns: HOTA, DetA, AssA, MOTA, IDF1 and the counts as TrackEval \
+    computes them; BCIC, the boundary-crossing identity consistency (docs/method.md §9), and M, the number of \
+    boundary-crossing events it scores (0: BCIC is undefined, shown as -).")]
 pub struct EvalArgs {
     /// A gt.txt, or a MOTChallenge tree of <seq>/gt/gt.txt with <seq>/seqinfo.ini.
     #[arg(long)]

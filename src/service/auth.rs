@@ -687,7 +687,11 @@ mod tests {
         let entry = |name: &str, key: &str, role: &str| {
             format!("[[keys]]\nname = \"{name}\"\nsha256 = \"{}\"\ntenant = \"b\"\nrole = \"{role}\"\n", hash_key(key))
         };
-        std::fs::write(&path, entry("kept", "k1", "reader") + &entry("gone", "k2", "reader") + &entry("demoted", "k3", "writer")).unwrap();
+        std::fs::write(
+            &path,
+            entry("kept", "k1", "reader") + &entry("gone", "k2", "reader") + &entry("demoted", "k3", "writer"),
+        )
+        .unwrap();
         let auth =
             Authenticator::new(&AuthSettings { keys_file: Some(path.clone()), ..Default::default() }, "d").unwrap();
         let id = |key: &str| auth.resolve(&headers(&[("x-api-key", key)]), None).unwrap();

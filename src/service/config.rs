@@ -12,6 +12,9 @@ use std::path::Path;
 /// The project's own detector, relative to the project root.
 pub const REFERENCE_MODEL: &str = "models/reference/detector.onnx";
 
+/// `store.history_max_bytes` of `serve` unless configured.
+pub const SERVE_HISTORY_MAX_BYTES: u64 = 1 << 30;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServiceConfig {
@@ -170,6 +173,9 @@ impl ServiceConfig {
     pub fn serve_defaults() -> Self {
         let mut c = Self::default();
         c.store.url = "sqlite".into();
+        // A trial run keeps a bounded history (36 000 frames of a trial made
+        // 73 MB, so 1 GiB holds about half a million); 0 lifts the bound.
+        c.store.history_max_bytes = SERVE_HISTORY_MAX_BYTES;
         // Frames work out of the box from the project folder: the committed
         // reference detector (`detector.model = ""` turns it off).
         if Path::new(REFERENCE_MODEL).is_file() {

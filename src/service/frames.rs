@@ -69,6 +69,8 @@ pub struct FrameResult {
     pub sync_seq: Option<u64>,
     /// Image frames: the detector's part.
     pub detector: Option<DetectorTiming>,
+    /// Detections the tracker was given: the frame's own, or the detector's.
+    pub detections: usize,
     /// The frame's pose (a replay: the replayed frame's).
     pub pose: Option<Pose>,
 }
@@ -83,7 +85,7 @@ impl FrameResult {
             detector_queue_us: d.map_or(0, |d| d.queue_us),
             detector_us: d.map_or(0, |d| d.inference_us),
             detector_batch: d.map_or(0, |d| d.batch_size as u32),
-            detections: d.map_or(0, |d| d.detections as u32),
+            detections: u32::try_from(self.detections).unwrap_or(u32::MAX),
         }
     }
 }
@@ -234,9 +236,19 @@ impl SessionManager {
         self.metrics.tracker_step_seconds.observe(elapsed.as_secs_f64());
         let tracker_us = elapsed.as_micros() as u64;
         state.last_tracker_us = tracker_us;
+        state.last_detections = detections.len();
         state.frames += 1;
         let sync_seq = self.persist(session, &mut state, &step);
-        Ok(FrameResult { step, tracker_us, server_us: 0, replayed: false, sync_seq, detector: None, pose: frame.pose })
+        Ok(FrameResult {
+            step,
+            tracker_us,
+            server_us: 0,
+            replayed: false,
+            sync_seq,
+            detector: None,
+            detections: detections.len(),
+            pose: frame.pose,
+        })
     }
 
     /// The history row of a stepped frame and, every `checkpoint_every`
@@ -249,7 +261,7 @@ impl SessionManager {
         if state.since_checkpoint >= store.settings().checkpoint_every {
             state.since_checkpoint = 0;
             match state.checkpoint() {
-                Ok(encoded) => store.checkpoint(lease, step.frame, Some(encoded), "periodic", None),
+                Ok(encoded) => store.checkpoint(lease, step.frame, state.frames, Some(encoded), "periodic", None),
                 Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
             }
         }
@@ -389,6 +401,7 @@ fn replay_or_reject(session: &Session, state: &SessionState, frame_index: u64) -
             replayed: true,
             sync_seq: None,
             detector: None,
+            detections: state.last_detections,
             pose: state.camera.map(|c| c.pose),
         }));
     }
@@ -438,6 +451,10 @@ impl Drop for DecodeRoom {
     }
 }
 
+fn in_mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / f64::from(1u32 << 20))
+}
+
 impl DecodeBudget {
     pub fn new(limits: &super::config::Limits) -> Self {
         let total_kib = u32::try_from(limits.decode_memory_bytes.div_ceil(1024)).unwrap_or(u32::MAX);
@@ -456,9 +473,9 @@ impl DecodeBudget {
         };
         if kib > u64::from(self.total_kib) {
             return refuse(format!(
-                "this image needs about {} MiB to decode; limits.decode_memory_bytes is {} MiB",
-                bytes >> 20,
-                self.total_kib >> 10
+                "this image needs about {} to decode; limits.decode_memory_bytes is {}",
+                in_mib(bytes),
+                in_mib(u64::from(self.total_kib) * 1024)
             ));
         }
         let acquired = tokio::time::timeout(self.wait, self.room.clone().acquire_many_owned(kib as u32)).await;
@@ -471,9 +488,9 @@ impl DecodeBudget {
             Ok(Err(_)) => Err(Error::Unavailable("the decode budget is closed".into())),
             Err(_) => refuse(format!(
                 "no decode memory free within limits.decode_wait_secs ({} s): the images in flight hold \
-                 limits.decode_memory_bytes ({} MiB)",
+                 limits.decode_memory_bytes ({})",
                 self.wait.as_secs_f64(),
-                self.total_kib >> 10
+                in_mib(u64::from(self.total_kib) * 1024)
             )),
         }
     }
@@ -485,7 +502,11 @@ mod tests {
     use crate::service::config::Limits;
 
     fn budget(kib: usize, wait_secs: f64) -> DecodeBudget {
-        DecodeBudget::new(&Limits { decode_memory_bytes: kib * 1024, decode_wait_secs: wait_secs, ..Default::default() })
+        DecodeBudget::new(&Limits {
+            decode_memory_bytes: kib * 1024,
+            decode_wait_secs: wait_secs,
+            ..Default::default()
+        })
     }
 
     #[tokio::test]

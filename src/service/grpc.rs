@@ -196,7 +196,7 @@ impl TrackingService for GrpcService {
     ) -> Result<Response<pb::TrackResponse>, Status> {
         let (caller, key) = key(&request, &request.get_ref().session_id)?;
         let frame = request.into_inner().frame.ok_or_else(|| Status::invalid_argument("frame is required"))?;
-        let session = self.manager.get(&key)?;
+        let session = self.manager.live_or_stored(&caller, &key).await?;
         Ok(Response::new(Self::frame(&self.manager, &session, &caller, frame).await?))
     }
 

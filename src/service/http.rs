@@ -413,7 +413,7 @@ async fn track(
     frame: Result<FrameInput, Error>,
     received: Instant,
 ) -> Result<Json<TrackResponseJson>, ApiError> {
-    let session = state.manager.get(&key(caller, &id)?)?;
+    let session = state.manager.live_or_stored(caller, &key(caller, &id)?).await?;
     let r = state.manager.answer(&session, caller, frame, received).await?;
     Ok(Json(json::response_from_result(id, &r, None)))
 }
@@ -578,7 +578,7 @@ async fn session_events(
     Extension(caller): Extension<Caller>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let session = state.manager.get(&key(&caller, &id)?)?;
+    let session = state.manager.live_or_hint(&key(&caller, &id)?).await?;
     let (place, rx) = session.subscribe(state.manager.events(), &caller)?;
     let first = session.latest_event();
     Ok(sse_response(super::events::sse::session_stream(place, rx, id, first)))

@@ -58,6 +58,10 @@ pub struct NatsSettings {
     pub duplicate_window_secs: f64,
     /// Events waiting for the bus, at most.
     pub queue: usize,
+    /// Bytes of the events waiting for the bus, at most (estimated from
+    /// their tracks), so that a few frames of thousands of tracks cannot
+    /// fill memory while the bus is away.
+    pub queue_bytes: usize,
     /// Publishes awaiting their acknowledgement, at most.
     pub in_flight: usize,
     /// Also publish frames (off: session changes only).
@@ -74,6 +78,7 @@ impl Default for NatsSettings {
             max_age_secs: 86_400.0,
             duplicate_window_secs: 120.0,
             queue: 65_536,
+            queue_bytes: 256 << 20,
             in_flight: 256,
             frames: true,
         }
@@ -110,8 +115,16 @@ impl NatsSettings {
                 return Err(Error::Config(format!("{name} must be a positive number of seconds, got {v}")));
             }
         }
-        if self.queue == 0 || self.in_flight == 0 {
-            return Err(Error::Config("nats.queue and nats.in_flight must be at least 1".into()));
+        if self.queue == 0 || self.in_flight == 0 || self.queue_bytes == 0 {
+            return Err(Error::Config("nats.queue, nats.queue_bytes and nats.in_flight must be at least 1".into()));
+        }
+        // JetStream refuses such a stream, and the publisher would retry its
+        // creation for ever.
+        if self.create_stream && self.duplicate_window_secs > self.max_age_secs {
+            return Err(Error::Config(format!(
+                "nats.duplicate_window_secs ({}) must not exceed nats.max_age_secs ({}): JetStream refuses the stream",
+                self.duplicate_window_secs, self.max_age_secs
+            )));
         }
         Ok(())
     }
@@ -218,6 +231,15 @@ pub fn subject_token(id: &str) -> String {
 }
 
 impl BusEvent {
+    /// What the event holds in memory, about: its JSON is ~200 bytes a
+    /// track, the tracks themselves about as much.
+    fn estimated_bytes(&self) -> usize {
+        match self {
+            BusEvent::Frame(e) => 512 + 256 * e.step.tracks.len(),
+            BusEvent::Session(_) => 256,
+        }
+    }
+
     fn subject(&self, prefix: &str) -> String {
         match self {
             BusEvent::Frame(e) => {
@@ -274,6 +296,9 @@ impl BusEvent {
 #[derive(Clone)]
 pub struct NatsPublisher {
     tx: mpsc::Sender<BusEvent>,
+    /// Estimated bytes of the events in the queue, under `queue_bytes`.
+    queued_bytes: Arc<std::sync::atomic::AtomicUsize>,
+    queue_bytes: usize,
     metrics: Arc<Metrics>,
     frames: bool,
     /// Events offered and not yet acknowledged, for the flush at shutdown.
@@ -287,10 +312,21 @@ impl NatsPublisher {
     pub fn start(settings: &NatsSettings, metrics: Arc<Metrics>) -> Result<(Self, JoinHandle<()>)> {
         let (tx, rx) = mpsc::channel(settings.queue);
         let outstanding = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let queued_bytes = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let health = Arc::new(BusHealth::default());
+        let queue = Queue { rx, bytes: queued_bytes.clone(), metrics: metrics.clone() };
         let task =
-            tokio::spawn(publish_loop(settings.clone(), rx, metrics.clone(), outstanding.clone(), health.clone()));
-        Ok((Self { tx, metrics, frames: settings.frames, outstanding, health }, task))
+            tokio::spawn(publish_loop(settings.clone(), queue, metrics.clone(), outstanding.clone(), health.clone()));
+        let publisher = Self {
+            tx,
+            queued_bytes,
+            queue_bytes: settings.queue_bytes,
+            metrics,
+            frames: settings.frames,
+            outstanding,
+            health,
+        };
+        Ok((publisher, task))
     }
 
     pub fn wants_frames(&self) -> bool {
@@ -298,12 +334,22 @@ impl NatsPublisher {
     }
 
     pub fn offer(&self, event: BusEvent) {
+        let bytes = event.estimated_bytes();
+        let before = self.queued_bytes.fetch_add(bytes, Ordering::SeqCst);
+        if before + bytes > self.queue_bytes {
+            self.queued_bytes.fetch_sub(bytes, Ordering::SeqCst);
+            self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc();
+            return;
+        }
         match self.tx.try_send(event) {
             Ok(()) => {
                 self.outstanding.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 self.metrics.nats_queue_depth.inc();
             }
-            Err(_) => self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc(),
+            Err(_) => {
+                self.queued_bytes.fetch_sub(bytes, Ordering::SeqCst);
+                self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc();
+            }
         }
     }
 
@@ -363,9 +409,34 @@ async fn connect(
 /// Sends the queue's events, at most `in_flight` awaiting their acks, each
 /// sent again (same `Nats-Msg-Id`) until acknowledged, unless the bus will
 /// never take it.
+/// The publisher's end of the queue: taking an event gives its bytes back.
+struct Queue {
+    rx: mpsc::Receiver<BusEvent>,
+    bytes: Arc<std::sync::atomic::AtomicUsize>,
+    metrics: Arc<Metrics>,
+}
+
+impl Queue {
+    fn taken(&self, event: BusEvent) -> BusEvent {
+        self.bytes.fetch_sub(event.estimated_bytes(), Ordering::SeqCst);
+        self.metrics.nats_queue_depth.dec();
+        event
+    }
+
+    async fn recv(&mut self) -> Option<BusEvent> {
+        let event = self.rx.recv().await?;
+        Some(self.taken(event))
+    }
+
+    fn try_recv(&mut self) -> Option<BusEvent> {
+        let event = self.rx.try_recv().ok()?;
+        Some(self.taken(event))
+    }
+}
+
 async fn publish_loop(
     settings: NatsSettings,
-    mut rx: mpsc::Receiver<BusEvent>,
+    mut rx: Queue,
     metrics: Arc<Metrics>,
     outstanding: Arc<std::sync::atomic::AtomicUsize>,
     health: Arc<BusHealth>,
@@ -391,18 +462,12 @@ async fn publish_loop(
             let event = match retry.pop_front() {
                 Some(e) => e,
                 None if pending.is_empty() => match rx.recv().await {
-                    Some(e) => {
-                        metrics.nats_queue_depth.dec();
-                        e
-                    }
+                    Some(e) => e,
                     None => return,
                 },
                 None => match rx.try_recv() {
-                    Ok(e) => {
-                        metrics.nats_queue_depth.dec();
-                        e
-                    }
-                    Err(_) => break,
+                    Some(e) => e,
+                    None => break,
                 },
             };
             let subject = event.subject(&settings.subject_prefix);
@@ -512,5 +577,11 @@ mod tests {
         s.subject_prefix = "ok".into();
         s.stream = "has space".into();
         assert!(s.validate().unwrap_err().to_string().contains("nats.stream"));
+        s.stream = "OK".into();
+        s.max_age_secs = 60.0;
+        let e = s.validate().unwrap_err().to_string();
+        assert!(e.contains("nats.duplicate_window_secs") && e.contains("nats.max_age_secs"), "{e}");
+        s.create_stream = false;
+        assert!(s.validate().is_ok(), "a stream made by someone else has its own windows");
     }
 }

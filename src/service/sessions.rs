@@ -35,6 +35,9 @@ struct Origin {
     resumed_from: Option<u64>,
     counters: SessionCounters,
     opened_by: Option<Quota>,
+    /// When the session was first created, as stored (a restored session
+    /// keeps it); `None`: now.
+    created: Option<SystemTime>,
 }
 
 pub(super) struct SessionState {
@@ -43,6 +46,8 @@ pub(super) struct SessionState {
     /// itself is rebuilt from the tracker (`Tracker::last_output`), so an idle
     /// session holds no copy of it.
     pub(super) last_tracker_us: u64,
+    /// Detections given to the tracker at the last frame, for a replay.
+    pub(super) last_detections: usize,
     pub(super) frames: u64,
     pub(super) last_active: Instant,
     pub(super) closed: bool,
@@ -126,7 +131,10 @@ pub(super) struct Quota {
 pub struct Session {
     pub key: SessionKey,
     pub spec: SessionSpec,
+    /// When it was opened on this replica (the bus's message ids).
     pub created: SystemTime,
+    /// When it was first created, across restarts and takeovers.
+    pub first_created: SystemTime,
     pub(super) state: Mutex<SessionState>,
     /// Streams attached now; an attached session is never evicted.
     streams: AtomicUsize,
@@ -172,7 +180,7 @@ impl Session {
             last_frame: state.tracker.last_frame(),
             frames: state.frames,
             live_tracks: state.tracker.tracks().count(),
-            created_unix: unix_secs(self.created),
+            created_unix: unix_secs(self.first_created),
             idle_seconds: state.last_active.elapsed().as_secs_f64(),
             resumed_from_frame: self.resumed_from,
             pose: state.camera.map(|c| c.pose),
@@ -275,7 +283,7 @@ fn stored_info(s: &StoredSession) -> SessionInfo {
         spec,
         status: SessionStatus::Stored,
         last_frame: s.last_frame,
-        frames: 0,
+        frames: s.frames,
         live_tracks: 0,
         created_unix: s.created_ms as f64 / 1000.0,
         idle_seconds: 0.0,
@@ -432,7 +440,7 @@ impl SessionManager {
         let quota = Quota { identity: identity.name.as_str().into(), max_sessions: identity.limits.max_sessions };
         let (session, attached, taken_from) = self.attach_by(Some(quota), key, spec).await?;
         tracing::info!(target: "audit", event = "session_open", identity = %identity.name, tenant = %session.key.tenant,
-            session = %session.key.id, attached, resumed_from = ?session.resumed_from,
+            session = %session.key.id, attached, resumed_from = session.resumed_from,
             taken_over_from = taken_from.as_deref(), "session opened");
         if let Some(previous) = &taken_from {
             self.metrics.sessions_taken_over.inc();
@@ -501,7 +509,13 @@ impl SessionManager {
             key,
             claim.spec,
             tracker,
-            Origin { lease: Some(claim.lease), resumed_from: resumed, counters, opened_by },
+            Origin {
+                lease: Some(claim.lease),
+                resumed_from: resumed,
+                counters,
+                opened_by,
+                created: u64::try_from(claim.created_ms).ok().map(|ms| UNIX_EPOCH + Duration::from_millis(ms)),
+            },
         )?;
         Ok((s, attached, claim.taken_from))
     }
@@ -568,7 +582,7 @@ impl SessionManager {
         tracker: Tracker,
         origin: Origin,
     ) -> Result<(Arc<Session>, bool)> {
-        let Origin { lease, resumed_from, counters, opened_by } = origin;
+        let Origin { lease, resumed_from, counters, opened_by, created } = origin;
         let mut sessions = self.sessions.write().expect("sessions lock");
         if let Some(existing) = sessions.get(&key) {
             return Ok((existing.clone(), true));
@@ -579,9 +593,11 @@ impl SessionManager {
             key: key.clone(),
             spec,
             created: SystemTime::now(),
+            first_created: created.unwrap_or_else(SystemTime::now),
             state: Mutex::new(SessionState {
                 tracker,
                 last_tracker_us: counters.last_tracker_us,
+                last_detections: 0,
                 frames: counters.frames,
                 last_active: Instant::now(),
                 closed: false,
@@ -611,6 +627,46 @@ impl SessionManager {
     /// The live session (frames go to live sessions only).
     pub fn get(&self, key: &SessionKey) -> Result<Arc<Session>> {
         self.sessions.read().expect("sessions lock").get(key).cloned().ok_or_else(|| not_found(key))
+    }
+
+    /// The live session for a frame; a session that is only stored (after a
+    /// restart, an eviction, or on another replica whose lease ran out) is
+    /// attached on this first use as it is, exactly as an attach that leaves
+    /// everything out would, with the caller's quotas and audit line.
+    pub async fn live_or_stored(&self, caller: &Caller, key: &SessionKey) -> Result<Arc<Session>> {
+        if let Ok(live) = self.get(key) {
+            return Ok(live);
+        }
+        let Some(store) = &self.store else { return Err(not_found(key)) };
+        if store.stored_session(key).await?.is_none() {
+            return Err(not_found(key));
+        }
+        let as_stored = SessionSpec {
+            width: 0,
+            height: 0,
+            fps: 0.0,
+            preset: String::new(),
+            settings: Default::default(),
+            input: InputKind::Detections,
+            mounting: None,
+        };
+        self.attach_for(caller, key.clone(), as_stored).await.map(|(session, _)| session)
+    }
+
+    /// The live session for a reader (an event stream), which does not
+    /// attach: a stored one is named as such, with the way to attach it.
+    pub async fn live_or_hint(&self, key: &SessionKey) -> Result<Arc<Session>> {
+        if let Ok(live) = self.get(key) {
+            return Ok(live);
+        }
+        match &self.store {
+            Some(store) if store.stored_session(key).await?.is_some() => Err(Error::NotFound(format!(
+                "session {:?} is stored, not live on this replica: attach it first (CreateSession or POST \
+                 /v1/sessions with its id) or send it a frame",
+                key.id
+            ))),
+            _ => Err(not_found(key)),
+        }
     }
 
     /// A session in memory here or in the store.
@@ -693,10 +749,10 @@ impl SessionManager {
         }
         match state.tracker.last_frame() {
             Some(frame) => match state.checkpoint() {
-                Ok(encoded) => store.checkpoint(lease, frame, Some(encoded), reason, Some(release)),
+                Ok(encoded) => store.checkpoint(lease, frame, state.frames, Some(encoded), reason, Some(release)),
                 Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no final checkpoint"),
             },
-            None => store.checkpoint(lease, 0, None, reason, Some(release)),
+            None => store.checkpoint(lease, 0, 0, None, reason, Some(release)),
         }
     }
 

@@ -37,6 +37,9 @@ pub struct Claim {
     /// The replica that held the session before (its lease had run out, or
     /// with SQLite its process was gone), when the claim took it over.
     pub taken_from: Option<String>,
+    /// When the session was first created (Unix ms); now for a new or
+    /// reopened one.
+    pub created_ms: i64,
 }
 
 impl Store {
@@ -110,7 +113,7 @@ impl Store {
             "UPDATE sessions SET owner = $3, epoch = epoch + 1, lease_until_ms = $4
              WHERE tenant = $1 AND session_id = $2
                AND (owner = $3 OR owner = '' OR lease_until_ms < $5 OR $6 = 1)
-             RETURNING epoch, spec, closed_ms",
+             RETURNING epoch, spec, closed_ms, created_ms",
         )
         .bind(&key.tenant)
         .bind(&key.id)
@@ -136,11 +139,13 @@ impl Store {
         let epoch: i64 = row.try_get("epoch").map_err(db_err("claim"))?;
         let stored_spec: String = row.try_get("spec").map_err(db_err("claim"))?;
         let closed: Option<i64> = row.try_get("closed_ms").map_err(db_err("claim"))?;
+        let mut created_ms: i64 = row.try_get("created_ms").map_err(db_err("claim"))?;
         let (restored, spec) = if closed.is_some() {
+            created_ms = now;
             // Reopening a closed session id begins a new session.
             delete_rows(&mut tx, key, &["checkpoints", "track_history"]).await?;
             sqlx::query(
-                "UPDATE sessions SET closed_ms = NULL, last_frame = NULL, spec = $3, created_ms = $4
+                "UPDATE sessions SET closed_ms = NULL, last_frame = NULL, frames = NULL, spec = $3, created_ms = $4
                  WHERE tenant = $1 AND session_id = $2",
             )
             .bind(&key.tenant)
@@ -191,7 +196,7 @@ impl Store {
         if restored.is_some() {
             self.metrics.sessions_restored.inc();
         }
-        Ok(Claim { lease, restored, spec, taken_from })
+        Ok(Claim { lease, restored, spec, taken_from, created_ms })
     }
 
     /// Closes a session that is not in memory here: marks its row closed (its

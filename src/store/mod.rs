@@ -45,6 +45,15 @@ pub enum Backend {
     Postgres,
 }
 
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Sqlite => "sqlite",
+            Backend::Postgres => "postgres",
+        }
+    }
+}
+
 /// The store's metric handles, registered by whoever owns the registry.
 #[derive(Clone)]
 pub struct StoreMetrics {
@@ -167,23 +176,28 @@ fn frame_i64(frame: u64) -> Option<i64> {
 }
 
 fn migrator(backend: Backend) -> Migrator {
-    let (first, second) = match backend {
-        Backend::Sqlite => (
+    let sqls: [&'static str; 3] = match backend {
+        Backend::Sqlite => [
             include_str!("../../migrations/sqlite/0001_sessions_checkpoints_history.sql"),
             include_str!("../../migrations/sqlite/0002_history_retention.sql"),
-        ),
-        Backend::Postgres => (
+            include_str!("../../migrations/sqlite/0003_session_frames.sql"),
+        ],
+        Backend::Postgres => [
             include_str!("../../migrations/postgres/0001_sessions_checkpoints_history.sql"),
             include_str!("../../migrations/postgres/0002_history_retention.sql"),
-        ),
+            include_str!("../../migrations/postgres/0003_session_frames.sql"),
+        ],
     };
-    let migration = |version, name: &'static str, sql: &'static str| {
-        Migration::new(version, Cow::Borrowed(name), MigrationType::Simple, sql.into_sql_str(), false)
-    };
-    Migrator::with_migrations(vec![
-        migration(1, "sessions checkpoints history", first),
-        migration(2, "history retention", second),
-    ])
+    let names = ["sessions checkpoints history", "history retention", "session frames"];
+    Migrator::with_migrations(
+        sqls.into_iter()
+            .zip(names)
+            .zip(1..)
+            .map(|((sql, name), version)| {
+                Migration::new(version, Cow::Borrowed(name), MigrationType::Simple, sql.into_sql_str(), false)
+            })
+            .collect(),
+    )
 }
 
 fn default_replica_id() -> String {
@@ -256,7 +270,7 @@ impl Store {
             .await
             .map_err(|e| Error::Unavailable(format!("store migrations failed on {}: {e}", redact(&url))))?;
         let replica = if settings.replica_id.is_empty() { default_replica_id() } else { settings.replica_id.clone() };
-        info!(backend = ?backend, replica = %replica, "store ready");
+        info!(backend = backend.name(), replica = %replica, "store ready");
         Ok(Some(std::sync::Arc::new(Store {
             pool,
             backend,
@@ -303,10 +317,7 @@ impl Store {
     pub fn health(&self) -> StoreHealth {
         let queue_depth = self.queue.lock().expect("store queue").depth();
         StoreHealth {
-            backend: match self.backend {
-                Backend::Sqlite => "sqlite",
-                Backend::Postgres => "postgres",
-            },
+            backend: self.backend.name(),
             degraded: self.degraded.load(Ordering::SeqCst),
             queue_depth,
             last_error: self.last_error.lock().expect("store error").clone(),

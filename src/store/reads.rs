@@ -16,6 +16,8 @@ pub struct StoredSession {
     pub created_ms: i64,
     /// The last checkpointed frame.
     pub last_frame: Option<u64>,
+    /// Frames tracked since the session was created, at that checkpoint.
+    pub frames: u64,
     /// The replica whose lease runs now, if any.
     pub held_by: Option<String>,
 }
@@ -24,7 +26,7 @@ pub struct StoredSession {
 macro_rules! select_open_sessions {
     ($filter:literal) => {
         concat!(
-            "SELECT tenant, session_id, spec, created_ms, last_frame, owner, lease_until_ms FROM sessions ",
+            "SELECT tenant, session_id, spec, created_ms, last_frame, frames, owner, lease_until_ms FROM sessions ",
             $filter
         )
     };
@@ -103,6 +105,7 @@ fn stored_session(r: &AnyRow, now: i64) -> Result<StoredSession> {
     let spec: String = r.try_get("spec").map_err(&get_err)?;
     let created_ms: i64 = r.try_get("created_ms").map_err(&get_err)?;
     let last_frame: Option<i64> = r.try_get("last_frame").map_err(&get_err)?;
+    let frames: Option<i64> = r.try_get("frames").map_err(&get_err)?;
     let owner: String = r.try_get("owner").map_err(&get_err)?;
     let until: i64 = r.try_get("lease_until_ms").map_err(&get_err)?;
     Ok(StoredSession {
@@ -110,6 +113,7 @@ fn stored_session(r: &AnyRow, now: i64) -> Result<StoredSession> {
         spec: serde_json::from_str(&spec).ok(),
         created_ms,
         last_frame: last_frame.map(|f| f as u64),
+        frames: frames.and_then(|f| u64::try_from(f).ok()).unwrap_or(0),
         held_by: (!owner.is_empty() && until >= now).then_some(owner),
     })
 }

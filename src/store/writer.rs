@@ -25,6 +25,9 @@ struct HistoryItem {
 struct CheckpointItem {
     lease: Arc<Lease>,
     frame: i64,
+    /// Frames the session has tracked since it was created (its listing's
+    /// `frames` while it is only stored).
+    frames: i64,
     reason: &'static str,
     /// `None`: nothing to checkpoint (no frame yet), only the release.
     state: Option<String>,
@@ -149,10 +152,12 @@ impl Store {
         &self,
         lease: &Arc<Lease>,
         frame: u64,
+        frames: u64,
         state: Option<String>,
         reason: &'static str,
         release: Option<Release>,
     ) {
+        let frames = i64::try_from(frames).unwrap_or(i64::MAX);
         let Some(frame) = frame_i64(frame) else {
             warn!(session = %lease.key.id, "frame index beyond 2^63: no checkpoint");
             return;
@@ -162,7 +167,8 @@ impl Store {
         let release = release.or_else(|| {
             q.checkpoints.get(&lease.key).filter(|old| Arc::ptr_eq(&old.lease, lease)).and_then(|old| old.release)
         });
-        q.checkpoints.insert(lease.key.clone(), CheckpointItem { lease: lease.clone(), frame, reason, state, release });
+        q.checkpoints
+            .insert(lease.key.clone(), CheckpointItem { lease: lease.clone(), frame, frames, reason, state, release });
         drop(q);
         self.wake.notify_one();
     }
@@ -197,7 +203,12 @@ impl Store {
     /// Returns once everything queued is written, or after `within`.
     pub async fn flush_and_stop(&self, within: Duration) {
         if !self.wait_until(within, Queue::is_empty).await {
-            warn!(health = ?self.health(), "store not flushed before shutdown");
+            let health = self.health();
+            warn!(
+                queue_depth = health.queue_depth,
+                last_error = health.last_error.as_deref(),
+                "store not flushed before shutdown"
+            );
         }
     }
 
@@ -360,10 +371,11 @@ impl Store {
             .execute(&mut *tx)
             .await
             .map_err(db_err("checkpoint retention"))?;
-            sqlx::query("UPDATE sessions SET last_frame = $3 WHERE tenant = $1 AND session_id = $2")
+            sqlx::query("UPDATE sessions SET last_frame = $3, frames = $4 WHERE tenant = $1 AND session_id = $2")
                 .bind(&k.tenant)
                 .bind(&k.id)
                 .bind(c.frame)
+                .bind(c.frames)
                 .execute(&mut *tx)
                 .await
                 .map_err(db_err("session update"))?;

@@ -210,6 +210,10 @@ def main(argv=None) -> int:
     p.add_argument("--fixed-session", metavar="ID", help="override the open's session id in every call")
     p.add_argument("--api-key", default=os.environ.get("CYLINDTRACK_API_KEY"), help="API key (ghz: --metadata)")
     p.add_argument("--allow-inband-errors", action="store_true", help="do not fail on TrackResponse.error")
+    p.add_argument("--keep-sessions", action="store_true",
+                   help="leave the sessions the calls opened on the server (default: close them at the end)")
+    p.add_argument("--purge", action="store_true", help="close the sessions with purge: delete their stored history")
+    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     args = p.parse_args(argv)
 
     cfg = {}
@@ -271,16 +275,46 @@ def main(argv=None) -> int:
             with lock:
                 results.append(r)
 
+    def progress(done: threading.Event):
+        # A line a second on stderr, rewritten in place on a terminal.
+        end = "\r" if sys.stderr.isatty() else "\n"
+        while not done.wait(1.0):
+            with lock:
+                n, failed = len(results), sum(r.code != "OK" or bool(r.problems) for r in results)
+            print(f"calls {n}/{args.total}, failed {failed}, {time.perf_counter() - started:.0f} s", end=end,
+                  file=sys.stderr, flush=True)
+
     started = time.perf_counter()
+    done = threading.Event()
+    reporter = None if args.quiet else threading.Thread(target=progress, args=(done,), daemon=True)
+    if reporter:
+        reporter.start()
     with ThreadPoolExecutor(max_workers=args.concurrency) as pool:
         list(pool.map(worker, range(args.concurrency)))
     wall = time.perf_counter() - started
+    done.set()
+    if reporter:
+        reporter.join()
+        if sys.stderr.isatty():
+            print(file=sys.stderr)
 
     open_sessions = None
+    metadata = [("authorization", f"Bearer {args.api_key}")] if args.api_key else []
     try:
-        open_sessions = len(stubs[0].ListSessions(pb2.ListSessionsRequest(), timeout=10).sessions)
+        open_sessions = len(stubs[0].ListSessions(pb2.ListSessionsRequest(), timeout=10, metadata=metadata).sessions)
     except grpc.RpcError:
         pass
+    # The run's sessions would otherwise stay, idle and stored, until the
+    # idle timeout (and in the store's listing after it).
+    closed, close_errors = 0, collections.Counter()
+    if not args.keep_sessions:
+        for sid in sorted({r.session_id for r in results if r.session_id}):
+            try:
+                stubs[0].CloseSession(pb2.CloseSessionRequest(session_id=sid, purge=args.purge), timeout=10,
+                                       metadata=metadata)
+                closed += 1
+            except grpc.RpcError as e:
+                close_errors[e.code().name] += 1
     for ch in channels:
         ch.close()
 
@@ -314,6 +348,9 @@ def main(argv=None) -> int:
     print(f"  in-band errors: {dict(inband) or 0}; replayed answers: {sum(r.replayed for r in results)}")
     sessions = len({r.session_id for r in results})
     print(f"  distinct sessions opened: {sessions}; sessions on the server after the run: {open_sessions}")
+    if not args.keep_sessions:
+        print(f"  sessions closed{' and purged' if args.purge else ''}: {closed}"
+              + (f"; close errors: {dict(close_errors)}" if close_errors else ""))
     if server is not None:
         print(f"  server exit after SIGTERM: {server_rc}")
     for r in bad[:5]:

@@ -8,7 +8,7 @@
 //! subscribers are reported as ratios of without (medians over rounds).
 
 use crate::Result;
-use crate::client::loadgen::{LoadOptions, LoadReport};
+use crate::client::loadgen::{LoadOptions, LoadReport, SessionEnd};
 use crate::service::config::ServiceConfig;
 use serde::Serialize;
 use std::sync::Arc;
@@ -92,6 +92,7 @@ fn load(
         prefix,
         images: None,
         client: Default::default(),
+        end: SessionEnd::Keep,
     }
 }
 

@@ -7,7 +7,7 @@ pub mod events;
 
 use crate::Result;
 use crate::client::loadgen::synthetic_detections;
-use crate::client::loadgen::{LoadOptions, LoadReport};
+use crate::client::loadgen::{LoadOptions, LoadReport, SessionEnd};
 use crate::geometry::ErpFrame;
 use crate::service::config::ServiceConfig;
 use crate::sim::bench_scene;
@@ -188,6 +188,8 @@ pub async fn service(
                     prefix: format!("bench-{run_index}"),
                     images: None,
                     client: client.clone(),
+                    // The server is this run's own; closing would only add calls.
+                    end: SessionEnd::Keep,
                 }
             };
             let (echo, service) = if round % 2 == 0 {

@@ -11,6 +11,12 @@ const el = (tag, attrs = {}, text) => {
 };
 const isNum = (v) => typeof v === 'number' && Number.isFinite(v);
 const fmt = (v, d = 1) => (isNum(v) ? v.toFixed(d) : '–');
+// Milliseconds with the digits that matter: 0.18, 2.4, 37.
+const fmtMs = (us) => {
+  if (!isNum(us)) return '–';
+  const v = us / 1000;
+  return v >= 10 ? v.toFixed(0) : v >= 1 ? v.toFixed(1) : v.toFixed(2);
+};
 
 const TRAIL_LEN = 30;
 const MAX_CROSSINGS = 100;
@@ -234,7 +240,7 @@ function renderTable() {
     set('input', String(s.input ?? ''));
     set('fps', fmt(s.frame_rate, 1));
     set('tracks', isNum(s.live_tracks) ? String(s.live_tracks) : '–');
-    set('latency', isNum(s.latency_us) ? (s.latency_us / 1000).toFixed(1) : '–');
+    set('latency', fmtMs(s.latency_us));
   });
   for (const [sid, tr] of rows) if (!keep.has(sid)) tr.remove();
   $('#sessions-empty').hidden = shown.length > 0;
@@ -463,6 +469,27 @@ function label(ctx, text, x, y, color, align = 'left') {
   ctx.fillText(text, x, y - 1);
 }
 
+// Labels that would cover one another take the next free line below
+// where they want to be (at most a dozen lines down), in reading order.
+function placeLabels(ctx, wanted, w, h) {
+  ctx.font = '600 12px system-ui, sans-serif';
+  const placed = [];
+  wanted.sort((a, b) => a.y - b.y || a.x - b.x);
+  for (const L of wanted) {
+    const wid = ctx.measureText(L.text).width + 6;
+    // Whole within the strip, right edge included.
+    L.x = Math.max(3, Math.min(L.x, w - wid + 3));
+    const x0 = L.x - 3;
+    let y = L.y;
+    const clashes = (yy) => placed.some((p) => x0 < p.x + p.w && p.x < x0 + wid && yy - 15 < p.y && p.y - 15 < yy);
+    for (let line = 0; line < 12 && clashes(y); line++) y += 15;
+    y = Math.min(y, h);
+    placed.push({ x: x0, w: wid, y });
+    label(ctx, L.text, L.x, y, L.color);
+  }
+  return placed;
+}
+
 function drawStrip() {
   const canvas = $('#strip');
   const s = sel;
@@ -512,6 +539,7 @@ function drawStrip() {
     ctx.stroke();
   }
   // Boxes: split ones at both edges, one label on the wider part.
+  const labels = [];
   for (const L of s.layout) {
     const t = L.t, b = t.box || { y: 0, h: 0 };
     const lost = t.state && t.state !== 'tracked';
@@ -522,9 +550,9 @@ function drawStrip() {
     ctx.setLineDash([]);
     const main = L.spans.reduce((a, c) => (c[1] - c[0] > a[1] - a[0] ? c : a));
     const depth = isNum(t.depth) ? ` ${t.depth.toFixed(1)} m` : '';
-    const lx = Math.min(Math.max(main[0] * k, 0), w - 60);
-    label(ctx, `#${t.id}${depth}`, lx, Math.max(b.y * k, 16), idColor(t.id));
+    labels.push({ text: `#${t.id}${depth}`, x: main[0] * k, y: Math.max(b.y * k, 16), color: idColor(t.id) });
   }
+  placeLabels(ctx, labels, w, h);
   // Recent seam crossings: a marker at both edges for ~2 s.
   const now = performance.now();
   for (const c of s.crossings) {

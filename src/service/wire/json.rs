@@ -93,8 +93,11 @@ impl From<SessionInfo> for SessionJson {
 #[serde(deny_unknown_fields)]
 pub struct CreateSessionJson {
     pub session_id: String,
-    /// Pixels.
+    /// Pixels. 0 or absent: whatever an existing session has (an attach);
+    /// a new session needs both.
+    #[serde(default)]
     pub width: u32,
+    #[serde(default)]
     pub height: u32,
     /// Frames per second; 0 or absent: 30.
     #[serde(default)]
@@ -102,7 +105,10 @@ pub struct CreateSessionJson {
     /// Absent: `cylindtrack`.
     #[serde(default)]
     pub preset: String,
-    #[serde(default)]
+    /// Tracker settings by name; values are strings, numbers or booleans
+    /// (`"lambda_z": 0.3` and `"lambda_z": "0.3"` are the same).
+    #[serde(default, deserialize_with = "setting_values")]
+    #[schema(value_type = BTreeMap<String, Object>)]
     pub settings: BTreeMap<String, String>,
     /// `detections` (default) or `images`.
     #[serde(default)]
@@ -111,6 +117,20 @@ pub struct CreateSessionJson {
     /// Where the camera sits on the robot (map-frame positions).
     #[serde(default)]
     pub mounting: Option<Mounting>,
+}
+
+/// Settings as the tracker takes them (text), from JSON strings, numbers
+/// or booleans; a JSON number keeps the digits the client wrote.
+fn setting_values<'de, D: serde::Deserializer<'de>>(d: D) -> Result<BTreeMap<String, String>, D::Error> {
+    let raw = BTreeMap::<String, serde_json::Value>::deserialize(d)?;
+    raw.into_iter()
+        .map(|(name, value)| match value {
+            serde_json::Value::String(s) => Ok((name, s)),
+            serde_json::Value::Number(n) => Ok((name, n.to_string())),
+            serde_json::Value::Bool(b) => Ok((name, b.to_string())),
+            _ => Err(serde::de::Error::custom(format!("settings.{name} must be a string, a number or a boolean"))),
+        })
+        .collect()
 }
 
 impl From<CreateSessionJson> for SessionSpec {
