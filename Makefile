@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -10,7 +10,7 @@ build:
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
 # reference parity against the Python references), the deploy files.
-test: doctor fmt-check clippy python-env deploy-check ort-runtime browser-env unit fuzz-smoke
+test: doctor fmt-check clippy python-env deploy-check ort-runtime browser-env unit fuzz-smoke serve-binary
 
 # What `make test` needs from the machine (README, Prerequisites): one line
 # per missing thing and how to get it, before the build spends its time.
@@ -70,6 +70,12 @@ bench-sstc: build ort-runtime
 unit:
 	$(CARGO) test --all-targets
 
+# The release binary `make serve` runs, built last by `make test` so that
+# serving after it starts at once instead of after a ten-minute release
+# build (whole-program LTO; docs/benchmarks.md, "The release profile").
+serve-binary:
+	$(CARGO) build --release --bin cylindtrack
+
 # Every fuzz target for a few seconds from its seeds and committed
 # regressions (coverage-guided, libFuzzer on the stable toolchain).
 fuzz-smoke:
@@ -118,6 +124,18 @@ bench-store: build
 # beside it, a 4 MB history bound: write errors, drops, database size.
 bench-sqlite-load: build
 	bash tools/sqlite_load.sh 16 62.5 20 4000000
+
+# One abusive caller beside a well-behaved tenant, per shared resource
+# (metric labels, the bus, decode memory, subscribers, sessions): its p99
+# with and without, RSS and /metrics after (docs/reliability.md).
+bench-fairness: build ort-runtime
+	python3 tools/bench_fairness.py --seconds 12 --rounds 2 --abuse-rate 1000 --markdown docs/results/fairness.md
+
+# The release profile against a candidate built beside it (tracker step,
+# service against its echo, interleaved rounds; docs/benchmarks.md).
+bench-profile: build
+	@test -n "$(CANDIDATE)" || { echo "usage: make bench-profile CANDIDATE=path/to/cylindtrack"; exit 2; }
+	python3 tools/bench_profile.py --a target/release/cylindtrack --b $(CANDIDATE) --rounds 4
 
 # Accuracy table, parameter sweeps, depth diagnostic and pictures (docs/).
 bench-accuracy: build

@@ -33,7 +33,7 @@ p.add_argument("--rounds", type=int, default=2)
 p.add_argument("--fps", type=float, default=50.0, help="the well-behaved tenant's frame rate")
 p.add_argument("--resources", default="labels,bus,decode,subscribers,sessions")
 p.add_argument("--abuse-rate", type=float, default=1000.0,
-               help="the abuser's requests per second, all its threads together (bus: frames/s, a tenth of it)")
+               help="the abuser's requests per second, all its threads together (bus: frames/s, 1/200 of it)")
 p.add_argument("--nats", default="127.0.0.1:4222")
 p.add_argument("--out", default=None, help="write the JSON report here")
 p.add_argument("--markdown", default=None, help="write a markdown table here")
@@ -208,7 +208,7 @@ class Abuser:
         self.server, self.resource = server, resource
         self.stop, self.requests, self.refused, self.threads, self.held = False, 0, 0, [], []
         self.lock = threading.Lock()
-        self.rate = a.abuse_rate / 10 if resource == "bus" else a.abuse_rate
+        self.rate = a.abuse_rate / 200 if resource == "bus" else a.abuse_rate
         self.started = time.monotonic()
 
     def pace(self):
@@ -419,7 +419,7 @@ if a.out:
 if a.markdown:
     with open(a.markdown, "w") as f:
         f.write(f"Well-behaved tenant: one session, 20 detections a frame, {a.fps:g} frames/s over HTTP for "
-                f"{a.seconds:g} s; the abuser at {a.abuse_rate:g} requests/s (the bus: {a.abuse_rate / 10:g} "
+                f"{a.seconds:g} s; the abuser at {a.abuse_rate:g} requests/s (the bus: {a.abuse_rate / 200:g} "
                 f"frames/s); medians of {a.rounds} interleaved rounds; {os.cpu_count()} cores, release build, "
                 f"clients and server on one machine.\n\n"
                 f"`python3 tools/bench_fairness.py --seconds {a.seconds:g} --rounds {a.rounds} "

@@ -139,6 +139,9 @@ pub const MAX_SUBJECT_BYTES: usize = 1536;
 const MAX_PREFIX_BYTES: usize = 64;
 /// A refusal of the same reason is warned about at most this often.
 const WARN_EVERY: Duration = Duration::from_secs(60);
+/// Bytes the publisher's window of unacknowledged publishes may hold
+/// (events and payloads), beside its `nats.in_flight` count.
+const MAX_IN_FLIGHT_BYTES: usize = 64 << 20;
 /// What `Nats-Msg-Id`'s header line adds to a message, beside the id.
 const HEADER_OVERHEAD: usize = 64;
 
@@ -455,10 +458,14 @@ async fn publish_loop(
     };
     tracing::info!(url = %settings.url, stream = %settings.stream, "publishing events to NATS JetStream");
     let mut retry: VecDeque<BusEvent> = VecDeque::new();
-    let mut pending: VecDeque<(BusEvent, async_nats::jetstream::context::PublishAckFuture)> = VecDeque::new();
+    let mut pending: VecDeque<(BusEvent, async_nats::jetstream::context::PublishAckFuture, usize)> = VecDeque::new();
+    // What the window holds: its events and their payloads in the client's
+    // buffer. Bounded in bytes as well as in count, so that a window of
+    // capped 1 MiB events does not hold hundreds of megabytes.
+    let mut pending_bytes = 0usize;
     loop {
         // Fill the window: events to send again first, then new ones.
-        while pending.len() < settings.in_flight {
+        while pending.len() < settings.in_flight && (pending.is_empty() || pending_bytes < MAX_IN_FLIGHT_BYTES) {
             let event = match retry.pop_front() {
                 Some(e) => e,
                 None if pending.is_empty() => match rx.recv().await {
@@ -486,8 +493,12 @@ async fn publish_loop(
             };
             let mut headers = async_nats::HeaderMap::new();
             headers.insert("Nats-Msg-Id", id.as_str());
+            let held = event.estimated_bytes() + payload.len();
             match js.publish_with_headers(subject, headers, payload).await {
-                Ok(ack) => pending.push_back((event, ack)),
+                Ok(ack) => {
+                    pending_bytes += held;
+                    pending.push_back((event, ack, held));
+                }
                 Err(e) if matches!(e.kind(), async_nats::jetstream::context::PublishErrorKind::MaxPayloadExceeded) => {
                     health.dropped(&metrics, DropReason::TooLarge, &event.describe());
                     done(&outstanding);
@@ -502,7 +513,8 @@ async fn publish_loop(
                 }
             }
         }
-        let Some((event, ack)) = pending.pop_front() else { continue };
+        let Some((event, ack, held)) = pending.pop_front() else { continue };
+        pending_bytes -= held;
         match ack.await {
             Ok(_) => {
                 metrics.nats_published.inc();
