@@ -107,6 +107,55 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
     assert!(stderr.contains(&grpc) && stderr.contains("cylindtrack serve"), "names the address and a fix: {stderr}");
 }
 
+fn serve_http(extra: &[&str]) -> (ServerProcess, String, String) {
+    let mut child = cylindtrack()
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let field =
+        |name: &str| line.split_whitespace().find_map(|w| w.strip_prefix(name)).expect("address line").to_string();
+    let (grpc, http) = (field("grpc="), field("http="));
+    (ServerProcess(child), grpc, http)
+}
+
+/// The session ids `GET /v1/sessions` lists.
+fn listed_sessions(http: &str) -> Vec<String> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(http).unwrap();
+    s.write_all(b"GET /v1/sessions HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or_default();
+    let v: serde_json::Value = serde_json::from_str(body).unwrap_or_else(|_| panic!("{text}"));
+    v.as_array().unwrap().iter().map(|s| s["session_id"].as_str().unwrap().to_string()).collect()
+}
+
+/// A load run closes the sessions it opened, unless told to keep them, so
+/// that runs do not pile up sessions in the listing and the store.
+#[test]
+fn loadgen_closes_the_sessions_it_opened_unless_told_to_keep_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = format!("sqlite://{}", dir.path().join("l.db").display());
+    let (_server, grpc, http) = serve_http(&["--store-url", &store]);
+    let run = |extra: &[&str]| {
+        let out = cylindtrack()
+            .args(["loadgen", "--target", &grpc, "--sessions", "3", "--frames", "20", "--json"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    run(&[]);
+    assert_eq!(listed_sessions(&http), Vec::<String>::new(), "closed, and not listed as stored either");
+    run(&["--keep-sessions"]);
+    assert_eq!(listed_sessions(&http).len(), 3, "kept");
+}
+
 /// A server killed in the middle of a load run makes `loadgen` fail and
 /// count the frames that got no answer, never report a clean run.
 #[test]
