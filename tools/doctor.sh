@@ -135,14 +135,14 @@ for tool in "curl:curl (tests/service_tls.rs):curl" \
   have "$name" || miss "$what: apt-get install $package"
 done
 
-# Disk: target/ ~17 GB, fuzz/target 1.7 GB, the virtual environments ~1.3 GB,
+# Disk: target/ ~19 GB (the release binary 1.7 GB of it), fuzz/target 1.7 GB, the virtual environments ~1.3 GB,
 # Chromium ~0.4 GB. Only counted when the free space looks short.
-need_kb=$((20 * 1024 * 1024))
+need_kb=$((22 * 1024 * 1024))
 free_kb="$(df -Pk . | awk 'NR == 2 { print $4 }')"
 if [ "$free_kb" -lt "$need_kb" ]; then
   have_kb="$(du -skc target fuzz/target .venv .venv-eval .venv-deploy 2>/dev/null | awk 'END { print $1 }')"
   if [ "$((free_kb + ${have_kb:-0}))" -lt "$need_kb" ]; then
-    warn "$((free_kb / 1024 / 1024)) GB free here, and make test needs ~20 GB in all (target/ ~17 GB, fuzz/target 1.7 GB, venvs ~1.3 GB); $((${have_kb:-0} / 1024 / 1024)) GB of it is built already"
+    warn "$((free_kb / 1024 / 1024)) GB free here, and make test needs ~22 GB in all (target/ ~19 GB, fuzz/target 1.7 GB, venvs ~1.3 GB); $((${have_kb:-0} / 1024 / 1024)) GB of it is built already"
   fi
 fi
 
