@@ -89,6 +89,21 @@ pub struct SessionSpec {
 }
 
 impl SessionSpec {
+    /// Nothing named: as an attach, "whatever the session has"
+    /// ([`Self::check_attach`]); as a listing of a stored session whose spec
+    /// does not parse, nothing known.
+    pub fn unspecified() -> Self {
+        SessionSpec {
+            width: 0,
+            height: 0,
+            fps: 0.0,
+            preset: String::new(),
+            settings: BTreeMap::new(),
+            input: InputKind::Detections,
+            mounting: None,
+        }
+    }
+
     /// The defaults a client may leave out (fps 0 means 30, no preset means
     /// [`crate::tracker::Preset::DEFAULT`]), filled in once by the registry before a session
     /// is created, so every reader of a stored spec sees the values the

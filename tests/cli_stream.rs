@@ -21,17 +21,8 @@ impl Drop for ServerProcess {
 /// `cylindtrack serve` on free loopback ports with `extra` arguments, and
 /// its gRPC address from the line it prints.
 fn serve(extra: &[&str]) -> (ServerProcess, String) {
-    let mut child = cylindtrack()
-        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).expect("address line").to_string();
-    (ServerProcess(child), grpc)
+    let (server, grpc, _) = serve_http(extra);
+    (server, grpc)
 }
 
 #[test]
@@ -107,6 +98,7 @@ fn streamed_tracks_equal_offline_tracks_and_sigterm_stops_the_server() {
     assert!(stderr.contains(&grpc) && stderr.contains("cylindtrack serve"), "names the address and a fix: {stderr}");
 }
 
+/// [`serve`], with the HTTP address too.
 fn serve_http(extra: &[&str]) -> (ServerProcess, String, String) {
     let mut child = cylindtrack()
         .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])

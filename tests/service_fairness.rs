@@ -171,6 +171,17 @@ async fn ids_with_hidden_characters_are_refused_naming_the_id_and_headers_protec
     server.shutdown().await.unwrap();
 }
 
+/// `n` tenant event streams of one credential, each admitted.
+async fn subscribe_all(server: &Server, credential: &str, n: usize) -> Vec<SseClient> {
+    let mut held = Vec::new();
+    for _ in 0..n {
+        let s = SseClient::connect(server.http_addr, "/v1/events", &[credential], false).await;
+        assert_eq!(s.status, 200);
+        held.push(s);
+    }
+    held
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_tenants_readers_cannot_lock_the_others_out_of_event_streams() {
     let mut c = config();
@@ -180,21 +191,11 @@ async fn one_tenants_readers_cannot_lock_the_others_out_of_event_streams() {
     c.auth.metrics = Exposure::Open;
     let server = service::start(c).await.unwrap();
     let (a1, a2, a3, b) = (bearer("reader-a1"), bearer("reader-a2"), bearer("reader-a3"), bearer("reader-b"));
-    let mut held = Vec::new();
-    for _ in 0..10 {
-        let s = SseClient::connect(server.http_addr, "/v1/events", &[&a1], false).await;
-        assert_eq!(s.status, 200);
-        held.push(s);
-    }
+    let held = subscribe_all(&server, &a1, 10).await;
     let over = SseClient::connect(server.http_addr, "/v1/events", &[&a1], false).await;
     assert_eq!(over.status, 429);
     assert!(over.rest().await.contains("max_subscribers_per_identity"));
-    let mut second = Vec::new();
-    for _ in 0..10 {
-        let s = SseClient::connect(server.http_addr, "/v1/events", &[&a2], false).await;
-        assert_eq!(s.status, 200);
-        second.push(s);
-    }
+    let second = subscribe_all(&server, &a2, 10).await;
     let tenant_full = SseClient::connect(server.http_addr, "/v1/events", &[&a3], false).await;
     assert_eq!(tenant_full.status, 429);
     assert!(tenant_full.rest().await.contains("max_subscribers_per_tenant"));

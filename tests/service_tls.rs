@@ -60,6 +60,13 @@ async fn tls_channel(server: &Server, ca: &Path, client: Option<&Path>) -> Resul
     Endpoint::from_shared(format!("https://{}", server.grpc_addr)).unwrap().tls_config(tls).unwrap().connect().await
 }
 
+/// `cylindtrack stream` of `det` (3840x1920) at `target`, flags to add.
+fn stream_command(target: &str, det: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cylindtrack"));
+    c.args(["stream", "--target", target, "--width", "3840", "--height", "1920", "--detections"]).arg(det);
+    c
+}
+
 fn det_file(dir: &Path) -> PathBuf {
     let det = dir.join("det.txt");
     let made = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
@@ -105,12 +112,7 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
 
     // A plaintext client: the `stream` command says what failed and what to check.
     let det = det_file(dir.path());
-    let out = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
-        .args(["stream", "--target", &server.grpc_addr.to_string(), "--width", "3840", "--height", "1920"])
-        .arg("--detections")
-        .arg(&det)
-        .output()
-        .unwrap();
+    let out = stream_command(&server.grpc_addr.to_string(), &det).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("cannot") && stderr.contains("--tls-ca"), "{stderr}");
@@ -118,31 +120,15 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
     // TLS without the client certificate the server requires: the message
     // names the setting and the flags, not only a transport error.
     let ca = dir.path().join("ca.pem");
-    let out = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
-        .args(["stream", "--target", &format!("localhost:{}", server.grpc_addr.port())])
-        .args(["--width", "3840", "--height", "1920", "--detections"])
-        .arg(&det)
-        .arg("--tls-ca")
-        .arg(&ca)
-        .output()
-        .unwrap();
+    let by_name = format!("localhost:{}", server.grpc_addr.port());
+    let out = stream_command(&by_name, &det).arg("--tls-ca").arg(&ca).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("client certificate") && stderr.contains("--tls-cert"), "{stderr}");
 
     // The `stream` command with the client certificate.
-    let out = Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
-        .args([
-            "stream",
-            "--target",
-            &format!("localhost:{}", server.grpc_addr.port()),
-            "--width",
-            "3840",
-            "--height",
-            "1920",
-        ])
-        .args(["--session", "tls/cam-0", "--close", "--detections"])
-        .arg(&det)
+    let out = stream_command(&by_name, &det)
+        .args(["--session", "tls/cam-0", "--close"])
         .arg("--tls-ca")
         .arg(&ca)
         .arg("--tls-cert")

@@ -1,38 +1,15 @@
 #!/usr/bin/env bash
 # Create the evaluation-reference venv (/work/main/.venv-eval, or $EVAL_VENV)
-# for tools/trackeval_parity.py, idempotently: nothing is done when the stamp
-# records the hash of tools/requirements-eval.txt, this script and the
-# Python version. Fails loudly (non-zero) when anything cannot be installed.
+# for tools/trackeval_parity.py, idempotently (tools/pinned_venv.sh). Every
+# pin is explicit, so trackeval's plotting/video dependencies stay out.
 # Usage: tools/setup_eval_venv.sh [--force]
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/.." && pwd)"
-venv="${EVAL_VENV:-$root/.venv-eval}"
-python="${PYTHON:-python3}"
-req="$here/requirements-eval.txt"
-stamp="$venv/.cylindtrack-eval.stamp"
+source "$here/pinned_venv.sh"
 
-hash="$(cat "$req" "$here/setup_eval_venv.sh" | sha256sum | cut -d' ' -f1)"
-hash="$hash $("$python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
-
-if [[ "${1:-}" != "--force" && -f "$stamp" && "$(cat "$stamp")" == "$hash" && -x "$venv/bin/python" ]]; then
-    echo "setup_eval_venv: $venv is up to date"
-    exit 0
-fi
-
-if [[ ! -x "$venv/bin/python" ]]; then
-    echo "setup_eval_venv: creating $venv"
-    "$python" -m venv "$venv"
-fi
-rm -f "$stamp"
-
-# Every pin is explicit, so no resolver run is needed (and trackeval's
-# plotting/video dependencies stay out).
-"$venv/bin/python" -m pip --disable-pip-version-check --no-input \
-    install --no-deps --only-binary=:all: -r "$req"
-
-"$venv/bin/python" - <<'PY'
+pinned_venv eval "${EVAL_VENV:-$root/.venv-eval}" "$here/requirements-eval.txt" "$here/setup_eval_venv.sh" "${1:-}" <<'PY'
 import contextlib, importlib.util, os, sys
 with contextlib.redirect_stdout(sys.stderr):
     import trackeval  # noqa: F401
@@ -45,6 +22,3 @@ for seq in ("TUD-Campus", "TUD-Stadtmitte"):
         assert os.path.isfile(os.path.join(data, seq, name)), f"{seq}/{name} missing in {data}"
 print("setup_eval_venv: trackeval", trackeval.__version__, "and the TUD data are importable")
 PY
-
-echo "$hash" > "$stamp"
-echo "setup_eval_venv: done ($venv)"

@@ -538,13 +538,14 @@ mod tests {
         assert!(got.is_ok());
     }
 
-    #[tokio::test]
-    async fn a_frame_larger_than_the_whole_budget_is_refused_at_once() {
+    #[test]
+    fn a_frame_larger_than_the_whole_budget_is_refused_at_once() {
+        use futures_util::FutureExt;
         let metrics = crate::service::metrics::Metrics::new();
         let budget = budget(4, 30.0);
-        let started = std::time::Instant::now();
-        let e = budget.reserve(5 * 1024 * 1024, &metrics).await.err().expect("refused");
+        // Answered on the first poll: it does not wait for room that cannot come.
+        let answer = budget.reserve(5 * 1024 * 1024, &metrics).now_or_never().expect("answered without waiting");
+        let e = answer.err().expect("refused");
         assert!(e.to_string().contains("limits.decode_memory_bytes"), "{e}");
-        assert!(started.elapsed() < std::time::Duration::from_secs(30), "it did not wait for room that cannot come");
     }
 }

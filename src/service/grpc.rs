@@ -119,16 +119,22 @@ impl TrackingService for GrpcService {
                 manager.metrics().open_streams.inc();
                 let mut resumed_from = session.resumed_from;
                 let mut last_index: Option<u64> = None;
+                // Made once for the stream, not once a message: each new
+                // wait registers with its token and each dropped one leaves.
+                let drained = drain_expired.cancelled();
+                let identity = caller.identity.clone();
+                let revoked = identity.revoked();
+                tokio::pin!(drained, revoked);
                 loop {
                     let next = tokio::select! {
                         biased;
-                        _ = drain_expired.cancelled() => {
+                        _ = &mut drained => {
                             let _ = tx.send(Err(Status::unavailable("the server is shutting down"))).await;
                             break;
                         }
                         // A reload removed or changed this stream's
                         // credential: it ends, as a new call would be refused.
-                        _ = caller.identity.revoked() => {
+                        _ = &mut revoked => {
                             let _ = tx.send(Err(Status::unauthenticated("the credential of this stream was revoked"))).await;
                             break;
                         }

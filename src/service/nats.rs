@@ -180,7 +180,7 @@ pub struct BusHealth {
     last_drop_ms: AtomicU64,
     last_drop_reason: std::sync::Mutex<Option<DropReason>>,
     /// Per reason, when it was last warned about.
-    warned: std::sync::Mutex<[Option<Instant>; 4]>,
+    warned: std::sync::Mutex<[Option<Instant>; DropReason::ALL.len()]>,
 }
 
 impl BusHealth {
@@ -200,7 +200,7 @@ impl BusHealth {
         self.last_drop_ms.store(unix_ms(), Ordering::SeqCst);
         *self.last_drop_reason.lock().expect("bus health") = Some(reason);
         let mut warned = self.warned.lock().expect("bus health");
-        let slot = &mut warned[DropReason::ALL.iter().position(|r| *r == reason).unwrap_or(0)];
+        let slot = &mut warned[reason as usize];
         if slot.is_none_or(|at| at.elapsed() >= WARN_EVERY) {
             *slot = Some(Instant::now());
             tracing::warn!(reason = reason.name(), event = %what,
@@ -338,21 +338,13 @@ impl NatsPublisher {
 
     pub fn offer(&self, event: BusEvent) {
         let bytes = event.estimated_bytes();
-        let before = self.queued_bytes.fetch_add(bytes, Ordering::SeqCst);
-        if before + bytes > self.queue_bytes {
+        let within_bytes = self.queued_bytes.fetch_add(bytes, Ordering::SeqCst) + bytes <= self.queue_bytes;
+        if within_bytes && self.tx.try_send(event).is_ok() {
+            self.outstanding.fetch_add(1, Ordering::SeqCst);
+            self.metrics.nats_queue_depth.inc();
+        } else {
             self.queued_bytes.fetch_sub(bytes, Ordering::SeqCst);
             self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc();
-            return;
-        }
-        match self.tx.try_send(event) {
-            Ok(()) => {
-                self.outstanding.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                self.metrics.nats_queue_depth.inc();
-            }
-            Err(_) => {
-                self.queued_bytes.fetch_sub(bytes, Ordering::SeqCst);
-                self.metrics.nats_dropped.with_label_values(&[DropReason::QueueFull.name()]).inc();
-            }
         }
     }
 

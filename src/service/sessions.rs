@@ -267,15 +267,7 @@ impl Session {
 }
 
 fn stored_info(s: &StoredSession) -> SessionInfo {
-    let spec = s.spec.clone().unwrap_or_else(|| SessionSpec {
-        width: 0,
-        height: 0,
-        fps: 0.0,
-        preset: String::new(),
-        settings: Default::default(),
-        input: InputKind::Detections,
-        mounting: None,
-    });
+    let spec = s.spec.clone().unwrap_or_else(SessionSpec::unspecified);
     SessionInfo {
         tenant: s.key.tenant.clone(),
         session_id: s.key.id.clone(),
@@ -641,16 +633,7 @@ impl SessionManager {
         if store.stored_session(key).await?.is_none() {
             return Err(not_found(key));
         }
-        let as_stored = SessionSpec {
-            width: 0,
-            height: 0,
-            fps: 0.0,
-            preset: String::new(),
-            settings: Default::default(),
-            input: InputKind::Detections,
-            mounting: None,
-        };
-        self.attach_for(caller, key.clone(), as_stored).await.map(|(session, _)| session)
+        self.attach_for(caller, key.clone(), SessionSpec::unspecified()).await.map(|(session, _)| session)
     }
 
     /// The live session for a reader (an event stream), which does not
