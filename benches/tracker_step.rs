@@ -1,4 +1,4 @@
-//! `Tracker::step` per frame on the tracker-core issue's synthetic scene:
+//! `Tracker::step` per frame on the tracker benchmark's synthetic scene:
 //! 3840x1920, constant velocity +-3 px/frame, box noise sigma 1 px, 5 %
 //! dropped, scores uniform in [0.3, 1], 1000 frames, N = 20..1000.
 //!

@@ -5,6 +5,8 @@
 
 use std::path::PathBuf;
 
+pub use cylindtrack_core::text::{MAX_ECHO, echo, in_api_terms, serde_reason, truncate};
+
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A value failed validation at the edge.
@@ -92,6 +94,16 @@ impl Error {
     }
 }
 
+impl From<cylindtrack_core::Error> for Error {
+    fn from(e: cylindtrack_core::Error) -> Self {
+        match e {
+            cylindtrack_core::Error::InvalidInput { field, message } => Error::InvalidInput { field, message },
+            cylindtrack_core::Error::FailedPrecondition(message) => Error::FailedPrecondition(message),
+            cylindtrack_core::Error::Config(message) => Error::Config(message),
+        }
+    }
+}
+
 /// The one table from error kinds to wire codes: every front door (gRPC
 /// status, in-band frame error, HTTP status) goes through it.
 impl Error {
@@ -171,89 +183,6 @@ impl Error {
 /// The longest error message on the wire, bytes.
 pub const MAX_WIRE_MESSAGE: usize = 1024;
 
-/// The longest piece of a client's input an error message repeats, bytes.
-pub const MAX_ECHO: usize = 64;
-
-/// `text` cut at a character boundary within `max` bytes, marked when cut.
-pub fn truncate(mut text: String, max: usize) -> String {
-    if text.len() <= max {
-        return text;
-    }
-    let total = text.len();
-    let mut end = max;
-    while !text.is_char_boundary(end) {
-        end -= 1;
-    }
-    text.truncate(end);
-    text.push_str(&format!("... ({total} bytes)"));
-    text
-}
-
-/// A client's value for an error message: quoted and escaped as `{:?}`
-/// writes it, at most [`MAX_ECHO`] bytes of it, marked when cut. Only the
-/// head is formatted: the value may be megabytes.
-pub fn echo(value: &str) -> String {
-    let (mut end, mut escaped) = (0, 2);
-    for c in value.chars() {
-        escaped += c.escape_debug().len();
-        if escaped > MAX_ECHO {
-            break;
-        }
-        end += c.len_utf8();
-    }
-    let head = format!("{:?}", &value[..end]);
-    if end == value.len() { head } else { format!("{head}... ({} bytes)", value.len()) }
-}
-
-/// Why serde refused a value, without the value (the caller echoes it,
-/// bounded): "expected a number", "expected one of `iou`, `sph`".
-pub fn serde_reason(message: &str) -> String {
-    let reason = match message.find("expected ") {
-        Some(at) => &message[at..],
-        None => message,
-    };
-    truncate(in_api_terms(reason), 256)
-}
-
-/// A serde message in the API's words: JSON types, not Rust ones (`u64`
-/// is "a non-negative integer", `struct FrameJson` is "an object").
-pub fn in_api_terms(message: &str) -> String {
-    let mut out: Vec<String> = Vec::new();
-    let mut words = message.split(' ').peekable();
-    while let Some(word) = words.next() {
-        let trimmed = word.trim_end_matches([',', '.', ';', ')']);
-        let tail = &word[trimmed.len()..];
-        let replaced = match trimmed {
-            "struct" | "enum" if words.peek().is_some() => {
-                let name = words.next().unwrap_or_default();
-                let rest = &name[name.trim_end_matches([',', '.', ';', ')']).len()..];
-                out.push(format!(
-                    "{}{rest}",
-                    if trimmed == "struct" { "an object" } else { "one of the named values" }
-                ));
-                continue;
-            }
-            "u8" | "u16" | "u32" | "u64" | "u128" | "usize" => "a non-negative integer",
-            "i8" | "i16" | "i32" | "i64" | "i128" | "isize" => "an integer",
-            "f32" | "f64" => "a number",
-            "sequence" => "array",
-            "map" => "object",
-            "floating" if words.peek() == Some(&"point") => {
-                words.next();
-                out.push("number".to_string());
-                continue;
-            }
-            _ => {
-                out.push(word.to_string());
-                continue;
-            }
-        };
-        out.push(format!("{replaced}{tail}"));
-    }
-    // serde writes "a sequence" and "a map": the article follows the new word.
-    out.join(" ").replace("a array", "an array").replace("a object", "an object")
-}
-
 impl From<Error> for tonic::Status {
     fn from(e: Error) -> Self {
         tonic::Status::new(e.grpc_code(), e.wire_message())
@@ -265,29 +194,6 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn serde_messages_speak_json() {
-        assert_eq!(
-            in_api_terms("invalid type: string \"x\", expected f64 at line 1 column 9"),
-            "invalid type: string \"x\", expected a number at line 1 column 9"
-        );
-        assert_eq!(
-            in_api_terms("invalid value: integer `-1`, expected u64"),
-            "invalid value: integer `-1`, expected a non-negative integer"
-        );
-        assert_eq!(
-            in_api_terms("invalid type: floating point `1.5`, expected i64"),
-            "invalid type: number `1.5`, expected an integer"
-        );
-        assert_eq!(in_api_terms("invalid type: map, expected a sequence"), "invalid type: object, expected an array");
-        assert_eq!(in_api_terms("expected struct FrameJson"), "expected an object");
-        for rust in ["f64", "u64", "u32", "i64", "struct", "sequence"] {
-            let words =
-                in_api_terms("invalid type: map, expected struct BoxJson; expected u32, f64, i64 or a sequence");
-            assert!(!words.split([' ', ',', ';']).any(|w| w == rust), "{rust} in {words}");
-        }
-    }
 
     #[test]
     fn echoed_input_and_wire_messages_are_bounded() {

@@ -1,24 +1,25 @@
 //! CylindTrack: depth-aware cylindrical multi-object tracking for 360-degree
 //! (equirectangular) video.
 //!
-//! The tracking core (`geometry`, `motion`, `tracker`) is plain synchronous
-//! Rust with no runtime, I/O or network: a researcher can use it as a
-//! library, and a benchmark can call [`tracker::Tracker::step`] directly.
+//! This package is the service and the command line. The tracker itself
+//! (`geometry`, `motion`, `tracker`, `map`) is the `cylindtrack-core` crate,
+//! plain synchronous Rust with no runtime, I/O or network, which a robot or
+//! a Python extension links without any of this (docs/architecture.md).
 
 pub mod client;
 pub mod commands;
 pub mod detector;
 pub mod error;
 pub mod eval;
-pub mod geometry;
 pub mod io;
-pub mod map;
-pub mod motion;
 pub mod progress;
 pub mod service;
 pub mod session;
 pub mod sim;
 pub mod store;
-pub mod tracker;
 
 pub use error::{Error, Result};
+
+// The tracker lives in its own crate (crates/cylindtrack-core) so that it can
+// be used without the service; these keep its modules at their old paths.
+pub use cylindtrack_core::{geometry, map, motion, tracker};

@@ -305,7 +305,7 @@ enum BenchCommand {
         /// frame of the loadgen stream (`--scene service`).
         #[arg(long)]
         objects: usize,
-        /// `bench`: the tracker-core issue's 3840x1920 scene; `service`: the
+        /// `bench`: the tracker benchmark's 3840x1920 scene; `service`: the
         /// 2048x480 stream with depth that loadgen and `bench service` send.
         #[arg(long, default_value = "bench")]
         scene: String,

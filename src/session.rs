@@ -133,7 +133,7 @@ impl SessionSpec {
         }
         let overrides: Vec<String> = self.settings.iter().map(|(k, v)| format!("{k}={v}")).collect();
         let config = TrackerConfig::named(&self.preset)?.with_overrides(overrides.iter().map(String::as_str))?;
-        Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)
+        Ok(Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)?)
     }
 
     /// The rule of an attach: a request for an existing session must name

@@ -3,7 +3,7 @@
 //! ifzhang/ByteTrack: see `tools/bytetrack_parity.py`), on generated scenes:
 //! IDs must be equal and boxes equal to our output's two decimals.
 //!
-//! Scores of exactly 0.5 are split differently on purpose (SPEC 6: `s >=
+//! Scores of exactly 0.5 are split differently on purpose (docs/method.md §6: `s >=
 //! tau_h` is high; the original drops it), so the comparison runs with
 //! `strict_high_threshold=true`, the setting that restores the original rule.
 //!

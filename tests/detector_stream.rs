@@ -18,11 +18,11 @@ use cylindtrack::detector::{
     DetectorPool, EngineOptions, ImageFormat, ImageInput, ModelSpec, PoolMetrics, PoolSettings, SequenceStep,
     StreamState,
 };
+use cylindtrack::service::auth::Caller;
 use cylindtrack::service::auth::Identity;
 use cylindtrack::service::config::ServiceConfig;
-use cylindtrack::service::frames::{FrameInput, FramePayload};
-use cylindtrack::service::layers::Caller;
 use cylindtrack::service::proto as pb;
+use cylindtrack::service::wire::frame::{FrameInput, FramePayload};
 use cylindtrack::session::{InputKind, SessionKey, SessionSpec};
 use detector_common::{models, runtime, setup};
 use std::sync::Arc;

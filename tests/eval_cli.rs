@@ -1,5 +1,5 @@
 //! `cylindtrack eval` as a user runs it: file and directory modes, the
-//! table and the JSON, the options, and every error the issue lists
+//! table and the JSON, the options, and every error a user can cause
 //! (missing file, malformed line, duplicate (frame, id), sequence without a
 //! tracker file), each with a clear message and a non-zero exit.
 

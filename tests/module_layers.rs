@@ -1,6 +1,9 @@
-//! The layering the architecture promises, read off the sources: no import
-//! circle between the crate's top-level modules, nothing below the service
-//! imports from it, and the repository cites only documents it holds.
+//! The layering the architecture promises, read off the sources, where Cargo
+//! cannot see it: the crates under `crates/` cannot import the service
+//! because Cargo will not let them, but inside this package only the text
+//! says who uses whom. No file imports a file that imports it back (directly
+//! or through others), nothing below the service imports from it, and the
+//! repository cites only documents it holds.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -76,12 +79,291 @@ fn top_level_modules_form_no_circle() {
 #[test]
 fn nothing_below_the_service_imports_from_it() {
     let graph = imports();
-    for lower in ["session", "store", "detector", "tracker", "geometry", "motion", "eval", "sim", "io", "progress"] {
+    for lower in ["session", "store", "detector", "eval", "sim", "io", "progress"] {
         let used = graph.get(lower).unwrap_or_else(|| panic!("no module {lower}"));
         for upper in ["service", "client", "commands"] {
             assert!(!used.contains(upper), "{lower} imports {upper}: {used:?}");
         }
     }
+}
+
+/// A file's module path (`src/service/wire/json.rs` -> `service::wire::json`;
+/// `mod.rs` and `lib.rs` stand for their directory).
+fn module_of(src: &Path, file: &Path) -> Vec<String> {
+    let mut parts: Vec<String> =
+        file.strip_prefix(src).unwrap().with_extension("").iter().map(|c| c.to_string_lossy().into_owned()).collect();
+    if matches!(parts.last().map(String::as_str), Some("mod" | "lib")) {
+        parts.pop();
+    }
+    parts
+}
+
+/// The text with comments and string literals blanked out (same length,
+/// so that offsets still line up), for a scan that reads only code.
+fn code_only(text: &str) -> String {
+    let bytes = text.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        if bytes[i..].starts_with(b"//") {
+            while i < bytes.len() && bytes[i] != b'\n' {
+                out.push(b' ');
+                i += 1;
+            }
+        } else if bytes[i] == b'"' && !(i > 0 && bytes[i - 1] == b'\'') {
+            out.push(b' ');
+            i += 1;
+            while i < bytes.len() && bytes[i] != b'"' {
+                let skip = if bytes[i] == b'\\' { 2 } else { 1 };
+                for _ in 0..skip.min(bytes.len() - i) {
+                    out.push(if bytes[i] == b'\n' { b'\n' } else { b' ' });
+                    i += 1;
+                }
+            }
+            out.push(b' ');
+            i += 1;
+        } else {
+            out.push(bytes[i]);
+            i += 1;
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn is_ident(c: char) -> bool {
+    c.is_ascii_alphanumeric() || c == '_'
+}
+
+/// The paths a `use` tree names, from just after `use ` (groups expanded:
+/// `a::{b, c::d}` gives `a::b` and `a::c::d`).
+fn use_paths(text: &str, mut at: usize, prefix: &[String], out: &mut Vec<Vec<String>>) -> usize {
+    let b = text.as_bytes();
+    let mut path = prefix.to_vec();
+    loop {
+        while at < b.len() && (b[at] as char).is_whitespace() {
+            at += 1;
+        }
+        if at < b.len() && b[at] == b'{' {
+            at += 1;
+            loop {
+                while at < b.len() && ((b[at] as char).is_whitespace() || b[at] == b',') {
+                    at += 1;
+                }
+                if at >= b.len() || b[at] == b'}' {
+                    return at + 1;
+                }
+                at = use_paths(text, at, &path, out);
+            }
+        }
+        let start = at;
+        while at < b.len() && (is_ident(b[at] as char) || b[at] == b'*') {
+            at += 1;
+        }
+        if start == at {
+            return at;
+        }
+        path.push(text[start..at].to_string());
+        if text[at..].starts_with("::") {
+            at += 2;
+            continue;
+        }
+        out.push(path);
+        return at;
+    }
+}
+
+struct Sources {
+    /// Module path -> its code (comments and strings blanked).
+    code: BTreeMap<Vec<String>, String>,
+}
+
+impl Sources {
+    fn read() -> Self {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        let mut files = Vec::new();
+        rust_files(&src, &mut files);
+        let code = files
+            .iter()
+            .filter(|f| f.file_name().unwrap() != "main.rs")
+            .map(|f| (module_of(&src, f), code_only(&std::fs::read_to_string(f).unwrap())))
+            .collect();
+        Self { code }
+    }
+
+    /// What a module re-exports: name -> the path it names.
+    fn reexports(&self, module: &[String]) -> BTreeMap<String, Vec<String>> {
+        let mut found = BTreeMap::new();
+        let Some(code) = self.code.get(module) else { return found };
+        let mut rest = 0;
+        while let Some(at) = code[rest..].find("pub use ").or_else(|| code[rest..].find("pub(crate) use ")) {
+            let start = rest + at + code[rest + at..].find("use ").unwrap() + 4;
+            let mut paths = Vec::new();
+            rest = use_paths(code, start, &[], &mut paths).max(start + 1);
+            for path in paths {
+                found.insert(path.last().unwrap().clone(), path);
+            }
+        }
+        found
+    }
+
+    /// The file a path used in `module` lands in: the deepest module it
+    /// names, followed through re-exports; `None` outside this package.
+    fn resolve(&self, module: &[String], path: &[String], hops: usize) -> Option<Vec<String>> {
+        let (mut at, rest): (Vec<String>, &[String]) = match path.first().map(String::as_str) {
+            Some("crate") => (Vec::new(), &path[1..]),
+            Some("super") => {
+                let ups = path.iter().take_while(|s| *s == "super").count();
+                (module[..module.len().saturating_sub(ups)].to_vec(), &path[ups..])
+            }
+            Some("self") => (module.to_vec(), &path[1..]),
+            Some(first) if self.code.contains_key(&[module, &[first.to_string()]].concat()) => (module.to_vec(), path),
+            _ => return None,
+        };
+        for segment in rest {
+            let child = [at.as_slice(), std::slice::from_ref(segment)].concat();
+            if self.code.contains_key(&child) {
+                at = child;
+                continue;
+            }
+            if hops < 8
+                && let Some(target) = self.reexports(&at).get(segment)
+                && let Some(file) = self.resolve(&at, target, hops + 1)
+            {
+                return Some(file);
+            }
+            break;
+        }
+        Some(at)
+    }
+
+    /// File -> the files it imports (`use` trees and inline `crate::`,
+    /// `super::` paths; inline `mod` blocks such as tests count for their
+    /// file, with `super` read from inside them).
+    fn file_graph(&self) -> BTreeMap<Vec<String>, BTreeSet<Vec<String>>> {
+        let mut graph = BTreeMap::new();
+        for (module, code) in &self.code {
+            let depth = inline_module_depth(code);
+            let mut used = BTreeSet::new();
+            let mut add = |at: usize, mut path: Vec<String>| {
+                let mut inner = depth[at];
+                while inner > 0 && path.first().is_some_and(|s| s == "super") {
+                    path.remove(0);
+                    inner -= 1;
+                }
+                if path.is_empty() || (inner > 0 && path[0] != "crate") {
+                    return;
+                }
+                if let Some(file) = self.resolve(module, &path, 0)
+                    && &file != module
+                {
+                    used.insert(file);
+                }
+            };
+            for (at, _) in code.match_indices("use ") {
+                if at > 0 && is_ident(code[..at].chars().next_back().unwrap()) {
+                    continue;
+                }
+                let mut paths = Vec::new();
+                use_paths(code, at + 4, &[], &mut paths);
+                for path in paths {
+                    add(at, path);
+                }
+            }
+            for start in ["crate::", "super::"] {
+                for (at, _) in code.match_indices(start) {
+                    if at > 0 && is_ident(code[..at].chars().next_back().unwrap()) {
+                        continue;
+                    }
+                    let tail: String = code[at..].chars().take_while(|c| is_ident(*c) || *c == ':').collect();
+                    add(at, tail.split("::").filter(|s| !s.is_empty()).map(String::from).collect());
+                }
+            }
+            graph.insert(module.clone(), used);
+        }
+        graph
+    }
+}
+
+/// For each byte of a file, how many inline `mod name { ... }` blocks it is in.
+fn inline_module_depth(code: &str) -> Vec<usize> {
+    let mut depth = vec![0; code.len() + 1];
+    let b = code.as_bytes();
+    for (at, _) in code.match_indices("mod ") {
+        if at > 0 && is_ident(b[at - 1] as char) {
+            continue;
+        }
+        let name_end = at + 4 + code[at + 4..].chars().take_while(|c| is_ident(*c)).count();
+        let open = name_end + code[name_end..].chars().take_while(|c| c.is_whitespace()).count();
+        if b.get(open) != Some(&b'{') {
+            continue;
+        }
+        let (mut level, mut i) = (1, open + 1);
+        while level > 0 && i < b.len() {
+            match b[i] {
+                b'{' => level += 1,
+                b'}' => level -= 1,
+                _ => {}
+            }
+            i += 1;
+        }
+        for d in &mut depth[open + 1..i] {
+            *d += 1;
+        }
+    }
+    depth
+}
+
+#[test]
+fn no_file_imports_a_file_that_imports_it_back() {
+    let sources = Sources::read();
+    let graph = sources.file_graph();
+    let name = |m: &Vec<String>| if m.is_empty() { "lib".to_string() } else { m.join("/") };
+    // The scan sees what it must: these edges exist today.
+    let service = |f: &str| vec!["service".to_string(), f.to_string()];
+    assert!(graph[&service("frames")].contains(&service("sessions")), "{:?}", graph[&service("frames")]);
+    assert!(graph[&service("http")].contains(&vec!["service".into(), "wire".into(), "errors".into()]));
+    fn visit(
+        node: &Vec<String>,
+        graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>,
+        path: &mut Vec<Vec<String>>,
+        done: &mut BTreeSet<Vec<String>>,
+        name: &dyn Fn(&Vec<String>) -> String,
+    ) {
+        if done.contains(node) {
+            return;
+        }
+        if let Some(start) = path.iter().position(|n| n == node) {
+            let circle: Vec<String> = path[start..].iter().chain([node]).map(name).collect();
+            panic!("import circle between files: {}", circle.join(" -> "));
+        }
+        path.push(node.clone());
+        for next in graph.get(node).into_iter().flatten() {
+            visit(next, graph, path, done, name);
+        }
+        path.pop();
+        done.insert(node.clone());
+    }
+    let mut done = BTreeSet::new();
+    for node in graph.keys() {
+        visit(node, &graph, &mut Vec::new(), &mut done, &name);
+    }
+}
+
+#[test]
+fn the_file_scan_finds_a_circle_through_a_reexport() {
+    // The same scan on a made-up package: `a` re-exports `b::Thing`, and
+    // `b` uses `super::Other`, defined in `a` itself.
+    let code = |t: &str| code_only(t);
+    let sources = Sources {
+        code: BTreeMap::from([
+            (vec![], code("pub mod a;")),
+            (vec!["a".into()], code("mod b;\npub use b::Thing;\npub struct Other;")),
+            (vec!["a".into(), "b".into()], code("use super::Other; // \"crate::x\"\npub struct Thing(Other);")),
+        ]),
+    };
+    let graph = sources.file_graph();
+    assert!(graph[&vec!["a".to_string()]].contains(&vec!["a".to_string(), "b".to_string()]), "{graph:?}");
+    assert!(graph[&vec!["a".to_string(), "b".to_string()]].contains(&vec!["a".to_string()]), "{graph:?}");
 }
 
 #[test]

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Time ``cylindtrack eval`` against TrackEval on one large sequence.
 
-The issue's workload: one sequence of 1000 frames with 50 objects in every frame.
+The benchmark's workload: one sequence of 1000 frames with 50 objects in every frame.
 Ground truth is 50 targets moving at constant velocity; the tracker output is the
 ground truth with box noise, 5 % misses, two false positives a frame and an identity
 switch every few frames, so that every metric has matching work to do.

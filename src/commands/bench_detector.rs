@@ -394,9 +394,9 @@ async fn idle_memory(
     model: &std::path::Path,
     picture: &image::RgbImage,
 ) -> Result<(IdleRow, crate::service::Server)> {
+    use crate::service::auth::Caller;
     use crate::service::auth::Identity;
-    use crate::service::frames::{FrameInput, FramePayload};
-    use crate::service::layers::Caller;
+    use crate::service::wire::frame::{FrameInput, FramePayload};
     use crate::session::{InputKind, SessionKey, SessionSpec};
     let mut config =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };

@@ -56,7 +56,7 @@ pub struct Tracked<S> {
 
 impl TrackOptions {
     pub fn config(&self) -> Result<TrackerConfig> {
-        TrackerConfig::named(&self.preset)?.with_overrides(self.overrides.iter().map(String::as_str))
+        Ok(TrackerConfig::named(&self.preset)?.with_overrides(self.overrides.iter().map(String::as_str))?)
     }
 }
 

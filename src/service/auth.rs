@@ -523,6 +523,16 @@ fn parse_keys_file(text: &str) -> std::result::Result<KeysFile, String> {
     figment::Figment::from(Toml::string(text)).extract().map_err(|e| e.to_string())
 }
 
+/// Who a request runs as, and in which tenant. Handlers read it from the
+/// request's extensions and never from a request field or header.
+#[derive(Debug, Clone)]
+pub struct Caller {
+    pub identity: Arc<Identity>,
+    /// The identity's tenant; an admin's may be another, by the
+    /// `x-cylindtrack-tenant` header.
+    pub tenant: Arc<str>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -342,7 +342,7 @@ impl BodyLimits {
         let body = request.body();
         let (has_body, hint) = (!http_body::Body::is_end_stream(body), http_body::Body::size_hint(body));
         if hint.lower() > limits.max_message_bytes {
-            return super::http::ApiError::from(Error::TooLarge(format!(
+            return super::wire::errors::ApiError::from(Error::TooLarge(format!(
                 "the body declares {} bytes; limits.max_message_bytes is {}",
                 hint.lower(),
                 limits.max_message_bytes
@@ -353,11 +353,11 @@ impl BodyLimits {
         let size = if has_body { hint.upper().unwrap_or(limits.max_message_bytes) } else { 0 };
         let _room = match limits.budget.reserve(size) {
             Ok(room) => room,
-            Err(e) => return super::http::ApiError::from(e).into_response(),
+            Err(e) => return super::wire::errors::ApiError::from(e).into_response(),
         };
         match tokio::time::timeout(limits.request_timeout, next.run(request)).await {
             Ok(response) => response,
-            Err(_) => super::http::ApiError::from(Error::DeadlineExceeded(format!(
+            Err(_) => super::wire::errors::ApiError::from(Error::DeadlineExceeded(format!(
                 "the request took longer than limits.request_timeout_secs ({} s), body included",
                 limits.request_timeout.as_secs_f64()
             )))

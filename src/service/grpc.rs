@@ -1,9 +1,10 @@
 //! The gRPC front door (tonic).
 
-use super::layers::Caller;
+use super::auth::Caller;
 use super::proto::tracking_service_server::TrackingService;
 use super::proto::{self as pb, track_request};
 use super::sessions::{Session, SessionManager};
+use super::wire::errors::unreadable_request;
 use super::wire::proto as wire;
 use crate::Error;
 use crate::session::SessionKey;
@@ -55,41 +56,6 @@ impl GrpcService {
         let received = Instant::now();
         let r = manager.answer(session, caller, wire::frame_from_proto(frame), received).await?;
         Ok(wire::response_from_result(&session.key.id, &r))
-    }
-}
-
-/// tonic's status for a request it could not read (over the size limit, or
-/// not a protobuf message of the method's type), in the service's terms:
-/// RESOURCE_EXHAUSTED naming `limits.max_message_bytes`, or INVALID_ARGUMENT
-/// saying what was wrong without prost's decoder path. `None` for any other
-/// status (a client that went away).
-pub(super) fn unreadable_request(status: &Status, max_message_bytes: usize) -> Option<Status> {
-    match status.code() {
-        // The door's own refusal of a large message (`doors::MessageGate`).
-        tonic::Code::ResourceExhausted => Some(status.clone()),
-        tonic::Code::OutOfRange if status.message().contains("too large") => Some(Status::resource_exhausted(format!(
-            "a request message is larger than limits.max_message_bytes ({max_message_bytes} bytes)"
-        ))),
-        tonic::Code::Internal if status.message().starts_with("failed to decode Protobuf message") => {
-            const REASONS: &[&str] = &[
-                "invalid wire type",
-                "invalid varint",
-                "invalid tag value",
-                "invalid key value",
-                "buffer underflow",
-                "delimited length exceeded",
-                "recursion limit reached",
-                "unexpected end group tag",
-                "invalid string value",
-                "invalid enum value",
-            ];
-            let reason =
-                REASONS.iter().find(|r| status.message().contains(**r)).copied().unwrap_or("malformed message");
-            Some(Status::invalid_argument(format!(
-                "a request message is not a valid protobuf message of the method's request type ({reason})"
-            )))
-        }
-        _ => None,
     }
 }
 

@@ -4,16 +4,15 @@
 //! router's own (unknown route, wrong method, a body that does not parse)
 //! included, answers an [`ErrorBody`] through the one error table.
 
-use super::layers::{Caller, Door, RequestLayer};
+use super::auth::Caller;
+use super::layers::{Door, RequestLayer};
 use super::sessions::{DetectorState, SessionManager};
-use super::wire::json::{
-    self, CreateSessionJson, ErrorBody, FrameJson, ReadyJson, SessionJson, TrackResponseJson, TracksJson,
-};
+use super::wire::errors::{ApiError, ErrorBody};
+use super::wire::json::{self, CreateSessionJson, FrameJson, ReadyJson, SessionJson, TrackResponseJson, TracksJson};
 use crate::Error;
 use crate::detector::{ImageFormat, ImageInput};
-use crate::service::frames::{FrameInput, FramePayload};
+use crate::service::wire::frame::{FrameInput, FramePayload};
 use crate::session::SessionKey;
-use axum::extract::rejection::{BytesRejection, JsonRejection, PathRejection, QueryRejection};
 use axum::extract::{Extension, FromRequest, FromRequestParts, State};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
@@ -34,65 +33,6 @@ pub struct HttpState {
     /// True once both listeners are bound and serving.
     pub ready: Arc<AtomicBool>,
     pub auth: Arc<super::auth::Authenticator>,
-}
-
-pub struct ApiError(Error);
-
-impl From<Error> for ApiError {
-    fn from(e: Error) -> Self {
-        ApiError(e)
-    }
-}
-
-impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
-        let status = StatusCode::from_u16(self.0.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
-        (status, axum::Json(ErrorBody::from(&self.0))).into_response()
-    }
-}
-
-/// axum's rejections, in the error table's terms: the message keeps the
-/// field path or the byte where parsing stopped, in JSON's words (not
-/// Rust's types), and repeats at most a few hundred bytes of the input.
-fn body_error(status: StatusCode, text: String) -> Error {
-    // serde repeats a refused value whole, which may be megabytes: cut
-    // before the rewording, which reads every word.
-    let text = crate::error::truncate(text, 4096)
-        .replace("Failed to deserialize the JSON body into the target type: ", "")
-        .replace("Failed to parse the request body as JSON: ", "not JSON: ");
-    let text = crate::error::truncate(crate::error::in_api_terms(&text), 300);
-    match status {
-        StatusCode::UNSUPPORTED_MEDIA_TYPE => Error::UnsupportedMediaType(text),
-        StatusCode::PAYLOAD_TOO_LARGE => {
-            Error::TooLarge(format!("the body is larger than limits.max_message_bytes: {text}"))
-        }
-        _ => Error::invalid("body", text),
-    }
-}
-
-impl From<JsonRejection> for ApiError {
-    fn from(r: JsonRejection) -> Self {
-        ApiError(body_error(r.status(), r.body_text()))
-    }
-}
-
-impl From<QueryRejection> for ApiError {
-    fn from(r: QueryRejection) -> Self {
-        let text = r.body_text().replace("Failed to deserialize query string: ", "");
-        ApiError(Error::invalid("query", crate::error::truncate(crate::error::in_api_terms(&text), 300)))
-    }
-}
-
-impl From<PathRejection> for ApiError {
-    fn from(r: PathRejection) -> Self {
-        ApiError(Error::invalid("path", crate::error::truncate(crate::error::in_api_terms(&r.body_text()), 300)))
-    }
-}
-
-impl From<BytesRejection> for ApiError {
-    fn from(r: BytesRejection) -> Self {
-        ApiError(body_error(r.status(), r.body_text()))
-    }
 }
 
 /// `axum::Json` answering its rejections as [`ErrorBody`].
@@ -415,7 +355,7 @@ async fn track(
 ) -> Result<Json<TrackResponseJson>, ApiError> {
     let session = state.manager.live_or_stored(caller, &key(caller, &id)?).await?;
     let r = state.manager.answer(&session, caller, frame, received).await?;
-    Ok(Json(json::response_from_result(id, &r, None)))
+    Ok(Json(json::response_from_result(id, &r, session.report_resume_once())))
 }
 
 /// One frame of detections in, the tracks out (the gRPC `TrackFrame`).

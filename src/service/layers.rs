@@ -5,7 +5,7 @@
 //! code, latency) per gRPC method and HTTP route. A refusal is answered here,
 //! in the door's own form, through the one error table.
 
-use super::auth::{Authenticator, Exposure, Identity, Role};
+use super::auth::{Authenticator, Caller, Exposure, Identity, Role};
 use super::metrics::Metrics;
 use crate::Error;
 use bytes::Bytes;
@@ -20,16 +20,6 @@ use tower::{Layer, Service};
 use tracing::warn;
 
 type BoxError = Box<dyn std::error::Error + Send + Sync>;
-
-/// Who a request runs as, and in which tenant. Handlers read it from the
-/// request's extensions and never from a request field or header.
-#[derive(Debug, Clone)]
-pub struct Caller {
-    pub identity: Arc<Identity>,
-    /// The identity's tenant; an admin's may be another, by the
-    /// `x-cylindtrack-tenant` header.
-    pub tenant: Arc<str>,
-}
 
 /// The header an admin names another tenant with.
 pub const TENANT_HEADER: &str = "x-cylindtrack-tenant";
@@ -262,7 +252,7 @@ fn client_addr<B>(request: &Request<B>) -> Option<std::net::SocketAddr> {
 /// tonic's words; this puts it in the service's (as the Track stream does).
 fn restate_unreadable(headers: &mut HeaderMap, max_message_bytes: usize) {
     let Some(status) = tonic::Status::from_header_map(headers) else { return };
-    if let Some(restated) = super::grpc::unreadable_request(&status, max_message_bytes) {
+    if let Some(restated) = super::wire::errors::unreadable_request(&status, max_message_bytes) {
         for name in ["grpc-status", "grpc-message", "grpc-status-details-bin"] {
             headers.remove(name);
         }
@@ -293,7 +283,7 @@ fn refusal_response(door: Door, error: &Error) -> Response<Bytes> {
             r
         }
         Door::Http => {
-            let body = serde_json::to_vec(&super::wire::json::ErrorBody::from(error)).expect("error body serializes");
+            let body = serde_json::to_vec(&super::wire::errors::ErrorBody::from(error)).expect("error body serializes");
             let mut r = Response::new(Bytes::from(body));
             *r.status_mut() = http::StatusCode::from_u16(error.http_status()).unwrap_or(http::StatusCode::FORBIDDEN);
             r.headers_mut().insert(http::header::CONTENT_TYPE, http::HeaderValue::from_static("application/json"));

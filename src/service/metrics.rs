@@ -127,7 +127,7 @@ impl Metrics {
             &["reason"],
         )
         .expect("valid metric");
-        for reason in super::nats::DropReason::ALL {
+        for reason in DropReason::ALL {
             nats_dropped.with_label_values(&[reason.name()]);
         }
         registry.register(Box::new(nats_dropped.clone())).expect("unique metric");
@@ -318,5 +318,33 @@ impl Metrics {
 impl Default for Metrics {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+/// Why an event was not published to the bus: the label values of
+/// `cylindtrack_nats_dropped_total`, all present from the start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropReason {
+    /// The queue to the publisher was full (the bus down for too long).
+    QueueFull,
+    /// Over the server's `max_payload`, even with its tracks capped.
+    TooLarge,
+    /// A subject or message id over `MAX_SUBJECT_BYTES`.
+    SubjectTooLong,
+    /// The server or client refused the message itself (not the link).
+    Refused,
+}
+
+impl DropReason {
+    pub const ALL: [DropReason; 4] =
+        [DropReason::QueueFull, DropReason::TooLarge, DropReason::SubjectTooLong, DropReason::Refused];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::QueueFull => "queue_full",
+            DropReason::TooLarge => "too_large",
+            DropReason::SubjectTooLong => "subject_too_long",
+            DropReason::Refused => "refused",
+        }
     }
 }

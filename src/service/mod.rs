@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod config;
+pub mod decode_budget;
 pub mod doors;
 pub mod events;
 pub mod frames;
@@ -14,6 +15,7 @@ pub mod log_fields;
 pub mod metrics;
 pub mod nats;
 pub mod proto;
+pub mod published;
 pub mod sessions;
 pub mod tls;
 pub mod ui;

@@ -28,8 +28,9 @@
 //! server refuses outright is dropped, counted by reason and warned about
 //! at most once per `WARN_EVERY`.
 
-use super::events::{FrameEvent, SessionChange};
+pub use super::metrics::DropReason;
 use super::metrics::Metrics;
+use super::published::{FrameEvent, SessionChange};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -144,33 +145,6 @@ const WARN_EVERY: Duration = Duration::from_secs(60);
 const MAX_IN_FLIGHT_BYTES: usize = 64 << 20;
 /// What `Nats-Msg-Id`'s header line adds to a message, beside the id.
 const HEADER_OVERHEAD: usize = 64;
-
-/// Why an event was not published.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DropReason {
-    /// The queue to the publisher was full (the bus down for too long).
-    QueueFull,
-    /// Over the server's `max_payload`, even with its tracks capped.
-    TooLarge,
-    /// A subject or message id over `MAX_SUBJECT_BYTES`.
-    SubjectTooLong,
-    /// The server or client refused the message itself (not the link).
-    Refused,
-}
-
-impl DropReason {
-    pub const ALL: [DropReason; 4] =
-        [DropReason::QueueFull, DropReason::TooLarge, DropReason::SubjectTooLong, DropReason::Refused];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            DropReason::QueueFull => "queue_full",
-            DropReason::TooLarge => "too_large",
-            DropReason::SubjectTooLong => "subject_too_long",
-            DropReason::Refused => "refused",
-        }
-    }
-}
 
 /// The bus as `/readyz` reports it.
 #[derive(Default)]

@@ -2,15 +2,15 @@
 //! session id; open / attach / get / list / close / sweep. What a frame does
 //! to a session is in `frames`.
 
+use super::auth::Caller;
 use super::config::ServiceConfig;
 use super::events::{EventHub, FrameEvent, SessionEvent, SessionEvents};
-use super::layers::Caller;
 use super::metrics::Metrics;
 use crate::detector::{DetectorPool, ImageInput, StreamState};
 use crate::map::{CameraInMap, Pose};
 use crate::session::{InputKind, SessionInfo, SessionKey, SessionSpec, SessionStatus};
 use crate::store::{Checkpoint, Lease, Release, Store, StoredSession};
-use crate::tracker::Tracker;
+use crate::tracker::{StepOutput, Tracker};
 use crate::{Error, Result};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, AtomicUsize, Ordering};
@@ -145,6 +145,10 @@ pub struct Session {
     pub(super) lease: Option<Arc<Lease>>,
     /// The checkpoint frame this session was restored from.
     pub resumed_from: Option<u64>,
+    /// Whether an HTTP frame answer has told the caller `resumed_from` yet:
+    /// the first answer after a resume carries it, as the first answer of a
+    /// gRPC stream does.
+    resume_reported: AtomicBool,
     /// The identity that opened it here, for `max_sessions`.
     opened_by: Option<Arc<str>>,
     /// Held by an image frame from its order check through detection to
@@ -206,7 +210,7 @@ impl Session {
     pub(super) fn frame_event(
         &self,
         step: Arc<crate::tracker::StepOutput>,
-        timings: super::frames::Timings,
+        timings: super::wire::frame::Timings,
         pose: Option<Pose>,
         has_image: bool,
     ) -> FrameEvent {
@@ -225,9 +229,9 @@ impl Session {
     /// The session's latest frame as an event, for a new subscriber.
     pub fn latest_event(&self) -> Option<Arc<FrameEvent>> {
         let state = self.state.lock().expect("session lock");
-        let step = super::frames::last_answer(self, &state)?;
+        let step = last_answer(self, &state)?;
         let has_image = self.last_image.lock().expect("image lock").as_ref().is_some_and(|l| l.frame == step.frame);
-        let timings = super::frames::Timings { tracker_us: state.last_tracker_us, ..Default::default() };
+        let timings = super::wire::frame::Timings { tracker_us: state.last_tracker_us, ..Default::default() };
         let pose = state.camera.map(|c| c.pose);
         drop(state);
         Some(Arc::new(self.frame_event(Arc::new(step), timings, pose, has_image)))
@@ -237,7 +241,7 @@ impl Session {
     pub fn subscribe(
         &self,
         hub: &Arc<EventHub>,
-        caller: &super::layers::Caller,
+        caller: &super::auth::Caller,
     ) -> Result<(super::events::Subscription, tokio::sync::broadcast::Receiver<SessionEvent>)> {
         hub.subscribe_session(&self.events, caller)
     }
@@ -260,6 +264,12 @@ impl Session {
     }
 
     /// Counts a stream as attached until the guard drops.
+    /// The checkpoint frame to report with an HTTP frame answer: the
+    /// first answer after a resume carries it, later ones do not.
+    pub fn report_resume_once(&self) -> Option<u64> {
+        self.resumed_from.filter(|_| !self.resume_reported.swap(true, Ordering::Relaxed))
+    }
+
     pub fn attach(self: &Arc<Self>) -> StreamAttachment {
         self.streams.fetch_add(1, Ordering::SeqCst);
         StreamAttachment(self.clone())
@@ -304,7 +314,7 @@ pub struct SessionManager {
     draining: AtomicBool,
     pub(super) inflight: AtomicUsize,
     /// `limits.decode_memory_bytes`, shared by every image frame in flight.
-    pub(super) decode_budget: super::frames::DecodeBudget,
+    pub(super) decode_budget: super::decode_budget::DecodeBudget,
     pub(super) store: Option<Arc<Store>>,
     /// Held from the memory check to the insert of a claimed session: a
     /// second claim of the same session would make the first one's epoch stale.
@@ -328,7 +338,7 @@ impl SessionManager {
             sessions: RwLock::new(HashMap::new()),
             draining: AtomicBool::new(false),
             inflight: AtomicUsize::new(0),
-            decode_budget: super::frames::DecodeBudget::new(&config.limits),
+            decode_budget: super::decode_budget::DecodeBudget::new(&config.limits),
             store: None,
             attach_lock: tokio::sync::Mutex::new(()),
             detector: DetectorState::Off,
@@ -415,12 +425,7 @@ impl SessionManager {
     /// claimed from the store and restored from its latest checkpoint. A
     /// spec that cannot make a session is refused before anything is
     /// written; it may still attach to a stored session (width 0: "whatever
-    /// it has").
-    pub async fn attach(&self, key: SessionKey, spec: SessionSpec) -> Result<(Arc<Session>, bool)> {
-        self.attach_by(None, key, spec).await.map(|(s, attached, _)| (s, attached))
-    }
-
-    /// [`Self::attach`] on behalf of a caller: its `max_sessions` holds, and
+    /// it has"). On behalf of a caller: its `max_sessions` holds, and
     /// the audit trail gets a line with its identity and tenant.
     pub async fn attach_for(
         &self,
@@ -602,6 +607,7 @@ impl SessionManager {
             last_input: AtomicU8::new(0),
             lease,
             resumed_from,
+            resume_reported: AtomicBool::new(false),
             opened_by,
             frame_gate: tokio::sync::Mutex::new(()),
             events: SessionEvents::default(),
@@ -828,4 +834,14 @@ impl SessionManager {
 
 fn not_found(key: &SessionKey) -> Error {
     Error::NotFound(format!("no session {:?}", key.id))
+}
+
+/// The session's last answer, rebuilt from the tracker and the camera's
+/// place at that frame (an idle session holds no copy of it).
+pub(super) fn last_answer(session: &Session, state: &SessionState) -> Option<StepOutput> {
+    let mut step = state.tracker.last_output()?;
+    if let Some(camera) = &state.camera {
+        camera.place_all(&mut step, session.spec.fps);
+    }
+    Some(step)
 }

@@ -24,7 +24,7 @@ pub fn router<S: Clone + Send + Sync + 'static>() -> axum::Router<S> {
                 "app.js" => asset("text/javascript; charset=utf-8", SCRIPT),
                 "app.css" => asset("text/css; charset=utf-8", STYLE),
                 "" | "index.html" => asset("text/html; charset=utf-8", INDEX),
-                other => super::http::ApiError::from(crate::Error::NotFound(format!(
+                other => super::wire::errors::ApiError::from(crate::Error::NotFound(format!(
                     "no asset /ui/{}; the page is at /ui",
                     crate::error::echo(other)
                 )))

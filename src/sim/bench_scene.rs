@@ -1,4 +1,4 @@
-//! The benchmark scene of the tracker-core issue: a 3840x1920 panorama with
+//! The tracker benchmark's scene (docs/benchmarks.md): a 3840x1920 panorama with
 //! N objects moving at constant velocity (up to 3 px/frame per axis), box
 //! noise sigma 1 px, 5 % of detections dropped, scores uniform in [0.3, 1].
 //! Objects wrap around the seam horizontally and bounce vertically.

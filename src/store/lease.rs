@@ -1,7 +1,9 @@
 //! Leases: a replica's claim on a session (an epoch that fences every later
 //! write), its renewal, its release, and closing or purging a session's rows.
 
-use super::{Backend, Checkpoint, Store, db_err, now_ms};
+use super::checkpoint::Checkpoint;
+use super::claims::{Claim, Lease};
+use super::db::{Backend, Store, db_err, now_ms};
 use crate::session::{SessionKey, SessionSpec};
 use crate::{Error, Result};
 use sqlx::any::AnyRow;
@@ -11,36 +13,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Weak};
 use std::time::Duration;
 use tracing::{debug, warn};
-
-/// A replica's claim on one session. `lost` flips when a write or a lease
-/// check finds that another replica holds the session now.
-#[derive(Debug)]
-pub struct Lease {
-    pub key: SessionKey,
-    pub epoch: i64,
-    lost: AtomicBool,
-}
-
-impl Lease {
-    pub fn is_lost(&self) -> bool {
-        self.lost.load(Ordering::SeqCst)
-    }
-}
-
-/// The outcome of claiming a session.
-pub struct Claim {
-    pub lease: Arc<Lease>,
-    /// The latest checkpoint's frame and contents, when there is one.
-    pub restored: Option<(u64, Checkpoint)>,
-    /// The spec stored with the session (the request's, for a new session).
-    pub spec: SessionSpec,
-    /// The replica that held the session before (its lease had run out, or
-    /// with SQLite its process was gone), when the claim took it over.
-    pub taken_from: Option<String>,
-    /// When the session was first created (Unix ms); now for a new or
-    /// reopened one.
-    pub created_ms: i64,
-}
 
 impl Store {
     /// Claims the session for this replica (creating its row if new) and
@@ -243,7 +215,7 @@ impl Store {
     }
 
     /// Releases a lease with nothing to checkpoint (a session with no frames).
-    pub async fn release_now(&self, lease: &Lease, release: super::Release) -> Result<()> {
+    pub async fn release_now(&self, lease: &Lease, release: super::queue::Release) -> Result<()> {
         let mut tx = self.begin_write("release").await?;
         self.release_in(&mut tx, lease, release).await?;
         tx.commit().await.map_err(db_err("release"))
@@ -253,9 +225,9 @@ impl Store {
         &self,
         tx: &mut sqlx::Transaction<'_, sqlx::Any>,
         lease: &Lease,
-        release: super::Release,
+        release: super::queue::Release,
     ) -> Result<()> {
-        let closed = (release == super::Release::Closed).then(now_ms);
+        let closed = (release == super::queue::Release::Closed).then(now_ms);
         sqlx::query(
             "UPDATE sessions SET owner = '', lease_until_ms = 0, closed_ms = COALESCE($5, closed_ms)
              WHERE tenant = $1 AND session_id = $2 AND owner = $3 AND epoch = $4",

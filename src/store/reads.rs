@@ -1,6 +1,7 @@
 //! Reads: stored track history and the sessions the store holds.
 
-use super::{Store, db_err, frame_i64, history, now_ms};
+use super::db::{Store, db_err, frame_i64, now_ms};
+use super::history;
 use crate::Result;
 use crate::session::{SessionKey, SessionSpec};
 use sqlx::Row;

@@ -2,75 +2,21 @@
 //! checkpoints without waiting; one task commits them in batches, fenced by
 //! the sessions' leases, and enforces the history retention settings.
 
-use super::{Backend, Lease, Store, db_err, frame_i64, history, now_ms};
+use super::claims::Lease;
+use super::db::{Backend, Store, db_err, frame_i64, now_ms};
+use super::history;
+use super::queue::{CheckpointItem, HistoryItem, Queue, Release};
 use crate::session::SessionKey;
 use crate::tracker::StepOutput;
 use crate::{Error, Result};
 use sqlx::{AssertSqlSafe, Row};
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::HashSet;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 use tracing::{info, warn};
 
-use super::HistoryMode;
-
-struct HistoryItem {
-    lease: Arc<Lease>,
-    frame: i64,
-    step: Arc<StepOutput>,
-    seq: u64,
-}
-
-struct CheckpointItem {
-    lease: Arc<Lease>,
-    frame: i64,
-    /// Frames the session has tracked since it was created (its listing's
-    /// `frames` while it is only stored).
-    frames: i64,
-    reason: &'static str,
-    /// `None`: nothing to checkpoint (no frame yet), only the release.
-    state: Option<String>,
-    /// Release the lease after writing (eviction, close, drain).
-    release: Option<Release>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Release {
-    Evicted,
-    Closed,
-    Drained,
-}
-
-#[derive(Default)]
-pub(super) struct Queue {
-    history: VecDeque<HistoryItem>,
-    checkpoints: HashMap<SessionKey, CheckpointItem>,
-    /// History frames the writer has taken but not yet committed; they count
-    /// against the bound like queued ones.
-    inflight: usize,
-    /// Sessions whose checkpoint the writer has taken but not yet committed:
-    /// until it lands, a claim would read the one before it, and a shutdown
-    /// would lose it.
-    checkpoints_inflight: HashSet<SessionKey>,
-}
-
-impl Queue {
-    pub(super) fn depth(&self) -> usize {
-        self.history.len() + self.inflight + self.checkpoints.len()
-    }
-
-    fn is_empty(&self) -> bool {
-        self.history.is_empty()
-            && self.checkpoints.is_empty()
-            && self.inflight == 0
-            && self.checkpoints_inflight.is_empty()
-    }
-
-    fn checkpoint_pending(&self, key: &SessionKey) -> bool {
-        self.checkpoints.contains_key(key) || self.checkpoints_inflight.contains(key)
-    }
-}
+use super::config::HistoryMode;
 
 /// How often the writer applies the retention settings.
 const RETENTION_EVERY: Duration = Duration::from_secs(5);
@@ -144,7 +90,7 @@ impl Store {
         }
     }
 
-    /// Queues a checkpoint (`state` from [`super::Checkpoint::encode`]; `None`
+    /// Queues a checkpoint (`state` from [`super::checkpoint::Checkpoint::encode`]; `None`
     /// with `frame` 0 for a session without frames) and, with `release`, gives
     /// the lease up after it is written. A newer checkpoint of the same
     /// session replaces an unwritten one.

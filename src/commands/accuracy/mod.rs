@@ -277,7 +277,8 @@ fn find<'a>(results: &'a [RowResult], name: &str) -> Option<&'a RowResult> {
     results.iter().find(|r| r.row.name == name)
 }
 
-/// A check of what the issue says the simulator must show.
+/// A claim the accuracy table makes about the simulator (docs/accuracy.md),
+/// checked on a run.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Criterion {
     pub claim: String,
@@ -285,7 +286,7 @@ pub struct Criterion {
     pub holds: bool,
 }
 
-/// The issue's claims, checked on these results (rows missing from a
+/// The accuracy table's claims, checked on these results (rows missing from a
 /// partial run are skipped).
 pub fn criteria(results: &[RowResult]) -> Vec<Criterion> {
     let mut out = Vec::new();

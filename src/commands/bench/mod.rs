@@ -289,9 +289,9 @@ pub(crate) fn rss_bytes() -> Result<u64> {
 /// resident memory they take.
 pub fn memory(sessions: usize, tracks: usize) -> Result<MemoryReport> {
     use crate::geometry::BBox;
-    use crate::service::frames::{FrameInput, FramePayload};
     use crate::service::metrics::Metrics;
     use crate::service::sessions::SessionManager;
+    use crate::service::wire::frame::{FrameInput, FramePayload};
     use crate::session::{InputKind, SessionKey, SessionSpec};
     use crate::tracker::Detection;
     let mut config = ServiceConfig::default();

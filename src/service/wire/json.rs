@@ -1,9 +1,8 @@
 //! The JSON API's types and their conversions, under the proto's names.
 
-use crate::Error;
+use super::frame::{FrameInput, FramePayload, FrameResult};
 use crate::geometry::BBox;
 use crate::map::{MapMotion, Mounting, Pose};
-use crate::service::frames::{FrameInput, FramePayload, FrameResult};
 use crate::session::{InputKind, SessionInfo, SessionSpec};
 use crate::store::history::HistoryFrame;
 use crate::tracker::{Detection, TrackOutput, TrackState};
@@ -11,17 +10,30 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use utoipa::ToSchema;
 
-/// An error body: the gRPC code name and a message naming the field.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct ErrorBody {
-    pub code: String,
-    pub message: String,
+/// The robot's pose in the map frame (`map::Pose` on the wire): metres,
+/// and radians counter-clockwise from the map's `+x`. The tracker's crate
+/// knows nothing of OpenAPI, so the document describes the type here; a
+/// test holds the two to the same fields.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct PoseJson {
+    x: f64,
+    y: f64,
+    yaw: f64,
 }
 
-impl From<&Error> for ErrorBody {
-    fn from(e: &Error) -> Self {
-        Self { code: e.code_name().to_string(), message: e.wire_message() }
-    }
+/// Where the camera sits on the robot (`map::Mounting` on the wire): the
+/// yaw of the image centre from the robot's forward axis and the camera's
+/// position in the body frame; each absent field is 0.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct MountingJson {
+    #[schema(default = 0.0)]
+    yaw: f64,
+    #[schema(default = 0.0)]
+    x: f64,
+    #[schema(default = 0.0)]
+    y: f64,
 }
 
 /// A box in pixels: left and top edges, width and height.
@@ -53,8 +65,10 @@ pub struct SessionJson {
     pub created_unix: f64,
     pub idle_seconds: f64,
     pub resumed_from_frame: Option<u64>,
+    #[schema(value_type = Option<MountingJson>)]
     pub mounting: Option<Mounting>,
     /// The robot's pose at the last frame, when it had one.
+    #[schema(value_type = Option<PoseJson>)]
     pub pose: Option<Pose>,
     /// Frames per second over the last few seconds.
     pub frame_rate: f64,
@@ -116,6 +130,7 @@ pub struct CreateSessionJson {
     pub input: InputKind,
     /// Where the camera sits on the robot (map-frame positions).
     #[serde(default)]
+    #[schema(value_type = Option<MountingJson>)]
     pub mounting: Option<Mounting>,
 }
 
@@ -174,6 +189,7 @@ pub struct FrameJson {
     /// The robot's pose in the map frame; an explicit `ego_yaw` wins over
     /// the one two poses give.
     #[serde(default)]
+    #[schema(value_type = Option<PoseJson>)]
     pub pose: Option<Pose>,
 }
 
@@ -260,7 +276,7 @@ impl From<&TrackOutput> for TrackJson {
 }
 
 /// The gRPC `Timings`, microseconds.
-pub use crate::service::frames::Timings as TimingsJson;
+pub use super::frame::Timings as TimingsJson;
 
 /// The gRPC `TrackResponse` (errors are the HTTP status with an [`ErrorBody`]).
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -273,6 +289,7 @@ pub struct TrackResponseJson {
     pub replayed: bool,
     pub resumed_from_frame: Option<u64>,
     /// The frame's pose, as sent.
+    #[schema(value_type = Option<PoseJson>)]
     pub pose: Option<Pose>,
 }
 
@@ -290,6 +307,7 @@ pub struct FrameEventJson<'a> {
     pub tracks_total: Option<usize>,
     pub removed: &'a [u64],
     pub timings: TimingsJson,
+    #[schema(value_type = Option<PoseJson>)]
     pub pose: Option<Pose>,
     pub has_image: bool,
     pub width: u32,
@@ -326,4 +344,37 @@ pub struct ReadyJson {
     /// history is buffered (then dropped and counted).
     pub degraded: bool,
     pub components: BTreeMap<String, String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The property names an OpenAPI schema documents.
+    fn documented_fields(schema: utoipa::openapi::RefOr<utoipa::openapi::schema::Schema>) -> Vec<String> {
+        let value = serde_json::to_value(schema).unwrap();
+        let mut names: Vec<String> = value["properties"].as_object().unwrap().keys().cloned().collect();
+        names.sort();
+        names
+    }
+
+    fn serialized_fields(value: impl Serialize) -> Vec<String> {
+        let mut names: Vec<String> =
+            serde_json::to_value(value).unwrap().as_object().unwrap().keys().cloned().collect();
+        names.sort();
+        names
+    }
+
+    #[test]
+    fn the_documented_pose_and_mounting_are_the_served_ones() {
+        let pose = Pose { x: 1.0, y: 2.0, yaw: 0.5 };
+        assert_eq!(documented_fields(<PoseJson as utoipa::PartialSchema>::schema()), serialized_fields(pose));
+        assert_eq!(
+            documented_fields(<MountingJson as utoipa::PartialSchema>::schema()),
+            serialized_fields(Mounting::default())
+        );
+        // Each mounting field may be left out, as the schema's defaults say.
+        let empty: Mounting = serde_json::from_str("{}").unwrap();
+        assert_eq!(empty, Mounting::default());
+    }
 }

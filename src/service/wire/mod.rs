@@ -3,5 +3,7 @@
 //! format; handlers only call them. Both formats use one vocabulary, the
 //! proto's field names.
 
+pub mod errors;
+pub mod frame;
 pub mod json;
 pub mod proto;

@@ -1,8 +1,8 @@
 //! Conversions between the gRPC types (`service::proto`) and the service's.
 
+use super::frame::{FrameInput, FramePayload, FrameResult};
 use crate::detector::{ImageFormat, ImageInput};
 use crate::geometry::BBox;
-use crate::service::frames::{FrameInput, FramePayload, FrameResult};
 use crate::service::proto as pb;
 use crate::session::{InputKind, SessionInfo, SessionSpec, SessionStatus};
 use crate::store::history::HistoryFrame;

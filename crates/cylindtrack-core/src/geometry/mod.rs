@@ -10,7 +10,6 @@ mod overlap;
 
 pub use overlap::{Footprint, Overlap, OverlapMeasure};
 
-use serde::{Deserialize, Serialize};
 use std::f64::consts::{PI, TAU};
 
 /// Maps any angle difference into `[-pi, pi)`.
@@ -37,9 +36,12 @@ pub fn lift(observed: f64, predicted: f64) -> f64 {
 }
 
 /// Size of one ERP frame in pixels. Validated at construction.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct ErpFrame {
+    /// Frame width `W`, pixels: one full turn of longitude, in `(0, MAX_FRAME_SIDE]`.
     pub width: f64,
+    /// Frame height `H`, pixels, in `(0, MAX_FRAME_SIDE]`.
     pub height: f64,
 }
 
@@ -48,6 +50,8 @@ pub struct ErpFrame {
 pub const MAX_FRAME_SIDE: f64 = 65_536.0;
 
 impl ErpFrame {
+    /// A frame of `width x height` pixels; each side must be finite and in
+    /// `(0, MAX_FRAME_SIDE]`, the error names the side that is not.
     pub fn new(width: f64, height: f64) -> Result<Self, crate::Error> {
         for (name, v) in [("width", width), ("height", height)] {
             if !(v.is_finite() && v > 0.0 && v <= MAX_FRAME_SIDE) {
@@ -85,24 +89,32 @@ impl ErpFrame {
 
 /// An axis-aligned box `(x, y, w, h)` in pixels, `x, y` the top-left corner.
 /// `x < 0` or `x + w > W` mean the box straddles the seam.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct BBox {
+    /// Left edge, pixels; negative when the box straddles the seam.
     pub x: f64,
+    /// Top edge, pixels.
     pub y: f64,
+    /// Width, pixels (`0 < w <= W` for a detection).
     pub w: f64,
+    /// Height, pixels.
     pub h: f64,
 }
 
 impl BBox {
+    /// A box from its top-left corner and size, in pixels; not validated.
     pub const fn new(x: f64, y: f64, w: f64, h: f64) -> Self {
         Self { x, y, w, h }
     }
 
+    /// Horizontal centre `x + w / 2`, pixels; not reduced to `[0, W)`.
     #[inline]
     pub fn x_center(&self) -> f64 {
         self.x + 0.5 * self.w
     }
 
+    /// Vertical centre `y_c = y + h / 2`, pixels.
     #[inline]
     pub fn y_center(&self) -> f64 {
         self.y + 0.5 * self.h
@@ -139,11 +151,16 @@ impl BBox {
 }
 
 /// A box as a longitude interval and a pixel-vertical interval (docs/method.md §1).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct AngularBox {
+    /// Longitude of the box centre, radians; not wrapped (see [`ErpFrame::theta_of_x`]).
     pub theta: f64,
+    /// Vertical centre `y_c`, pixels.
     pub y_center: f64,
+    /// Angular width `dtheta = 2 pi w / W`, radians.
     pub dtheta: f64,
+    /// Height, pixels.
     pub h: f64,
 }
 

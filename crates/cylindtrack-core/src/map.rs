@@ -16,7 +16,6 @@
 use crate::geometry::wrap;
 use crate::tracker::{StepOutput, TrackOutput};
 use crate::{Error, Result};
-use serde::{Deserialize, Serialize};
 
 /// Largest map coordinate taken, metres: a planet's worth, and far inside
 /// where f64 positions lose centimetres.
@@ -28,11 +27,13 @@ pub const MAX_MOUNTING_OFFSET: f64 = 1e3;
 pub const MAX_YAW: f64 = 1e6;
 
 /// The robot's pose in the map frame at one frame.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct Pose {
     /// Metres.
     pub x: f64,
+    /// Metres, the map frame's `y` (to the left of `+x`).
     pub y: f64,
     /// Radians, counter-clockwise from the map's `+x`.
     pub yaw: f64,
@@ -41,14 +42,19 @@ pub struct Pose {
 /// Where the camera sits on the robot: the yaw of the image centre
 /// (`theta = 0`) from the robot's forward axis, counter-clockwise, and its
 /// position in the body frame (`x` forward, `y` left).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct Mounting {
-    #[serde(default)]
+    /// Yaw of the image centre (`theta = 0`) from the robot's forward axis,
+    /// counter-clockwise, radians; 0 when left out.
+    #[cfg_attr(feature = "serde", serde(default))]
     pub yaw: f64,
-    #[serde(default)]
+    /// Camera position forward of the robot's origin, metres; 0 when left out.
+    #[cfg_attr(feature = "serde", serde(default))]
     pub x: f64,
-    #[serde(default)]
+    /// Camera position to the left of the robot's origin, metres; 0 when left out.
+    #[cfg_attr(feature = "serde", serde(default))]
     pub y: f64,
 }
 
@@ -80,6 +86,8 @@ impl std::fmt::Display for Mounting {
 }
 
 impl Mounting {
+    /// Checks a mounting a session carries (yaw within [`MAX_YAW`], offsets
+    /// within [`MAX_MOUNTING_OFFSET`]); `field` names it in the message.
     pub fn validate(&self, field: &str) -> Result<()> {
         finite_within(&format!("{field}.yaw"), self.yaw, MAX_YAW)?;
         finite_within(&format!("{field}.x"), self.x, MAX_MOUNTING_OFFSET)?;
@@ -89,16 +97,23 @@ impl Mounting {
 
 /// The camera in the map at one frame: its position, the map direction of
 /// `theta = 0`, and its own velocity (from the previous pose).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct CameraInMap {
+    /// Index of the frame this is the camera at.
     pub frame: u64,
+    /// The robot's pose at that frame.
     pub pose: Pose,
+    /// Camera position in the map frame, metres: the pose's position plus the
+    /// mounting offset turned by the pose's yaw (docs/method.md §12).
     pub x: f64,
+    /// Camera position's map `y`, metres.
     pub y: f64,
     /// Map yaw of the image centre, radians.
     pub heading: f64,
     /// Metres per second; zero on the first pose and after a frame without one.
     pub vx: f64,
+    /// Map `y` component of the camera's velocity, metres per second.
     pub vy: f64,
 }
 

@@ -18,9 +18,10 @@
 
 use nalgebra::{Matrix2, Matrix4, SMatrix, SVector, Vector2, Vector4};
 
-use serde::{Deserialize, Serialize};
-
+/// An 8-D vector: the box filter's state `(x, y, a, h, x', y', a', h')`
+/// (docs/method.md §3).
 pub type Vector8 = SVector<f64, 8>;
+/// An 8x8 matrix: the box filter's full covariance.
 pub type Matrix8 = SMatrix<f64, 8, 8>;
 
 /// Smallest innovation variance the filters divide by. Zero noise scales are
@@ -37,9 +38,12 @@ fn gap_noise_weights(k: f64) -> (f64, f64) {
 
 /// Noise weights of ByteTrack's Kalman filter (`1/20`, `1/160`), the
 /// cylindrical conversion factor and the paper's noise scale knobs.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct BoxKalman {
+    /// `sigma_p = 1/20`: position standard deviations per pixel of box height.
     pub std_weight_position: f64,
+    /// `sigma_v = 1/160`: velocity standard deviations per pixel of box height.
     pub std_weight_velocity: f64,
     /// Multiplies the horizontal rows: 1 for pixels, `2 pi / W` for radians.
     pub horizontal_scale: f64,
@@ -55,9 +59,14 @@ pub struct BoxKalman {
 /// other entry is exactly zero for the whole life of a track (see
 /// [`BoxKalman::predict`]). Row `i` holds `(P[i][i], P[i][i+4], P[i+4][i+4])`;
 /// 96 bytes instead of 512 keeps an idle session with 50 tracks small.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct MotionState {
+    /// `(x, y, a, h, x', y', a', h')`: horizontal coordinate (unwrapped longitude
+    /// in radians, or box centre in pixels for a planar filter), vertical centre
+    /// in pixels, aspect `w / h`, height in pixels, and their velocities per frame.
     pub mean: Vector8,
+    /// The non-zero covariance entries; row `i` is `(P[i][i], P[i][i+4], P[i+4][i+4])`.
     pub covariance_blocks: SMatrix<f64, 4, 3>,
 }
 
@@ -77,6 +86,9 @@ impl MotionState {
 }
 
 impl BoxKalman {
+    /// A filter with ByteTrack's weights; `horizontal_scale` is 1 (planar) or
+    /// `2 pi / W` (cylindrical), `q_scale` and `r_scale` multiply Q and R
+    /// (`motion_q_scale`, `motion_r_scale`; docs/method.md §3).
     pub fn new(horizontal_scale: f64, q_scale: f64, r_scale: f64) -> Self {
         Self { std_weight_position: 1.0 / 20.0, std_weight_velocity: 1.0 / 160.0, horizontal_scale, q_scale, r_scale }
     }
@@ -160,9 +172,12 @@ impl BoxKalman {
 }
 
 /// The DTM filter: weights `10/20` and `10/160` with floors (docs/method.md §4).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct DepthKalman {
+    /// `sigma_p = 10/20 = 0.5`: depth standard deviations per unit of depth.
     pub std_weight_position: f64,
+    /// `sigma_v = 10/160 = 0.0625`: depth-velocity standard deviations per unit of depth.
     pub std_weight_velocity: f64,
     /// `depth_q_scale`: multiplies Q_d.
     pub q_scale: f64,
@@ -171,13 +186,17 @@ pub struct DepthKalman {
 }
 
 /// `(d_bar, d_bar')` and its covariance, stored as `(P00, P01, P11)`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct DepthState {
+    /// `(d_bar, d_bar')`: filtered depth in the detector's unit, and its change per frame.
     pub mean: Vector2<f64>,
+    /// Upper triangle of the covariance, `(P00, P01, P11)`.
     pub covariance_upper: nalgebra::Vector3<f64>,
 }
 
 impl DepthState {
+    /// The full 2x2 covariance.
     pub fn covariance(&self) -> Matrix2<f64> {
         let c = &self.covariance_upper;
         Matrix2::new(c[0], c[1], c[1], c[2])
@@ -192,22 +211,29 @@ impl DepthState {
         self.mean[0]
     }
 
+    /// `d_bar'`, the filtered depth's change per frame.
     pub fn velocity(&self) -> f64 {
         self.mean[1]
     }
 }
 
 impl DepthKalman {
+    /// A DTM filter with the weights `0.5` and `0.0625`; `q_scale` and `r_scale`
+    /// multiply Q_d and R_d (`depth_q_scale`, `depth_r_scale`; docs/method.md §4).
     pub fn new(q_scale: f64, r_scale: f64) -> Self {
         Self { std_weight_position: 10.0 / 20.0, std_weight_velocity: 10.0 / 160.0, q_scale, r_scale }
     }
 
+    /// A new state at a track's first observed depth, with zero velocity and the
+    /// initial covariance of docs/method.md §4.
     pub fn initiate(&self, depth: f64) -> DepthState {
         let sp = (2.0 * self.std_weight_position * depth.abs()).max(1e-2);
         let sv = (10.0 * self.std_weight_velocity * depth.abs()).max(1e-5);
         DepthState { mean: Vector2::new(depth, 0.0), covariance_upper: nalgebra::Vector3::new(sp * sp, 0.0, sv * sv) }
     }
 
+    /// Predicts `frames` frames ahead (`frames >= 1`), with the process noise of
+    /// that many single steps in closed form, as [`BoxKalman::predict`].
     pub fn predict(&self, state: &mut DepthState, frames: u64) {
         let dt = frames.max(1) as f64;
         let d = state.mean[0].abs();
@@ -232,6 +258,8 @@ impl DepthKalman {
         (self.std_weight_position * depth.abs()).max(1e-2).powi(2) * self.r_scale
     }
 
+    /// Corrects the state with an observed depth; the measurement noise is taken
+    /// at that depth.
     pub fn update(&self, state: &mut DepthState, depth: f64) {
         let r = self.measurement_variance(depth);
         let p = state.covariance();

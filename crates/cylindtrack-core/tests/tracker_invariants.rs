@@ -6,8 +6,8 @@
 //! or an infinity anywhere in the state fails the round trip through JSON,
 //! which writes them as `null` and refuses to read `null` back as a number.
 
-use cylindtrack::geometry::{BBox, ErpFrame};
-use cylindtrack::tracker::{
+use cylindtrack_core::geometry::{BBox, ErpFrame};
+use cylindtrack_core::tracker::{
     Detection, MAX_DEPTH, MAX_EGO_YAW, MAX_EMBEDDING_VALUE, MAX_FRAME_INDEX, MIN_BOX_SIDE, Preset, Tracker,
     TrackerConfig,
 };

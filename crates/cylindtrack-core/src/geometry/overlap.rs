@@ -7,15 +7,17 @@
 //! footprints is then the same formula for every measure.
 
 use super::{BBox, ErpFrame};
-use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, TAU};
 
 /// Guards the division in the periodic measures (the paper's epsilon).
 /// Planar `img` IoU is computed without it, as ByteTrack and TrackEval do.
 const IOU_EPS: f64 = 1e-12;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+/// The overlap measure of the association cost: the `overlap` setting, the
+/// paper's `G` axis (docs/method.md §1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum Overlap {
     /// Planar IoU on `(x, y, w, h)`.
     Img,
@@ -29,6 +31,8 @@ pub enum Overlap {
 }
 
 impl Overlap {
+    /// True for the measures whose horizontal extent is an arc on the circle
+    /// (every one but `img`).
     pub fn is_periodic(self) -> bool {
         !matches!(self, Overlap::Img)
     }
@@ -36,10 +40,14 @@ impl Overlap {
 
 /// An overlap measure bound to a frame. `plus_one_pixel` reproduces the
 /// ByteTrack/cython_bbox convention (`w + 1`, `h + 1`) for `img`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct OverlapMeasure {
+    /// Which of the four measures.
     pub kind: Overlap,
+    /// Adds one pixel to widths and heights; only ever set for `img`.
     pub plus_one_pixel: bool,
+    /// The frame: its width closes the circle, its height sets the latitudes.
     pub frame: ErpFrame,
 }
 
@@ -69,6 +77,8 @@ impl Footprint {
         (self.v_lo, self.v_hi)
     }
 
+    /// Half the horizontal extent, in the horizontal unit: half the width in
+    /// pixels (planar) or half the angular width in radians (periodic).
     #[inline]
     pub fn horizontal_half_extent(&self, periodic: bool) -> f64 {
         if periodic { self.h_b } else { 0.5 * (self.h_b - self.h_a) }
@@ -76,10 +86,13 @@ impl Footprint {
 }
 
 impl OverlapMeasure {
+    /// Binds a measure to a frame; `plus_one_pixel` is dropped for every measure
+    /// but `img`.
     pub fn new(kind: Overlap, plus_one_pixel: bool, frame: ErpFrame) -> Self {
         Self { kind, plus_one_pixel: plus_one_pixel && kind == Overlap::Img, frame }
     }
 
+    /// Reduces a box to its footprint under this measure.
     pub fn footprint(&self, b: &BBox) -> Footprint {
         let one = if self.plus_one_pixel { 1.0 } else { 0.0 };
         match self.kind {
@@ -139,6 +152,7 @@ impl OverlapMeasure {
         }
     }
 
+    /// IoU of two boxes under this measure, in `[0, 1]`.
     pub fn iou(&self, a: &BBox, b: &BBox) -> f64 {
         self.iou_of(&self.footprint(a), &self.footprint(b))
     }

@@ -1,9 +1,9 @@
 //! Whole-tracker behaviour: the seam, the equivalence with the planar filter
 //! away from it, ByteTrack's lifecycle rules, snapshots and bad input.
 
-use cylindtrack::Error;
-use cylindtrack::geometry::{BBox, ErpFrame, Overlap};
-use cylindtrack::tracker::{Detection, MotionModel, Preset, StepOutput, Tracker, TrackerConfig};
+use cylindtrack_core::Error;
+use cylindtrack_core::geometry::{BBox, ErpFrame, Overlap};
+use cylindtrack_core::tracker::{Detection, MotionModel, Preset, StepOutput, Tracker, TrackerConfig};
 use proptest::prelude::*;
 
 const W: f64 = 2048.0;
@@ -168,7 +168,7 @@ fn score_split_and_new_track_threshold() {
     let out = t.step(2, &[det(701.0, 100.0, 40.0, 80.0, 0.3)], None).unwrap();
     assert_eq!(out.tracks.len(), 1);
     assert_eq!(out.tracks[0].score, 0.3);
-    // s == tau_h is high here (SPEC 6), but dropped under the original rule.
+    // s == tau_h is high here (docs/method.md §6), but dropped under the original rule.
     let mut strict = tracker(TrackerConfig { strict_high_threshold: true, ..Preset::Bytetrack.config() });
     strict.step(1, &[det(100.0, 100.0, 40.0, 80.0, 0.9)], None).unwrap();
     let out = strict.step(2, &[det(300.0, 100.0, 40.0, 80.0, 0.5)], None).unwrap();

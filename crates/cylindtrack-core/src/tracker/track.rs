@@ -3,28 +3,36 @@
 use crate::geometry::{BBox, ErpFrame};
 use crate::motion::{DepthState, MotionState};
 use crate::{Error, Result};
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thin_vec::ThinVec;
 
 /// One detection `O = (box, s, d?, class?, e?)` (docs/method.md §2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Detection {
+    /// Box in pixels (docs/method.md §1); may straddle the seam.
     pub bbox: BBox,
+    /// Detector confidence, in `[0, 1]`.
     pub score: f64,
     /// On the detector's own scale.
-    #[serde(default)]
+    #[cfg_attr(feature = "serde", serde(default))]
     pub depth: Option<f64>,
-    #[serde(default)]
+    /// Detector class id; `i64::MIN` is reserved.
+    #[cfg_attr(feature = "serde", serde(default))]
     pub class: Option<i64>,
-    #[serde(default)]
+    /// Appearance embedding, used when `lambda_a > 0`; every embedding of a
+    /// stream must have the same length, and unit length makes the cost a cosine
+    /// (docs/method.md §5).
+    #[cfg_attr(feature = "serde", serde(default))]
     pub embedding: Option<Vec<f32>>,
 }
 
 impl Detection {
+    /// A detection with only a box and a score.
     pub fn new(bbox: BBox, score: f64) -> Self {
         Self { bbox, score, depth: None, class: None, embedding: None }
     }
 
+    /// The same detection with a depth.
     pub fn with_depth(mut self, depth: f64) -> Self {
         self.depth = Some(depth);
         self
@@ -103,11 +111,16 @@ pub const MAX_EMBEDDING_LEN: usize = 8192;
 /// [`MAX_EMBEDDING_LEN`] values stay far inside `f32`.
 pub const MAX_EMBEDDING_VALUE: f32 = 1e6;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+/// Where a track is in its life (docs/method.md §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum TrackState {
+    /// Matched in its last step.
     Tracked,
+    /// Unmatched, kept for re-identification within the lost buffer.
     Lost,
+    /// Ended; never output again.
     Removed,
 }
 
@@ -115,23 +128,30 @@ pub enum TrackState {
 ///
 /// Kept at 280 bytes: an idle session holds its tracks in one exact-size
 /// list, and 50 tracks of 280 bytes fit mimalloc's 14 KiB size class where
-/// 304-byte tracks took the 16 KiB one (the 16 KiB per idle session
-/// with 50 tracks). Hence the 8-byte [`Compact`] options and the thin
+/// 304-byte tracks took the 16 KiB one (the service's budget: 16 KiB per
+/// idle session with 50 tracks, docs/benchmarks.md). Hence the 8-byte [`Compact`] options and the thin
 /// embedding pointer; `track_stays_in_its_size_class` guards the size.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Track {
+    /// Track id, drawn from the stream's counter when the track is created.
     pub id: u64,
+    /// The box filter's state (docs/method.md §3).
     pub motion: MotionState,
     /// DTM state and the last observed depth, from the first depth
     /// observation on.
     pub depth: Option<TrackDepth>,
     /// Unit-norm EMA of the matched detections' embeddings.
     pub embedding: Option<ThinVec<f32>>,
+    /// Tracked, Lost or Removed.
     pub state: TrackState,
     /// Once confirmed, for ever (ByteTrack's `is_activated`).
     pub is_activated: bool,
+    /// Score of the last matched detection.
     pub score: f64,
+    /// Class id of the last matched detection that carried one.
     pub class: Compact<i64>,
+    /// Frame index the track was created in.
     pub start_frame: u64,
     /// Frame of the last matched detection (ByteTrack's `frame_id`).
     pub last_frame: u64,
@@ -146,6 +166,7 @@ pub struct Track {
 
 /// A value with one reserved sentinel meaning "none".
 pub trait Sentinel: Copy + PartialEq {
+    /// The value that stands for `None`.
     const NONE: Self;
 }
 
@@ -165,6 +186,7 @@ impl Sentinel for i64 {
 pub struct Compact<T: Sentinel>(T);
 
 impl<T: Sentinel> Compact<T> {
+    /// The `None` value: holds the sentinel.
     pub const NONE: Self = Self(T::NONE);
 
     /// `value` must not be the sentinel; the edge refuses it.
@@ -172,19 +194,22 @@ impl<T: Sentinel> Compact<T> {
         Self(value.unwrap_or(T::NONE))
     }
 
+    /// The value, or `None` when the sentinel is held.
     pub fn get(self) -> Option<T> {
         (self.0 != T::NONE).then_some(self.0)
     }
 }
 
-impl<T: Sentinel + Serialize> Serialize for Compact<T> {
-    fn serialize<S: Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+#[cfg(feature = "serde")]
+impl<T: Sentinel + serde::Serialize> serde::Serialize for Compact<T> {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
         self.get().serialize(serializer)
     }
 }
 
-impl<'de, T: Sentinel + Deserialize<'de>> Deserialize<'de> for Compact<T> {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> std::result::Result<Self, D::Error> {
+#[cfg(feature = "serde")]
+impl<'de, T: Sentinel + serde::Deserialize<'de>> serde::Deserialize<'de> for Compact<T> {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> std::result::Result<Self, D::Error> {
         match Option::<T>::deserialize(deserializer)? {
             Some(v) if v == T::NONE => Err(serde::de::Error::custom("a reserved value stands for none here")),
             v => Ok(Self::new(v)),
@@ -192,7 +217,9 @@ impl<'de, T: Sentinel + Deserialize<'de>> Deserialize<'de> for Compact<T> {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A track's depth state, from its first detection with depth (docs/method.md §4).
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct TrackDepth {
     /// The DTM filter (used by the `dtm` depth mode).
     pub filter: DepthState,
@@ -206,6 +233,7 @@ impl Track {
         self.last_frame - self.start_frame
     }
 
+    /// Marks the track Removed in `frame`, keeping the first frame it was marked in.
     pub fn mark_removed(&mut self, frame: u64) {
         self.state = TrackState::Removed;
         if self.first_removed_frame == Compact::NONE {
@@ -236,6 +264,7 @@ mod tests {
         assert!(std::mem::size_of::<Track>() * 50 <= 14 * 1024, "Track is {} bytes", std::mem::size_of::<Track>());
     }
 
+    #[cfg(feature = "serde")]
     #[test]
     fn compact_round_trips_as_an_option() {
         for v in [None, Some(0i64), Some(-3), Some(i64::MAX)] {

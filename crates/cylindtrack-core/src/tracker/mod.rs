@@ -58,12 +58,13 @@ use crate::motion::{BoxKalman, DepthKalman};
 use crate::{Error, Result};
 use cost::{CostKind, CostModel, Party};
 use nalgebra::Vector4;
-use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 
 /// One output track (docs/method.md §8): the posterior state, not the detection box.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct TrackOutput {
+    /// Track id, unique within the stream (docs/method.md §6).
     pub id: u64,
     /// ERP box; `x < 0` or `x + w > W` when it straddles the seam.
     pub bbox: BBox,
@@ -73,37 +74,51 @@ pub struct TrackOutput {
     pub theta_velocity: f64,
     /// Vertical box centre, aspect `w / h`, height, and their velocities.
     pub y: f64,
+    /// Aspect ratio `w / h`.
     pub a: f64,
+    /// Height, pixels.
     pub h: f64,
+    /// Vertical centre velocity, pixels per frame.
     pub y_velocity: f64,
+    /// Aspect-ratio velocity, per frame.
     pub a_velocity: f64,
+    /// Height velocity, pixels per frame.
     pub h_velocity: f64,
     /// Filtered (DTM) depth and its velocity, once the track has seen depth.
     pub depth: Option<f64>,
+    /// Filtered (DTM) depth change per frame.
     pub depth_velocity: Option<f64>,
     /// The last observed depth.
     pub observed_depth: Option<f64>,
     /// Score of the last matched detection.
     pub score: f64,
+    /// Class id of the last matched detection that carried one.
     pub class: Option<i64>,
+    /// Always [`TrackState::Tracked`]: only confirmed Tracked tracks are output.
     pub state: TrackState,
     /// Frames since the track started.
     pub age: u64,
+    /// Detections matched, the first included.
     pub hits: u64,
     /// Position and velocity in the fleet's map frame: set by the session
     /// when its frames carry the robot's pose, never by the tracker.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
     pub map: Option<MapMotion>,
 }
 
 /// A track's position and velocity in the fleet's map frame (metres, metres
 /// per second: the map is shared by robots running at different frame
 /// rates), worked out by the map module from the robot's pose.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct MapMotion {
+    /// Map `x`, metres.
     pub x: f64,
+    /// Map `y`, metres.
     pub y: f64,
+    /// Velocity along map `x`, metres per second.
     pub vx: f64,
+    /// Velocity along map `y`, metres per second.
     pub vy: f64,
 }
 
@@ -115,9 +130,13 @@ impl TrackOutput {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// What one [`Tracker::step`] answers (docs/method.md §6, step 9).
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct StepOutput {
+    /// Index of the frame stepped.
     pub frame: u64,
+    /// The confirmed Tracked tracks, with their posterior state.
     pub tracks: Vec<TrackOutput>,
     /// IDs of tracks that were output before and ended in this frame;
     /// reported once, never output again.
@@ -126,7 +145,8 @@ pub struct StepOutput {
 
 /// One stream's tracker. The whole value is its state: it serializes and
 /// restores (a restored tracker continues exactly as one that never stopped).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 pub struct Tracker {
     config: TrackerConfig,
     frame: ErpFrame,
@@ -198,6 +218,8 @@ struct Arena {
 }
 
 impl Tracker {
+    /// A tracker for one stream, with no tracks yet; refuses invalid settings
+    /// and an `fps` outside [`FPS_RANGE`].
     pub fn new(config: TrackerConfig, frame: ErpFrame, fps: f64) -> Result<Self> {
         config.validate()?;
         check_fps(fps)?;
@@ -214,14 +236,17 @@ impl Tracker {
         })
     }
 
+    /// The settings it runs with.
     pub fn config(&self) -> &TrackerConfig {
         &self.config
     }
 
+    /// The frame geometry of its stream.
     pub fn frame(&self) -> ErpFrame {
         self.frame
     }
 
+    /// Index of the last frame stepped; `None` before the first.
     pub fn last_frame(&self) -> Option<u64> {
         self.last_frame
     }

@@ -4,14 +4,14 @@
 
 use crate::geometry::Overlap;
 use crate::{Error, Result};
-use serde::{Deserialize, Serialize};
 
 /// The largest value of a numeric threshold or noise-scale setting.
 const MAX_SETTING: f64 = 1e6;
 
 /// The motion state's horizontal coordinate (the paper's `C` axis).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum MotionModel {
     /// TCMM: unwrapped longitude in radians, observations lifted.
     Cylindrical,
@@ -20,8 +20,9 @@ pub enum MotionModel {
 }
 
 /// What the tracker does with detector depth (the `Depth` / `DTM` axes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum DepthMode {
     /// Depth is ignored in association.
     Off,
@@ -31,14 +32,20 @@ pub enum DepthMode {
     Dtm,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+/// Every tracker setting (docs/method.md §5-§7, §11). The default is the
+/// `cylindtrack` preset, the paper's full configuration.
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(default, deny_unknown_fields))]
 pub struct TrackerConfig {
+    /// Horizontal coordinate of the motion state (docs/method.md §3).
     pub motion: MotionModel,
+    /// Overlap measure `G` of the cost (docs/method.md §1).
     pub overlap: Overlap,
     /// ByteTrack's cython_bbox IoU adds one pixel to widths and heights.
     /// Applies to `overlap = "img"` only.
     pub iou_plus_one_pixel: bool,
+    /// Which track depth the cost compares with a detection's (docs/method.md §4).
     pub depth: DepthMode,
     /// Weight of the depth term, `lambda_z`.
     pub lambda_z: f64,
@@ -150,8 +157,9 @@ impl Default for TrackerConfig {
 }
 
 /// Named configurations (docs/method.md §7).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "lowercase"))]
 pub enum Preset {
     /// The paper's full tracking-by-detection tracker.
     Cylindtrack,
@@ -172,8 +180,10 @@ impl Preset {
     /// (docs/accuracy.md, "Beyond the paper"); `cylindtrack` is one word away.
     pub const DEFAULT: Preset = Preset::Gated;
 
+    /// Every preset, in the order [`Preset::names`] lists them.
     pub const ALL: [Preset; 4] = [Preset::Cylindtrack, Preset::Bytetrack, Preset::Deptr, Preset::Gated];
 
+    /// The preset's name, as [`TrackerConfig::named`] and `FromStr` take it.
     pub fn name(self) -> &'static str {
         match self {
             Preset::Cylindtrack => "cylindtrack",
@@ -183,6 +193,7 @@ impl Preset {
         }
     }
 
+    /// The preset's settings.
     pub fn config(self) -> TrackerConfig {
         match self {
             Preset::Cylindtrack => TrackerConfig::default(),
@@ -262,6 +273,7 @@ pub struct AblationRow {
     pub name: String,
     /// The row's components in the paper's notation.
     pub label: String,
+    /// The row's tracker settings.
     pub config: TrackerConfig,
 }
 
@@ -328,12 +340,14 @@ impl TrackerConfig {
         ablation_rows().into_iter().find(|r| r.name == name).map(|r| r.config).ok_or_else(|| {
             Error::Config(format!(
                 "unknown preset {}; known: {}, or an ablation row such as ablation_5:1",
-                crate::error::echo(name),
+                crate::text::echo(name),
                 Preset::names()
             ))
         })
     }
 
+    /// Score a leftover high detection needs to start a track: `tau_new`, or
+    /// `tau_high + 0.1` when unset (docs/method.md §6).
     pub fn tau_new(&self) -> f64 {
         self.tau_new.unwrap_or(self.tau_high + 0.1)
     }
@@ -345,8 +359,9 @@ impl TrackerConfig {
 
     /// Applies `key=value` overrides. Values are JSON (numbers, booleans,
     /// `null`) or bare words for the enum settings.
+    #[cfg(feature = "serde")]
     pub fn with_overrides<'a>(self, overrides: impl IntoIterator<Item = &'a str>) -> Result<Self> {
-        use crate::error::{echo, in_api_terms, serde_reason};
+        use crate::text::{echo, in_api_terms, serde_reason};
         let defaults = serde_json::to_value(&self).expect("config serializes");
         let mut value = defaults.clone();
         let fields = value.as_object_mut().expect("config is an object");
@@ -450,10 +465,11 @@ mod tests {
         assert_eq!(c.tau_new(), 0.6);
         assert_eq!(c.lost_buffer(30.0), 30);
         assert_eq!(c.lost_buffer(15.0), 15);
-        let from_empty: TrackerConfig = serde_json::from_str("{}").unwrap();
-        assert_eq!(from_empty, c);
+        #[cfg(feature = "serde")]
+        assert_eq!(serde_json::from_str::<TrackerConfig>("{}").unwrap(), c);
     }
 
+    #[cfg(feature = "serde")]
     #[test]
     fn overrides_parse_numbers_words_and_reject_unknowns() {
         let c = TrackerConfig::default().with_overrides(["lambda_z=0.5", "overlap=sph", "depth=raw"]).unwrap();
@@ -490,9 +506,12 @@ mod tests {
         assert_eq!(gated.overlap, paper.overlap);
         assert!(gated.recovery_gate.is_some() && gated.estimate_turn && gated.join_seam_splits);
         assert_eq!(Preset::DEFAULT, Preset::Gated);
-        assert!(TrackerConfig::default().with_overrides(["recovery_gate=0"]).is_err());
-        assert!(TrackerConfig::default().with_overrides(["depth_gate=-1"]).is_err());
-        let c = TrackerConfig::default().with_overrides(["recovery_gate=2.5", "depth_gate=null"]).unwrap();
-        assert_eq!((c.recovery_gate, c.depth_gate), (Some(2.5), None));
+        #[cfg(feature = "serde")]
+        {
+            assert!(TrackerConfig::default().with_overrides(["recovery_gate=0"]).is_err());
+            assert!(TrackerConfig::default().with_overrides(["depth_gate=-1"]).is_err());
+            let c = TrackerConfig::default().with_overrides(["recovery_gate=2.5", "depth_gate=null"]).unwrap();
+            assert_eq!((c.recovery_gate, c.depth_gate), (Some(2.5), None));
+        }
     }
 }

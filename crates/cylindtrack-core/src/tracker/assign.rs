@@ -13,8 +13,11 @@
 /// A feasible pair: row, column, cost (`cost <= tau`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Edge {
+    /// Row of the pair (in the tracker's stages, a track).
     pub row: usize,
+    /// Column of the pair (in the tracker's stages, a detection).
     pub col: usize,
+    /// Cost of the pair; a pair above `tau` is never chosen.
     pub cost: f64,
 }
 

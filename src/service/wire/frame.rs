@@ -1,0 +1,82 @@
+//! A frame and its answer as both doors hand them to the session manager
+//! and take them back: the types the proto and the JSON conversions turn
+//! into their wire forms.
+
+use crate::detector::ImageInput;
+use crate::map::Pose;
+use crate::tracker::{Detection, StepOutput};
+use std::sync::Arc;
+
+/// A frame as both front doors hand it over.
+#[derive(Debug, Clone)]
+pub struct FrameInput {
+    pub frame_index: u64,
+    pub ego_yaw: Option<f64>,
+    /// The robot's pose in the map frame (`crate::map`).
+    pub pose: Option<Pose>,
+    pub payload: FramePayload,
+}
+
+#[derive(Debug, Clone)]
+pub enum FramePayload {
+    Detections(Vec<Detection>),
+    /// An encoded or raw image, for the detector pool.
+    Image(ImageInput),
+}
+
+/// Where an image frame's time went in the detector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectorTiming {
+    pub preprocess_us: u64,
+    pub queue_us: u64,
+    pub inference_us: u64,
+    pub batch_size: usize,
+    pub detections: usize,
+}
+
+/// Where a frame's time went, microseconds: the `Timings` of both wire
+/// formats (the detector's part is 0 for a frame of detections).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct Timings {
+    pub tracker_us: u64,
+    pub server_us: u64,
+    pub preprocess_us: u64,
+    pub detector_queue_us: u64,
+    pub detector_us: u64,
+    pub detector_batch: u32,
+    pub detections: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct FrameResult {
+    pub step: Arc<StepOutput>,
+    pub tracker_us: u64,
+    /// Request decoded to answer ready (durability waited for), in µs.
+    pub server_us: u64,
+    /// The answer to a retry of the last frame, from the cache.
+    pub replayed: bool,
+    /// The store's sequence number of this frame's history row, when
+    /// `durability = "sync"` asks the response to wait for it.
+    pub sync_seq: Option<u64>,
+    /// Image frames: the detector's part.
+    pub detector: Option<DetectorTiming>,
+    /// Detections the tracker was given: the frame's own, or the detector's.
+    pub detections: usize,
+    /// The frame's pose (a replay: the replayed frame's).
+    pub pose: Option<Pose>,
+}
+
+impl FrameResult {
+    pub fn timings(&self) -> Timings {
+        let d = self.detector.as_ref();
+        Timings {
+            tracker_us: self.tracker_us,
+            server_us: self.server_us,
+            preprocess_us: d.map_or(0, |d| d.preprocess_us),
+            detector_queue_us: d.map_or(0, |d| d.queue_us),
+            detector_us: d.map_or(0, |d| d.inference_us),
+            detector_batch: d.map_or(0, |d| d.batch_size as u32),
+            detections: u32::try_from(self.detections).unwrap_or(u32::MAX),
+        }
+    }
+}
