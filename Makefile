@@ -67,8 +67,11 @@ bench-sstc: build ort-runtime
 	  --baseline-model models/reference/detector.onnx --threads 1 --batches 1,2,4,8 \
 	  --repeats 3 --stream-frames 300 --idle-sessions 10000 | tee docs/results/sstc_serving.txt
 
+# Every crate's tests (the root's default members are the whole workspace),
+# and the tracker crate's documentation example.
 unit:
 	$(CARGO) test --all-targets
+	$(CARGO) test --doc -p cylindtrack-core
 
 # The release binary `make serve` runs, built last by `make test` so that
 # serving after it starts at once instead of after a ten-minute release

@@ -71,6 +71,10 @@ enum Command {
         /// none, sqlite, sqlite://PATH or postgres://... (default sqlite under --data-dir).
         #[arg(long)]
         store_url: Option<String>,
+        /// Print the configuration these flags, the file and the environment
+        /// make (TOML; with none of them, the defaults) and exit.
+        #[arg(long)]
+        print_config: bool,
     },
     /// Stream a MOTChallenge detection file through a running service and
     /// print the tracks (the offline `track` format).
@@ -334,7 +338,7 @@ fn runtime() -> cylindtrack::Result<tokio::runtime::Runtime> {
 
 fn run(cli: Cli) -> cylindtrack::Result<()> {
     match cli.command {
-        Command::Serve { grpc_addr, http_addr, config, log_json, data_dir, store_url } => {
+        Command::Serve { grpc_addr, http_addr, config, log_json, data_dir, store_url, print_config } => {
             let mut config = ServiceConfig::load(config.as_deref())?;
             config.store.data_dir = data_dir.unwrap_or(config.store.data_dir);
             config.store.url = store_url.unwrap_or(config.store.url);
@@ -342,6 +346,12 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             config.grpc_addr = grpc_addr.unwrap_or(config.grpc_addr);
             config.http_addr = http_addr.unwrap_or(config.http_addr);
             config.log.json |= log_json;
+            if print_config {
+                let text = toml::to_string(&config)
+                    .map_err(|e| cylindtrack::Error::Internal(format!("the configuration does not print: {e}")))?;
+                print!("{text}");
+                return Ok(());
+            }
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
         }

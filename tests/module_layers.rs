@@ -369,8 +369,11 @@ fn the_file_scan_finds_a_circle_through_a_reexport() {
 #[test]
 fn the_repository_cites_only_what_it_holds() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files = vec![root.join("README.md"), root.join("proto/cylindtrack/v1/tracking.proto")];
-    rust_files(&root.join("src"), &mut files);
+    let mut files =
+        vec![root.join("README.md"), root.join("CONTRIBUTING.md"), root.join("proto/cylindtrack/v1/tracking.proto")];
+    for code in ["src", "crates", "tests", "benches"] {
+        rust_files(&root.join(code), &mut files);
+    }
     for entry in std::fs::read_dir(root.join("docs")).unwrap() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "md") {
@@ -379,11 +382,16 @@ fn the_repository_cites_only_what_it_holds() {
     }
     for file in files {
         let text = std::fs::read_to_string(&file).unwrap();
-        assert!(
-            !text.contains("../shared") && !text.contains("SPEC."),
-            "{} cites outside the repository",
-            file.display()
-        );
+        // The product cites docs/method.md §N, never how it was built.
+        let outside = ["../shared", "SPEC.", "SPEC §", "the issue", "issue's", "tables/"];
+        if file.file_name().is_some_and(|n| n != "module_layers.rs") {
+            for phrase in outside {
+                assert!(!text.contains(phrase), "{} cites outside the repository ({phrase:?})", file.display());
+            }
+            for digit in '0'..='9' {
+                assert!(!text.contains(&format!("SPEC {digit}")), "{} cites SPEC {digit}", file.display());
+            }
+        }
         let mut rest = text.as_str();
         while let Some(at) = rest.find("docs/") {
             rest = &rest[at..];
@@ -394,5 +402,27 @@ fn the_repository_cites_only_what_it_holds() {
             }
             rest = &rest[5..];
         }
+    }
+}
+
+#[test]
+fn the_tracker_crate_links_nothing_async_networked_or_io() {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = std::process::Command::new(cargo)
+        .args(["tree", "--offline", "-p", "cylindtrack-core", "-e", "normal", "--prefix", "none"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let crates: BTreeSet<String> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .filter_map(|line| line.split_whitespace().next())
+        .map(str::to_string)
+        .collect();
+    assert!(crates.contains("cylindtrack-core") && crates.contains("nalgebra"), "{crates:?}");
+    assert!(crates.len() <= 15, "cylindtrack-core pulls in {} crates: {crates:?}", crates.len());
+    for heavy in ["tokio", "tonic", "axum", "sqlx", "ort", "prometheus", "hyper", "serde_json", "async-nats"] {
+        assert!(!crates.contains(heavy), "cylindtrack-core depends on {heavy}");
     }
 }

@@ -358,3 +358,57 @@ async fn reopening_a_session_just_closed_always_starts_afresh() {
     drop(c);
     server.shutdown().await.unwrap();
 }
+
+async fn post_frame(addr: &str, id: &str, frame: u64) -> serde_json::Value {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let body = frame_json(frame);
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let req = format!(
+        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nhost: test\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    serde_json::from_str(out.split_once("\r\n\r\n").unwrap().1).unwrap()
+}
+
+#[tokio::test]
+async fn http_frame_answers_after_a_resume_name_the_checkpoint_as_the_grpc_stream_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = vec![
+        ("CYLINDTRACK__STORE__DATA_DIR", dir.path().join("data").display().to_string()),
+        ("CYLINDTRACK__STORE__CHECKPOINT_EVERY", "10".to_string()),
+    ];
+    let mut first = ServerProcess::start(&env, &dir.path().join("first.log"));
+    let mut c = first.client().await;
+    // Two sessions, fed the same frames: one goes on over gRPC, one over HTTP.
+    for id in ["by-grpc", "by-http"] {
+        let mut s = Stream::open(&mut c, id).await.unwrap();
+        for f in 1..=25 {
+            s.frame(f).await.unwrap();
+        }
+    }
+    eventually(200, "two checkpoints each", || async {
+        first.metric("cylindtrack_store_checkpoints_total").await >= 4.0
+    })
+    .await;
+    first.kill9();
+
+    let second = ServerProcess::start(&env, &dir.path().join("second.log"));
+    let mut c = second.client().await;
+    let mut s = Stream::open(&mut c, "by-grpc").await.unwrap();
+    let mut grpc_resumed = Vec::new();
+    for f in [21, 22] {
+        grpc_resumed.push(s.send(frame_msg(f)).await.unwrap().resumed_from_frame);
+    }
+    // The stored session attaches on its first HTTP frame, restored from
+    // its checkpoint at frame 20; that answer names it, the next does not.
+    let first_answer = post_frame(&second.http, "by-http", 21).await;
+    let second_answer = post_frame(&second.http, "by-http", 22).await;
+    let http_resumed = [first_answer["resumed_from_frame"].as_u64(), second_answer["resumed_from_frame"].as_u64()];
+    assert_eq!(grpc_resumed, vec![Some(20), None]);
+    assert_eq!(http_resumed.to_vec(), grpc_resumed, "{first_answer} {second_answer}");
+    assert!(second_answer["resumed_from_frame"].is_null(), "{second_answer}");
+}

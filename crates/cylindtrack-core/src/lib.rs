@@ -12,7 +12,7 @@
 //! The crate is plain synchronous Rust: no runtime, no I/O, no network. The
 //! `serde` feature adds `Serialize`/`Deserialize` to the tracker's state
 //! (a serialized [`Tracker`] is a checkpoint that continues exactly) and
-//! [`TrackerConfig::with_overrides`] for settings given as `key=value`.
+//! `TrackerConfig::with_overrides` for settings given as `key=value`.
 //!
 //! # Example: one person crossing the seam
 //!

@@ -1,5 +1,5 @@
 //! `bench accuracy --sweep`: the one-factor parameter sweeps of the
-//! paper's `tables/params_analysis.tex` (lambda_z, the depth filter's
+//! paper's parameter analysis (docs/method.md §10: lambda_z, the depth filter's
 //! noise scales, tau_m, [tau_l, tau_h], lambda_theta), `cylindtrack`
 //! against `deptr` at each value, over the whole suite, with the `gated`
 //! preset (not in the paper) beside them; and the BCIC window sweep of its
@@ -30,7 +30,7 @@ pub struct Param {
     pub values: Vec<(String, Vec<String>)>,
 }
 
-/// The paper's grid (`tables/params_analysis.tex`).
+/// The paper's grid (docs/method.md §10).
 pub fn params() -> Vec<Param> {
     let one = |key: &'static str, title: &'static str, values: &[f64]| Param {
         key,

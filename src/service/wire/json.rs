@@ -116,7 +116,7 @@ pub struct CreateSessionJson {
     /// Frames per second; 0 or absent: 30.
     #[serde(default)]
     pub fps: f64,
-    /// Absent: `cylindtrack`.
+    /// Absent: `gated` (the default preset).
     #[serde(default)]
     pub preset: String,
     /// Tracker settings by name; values are strings, numbers or booleans

@@ -168,7 +168,7 @@ pub enum Preset {
     /// DepTR-MOT's association: planar, raw depth, `0.8 IoU-dist + 0.2 |dd|/250`.
     Deptr,
     /// CylindTrack's state and overlap with gates instead of diluting
-    /// terms: depth gated in the filter's own uncertainty, no angle term in
+    /// terms: depth gated in the filter's own uncertainty, a small angle term (a tie-breaker) in
     /// the first stage, a DTM that smooths, and a gated recovery stage for
     /// matches without overlap (docs/method.md §11).
     Gated,
@@ -277,9 +277,9 @@ pub struct AblationRow {
     pub config: TrackerConfig,
 }
 
-/// Rows of `tables/ablation_5.tex` (C, T/G, A; all with DTM),
-/// `tables/ablation_depth.tex` (Depth, DTM) and `tables/ablation.tex`
-/// (A = DTM, C = TCMM).
+/// The rows of the paper's ablation tables (docs/method.md §10): the
+/// five-component one (C, T/G, A; all with DTM), depth and DTM, and A = DTM
+/// against C = TCMM.
 pub fn ablation_rows() -> Vec<AblationRow> {
     let full = TrackerConfig::default();
     let geometry = |cyl_motion: bool, overlap: Overlap, angle: bool| TrackerConfig {
