@@ -2,7 +2,7 @@
 //! conversions and checks a decoded request goes through.
 #![no_main]
 
-use cylindtrack::service::frames::FramePayload;
+use cylindtrack::service::wire::frame::FramePayload;
 use cylindtrack::service::proto as pb;
 use cylindtrack::service::wire::proto::{frame_from_proto, spec_from_open};
 use libfuzzer_sys::fuzz_target;

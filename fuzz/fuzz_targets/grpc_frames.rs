@@ -7,7 +7,7 @@
 use arbitrary::Arbitrary;
 use cylindtrack::service::proto as pb;
 use cylindtrack::service::wire::proto::frame_from_proto;
-use cylindtrack::service::frames::FramePayload;
+use cylindtrack::service::wire::frame::FramePayload;
 use libfuzzer_sys::fuzz_target;
 use prost::Message;
 

@@ -2,7 +2,7 @@
 //! create), then the conversions and the tracker.
 #![no_main]
 
-use cylindtrack::service::frames::{FrameInput, FramePayload};
+use cylindtrack::service::wire::frame::{FrameInput, FramePayload};
 use cylindtrack::service::wire::json::{CreateSessionJson, FrameJson};
 use cylindtrack::session::SessionSpec;
 use libfuzzer_sys::fuzz_target;
