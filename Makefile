@@ -69,8 +69,10 @@ bench-sstc: build ort-runtime
 
 # Every crate's tests (the root's default members are the whole workspace),
 # and the tracker crate's documentation example.
+# CYLINDTRACK_TEST_EVERYTHING=1: a suite whose prerequisite is missing
+# fails instead of being left out (tests/tiers/mod.rs).
 unit:
-	$(CARGO) test --all-targets
+	CYLINDTRACK_TEST_EVERYTHING=1 $(CARGO) test --all-targets
 	$(CARGO) test --doc -p cylindtrack-core
 
 # The release binary `make serve` runs, built last by `make test` so that

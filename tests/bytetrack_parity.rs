@@ -10,6 +10,9 @@
 //! The reference venv is built by `tools/setup_venv.sh` (`make python-env`);
 //! the test builds it when missing and fails if it cannot.
 
+#[macro_use]
+mod tiers;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -26,6 +29,7 @@ fn python() -> PathBuf {
 
 #[test]
 fn bytetrack_preset_reproduces_official_bytetrack_ids_and_boxes() {
+    needs!("bytetrack_parity", Pip);
     let bin = Path::new(env!("CARGO_BIN_EXE_cylindtrack"));
     let out = Command::new(python())
         .arg(root().join("tools/bytetrack_parity.py"))

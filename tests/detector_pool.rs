@@ -4,6 +4,9 @@
 //! RESOURCE_EXHAUSTED and goes on working, and bad images are refused
 //! without harm.
 
+#[macro_use]
+mod tiers;
+
 mod detector_common;
 
 use cylindtrack::Error;
@@ -37,6 +40,7 @@ const H: u32 = 160;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pooled_frames_get_what_the_engine_gives_them_and_batches_form() {
+    needs!("detector_pool", Pip);
     let pictures: Vec<image::RgbImage> = (0..8).map(|k| picture(W, H, 100 + k)).collect();
     let (path, spec) = spec("detr");
     let mut direct = Engine::load(&runtime(), &path, spec, &EngineOptions::default()).unwrap();
@@ -76,6 +80,7 @@ async fn pooled_frames_get_what_the_engine_gives_them_and_batches_form() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fixed_batch_one_model_runs_one_frame_per_call() {
+    needs!("detector_pool", Pip);
     let pool =
         Arc::new(pool("boxes_b1", PoolSettings { max_batch: 8, max_queue_delay_us: 50_000, ..Default::default() }));
     assert_eq!(pool.settings().max_batch, 1);
@@ -92,6 +97,7 @@ async fn a_fixed_batch_one_model_runs_one_frame_per_call() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_refuses_with_the_limit_named_and_the_pool_goes_on() {
+    needs!("detector_pool", Pip);
     let pool = pool("boxes", PoolSettings { workers: 1, max_batch: 1, max_queue_delay_us: 0, queue_capacity: 2 });
     let spec = pool.spec().clone();
     let frame = RgbFrame::new(W as usize, H as usize, picture(W, H, 7).into_raw()).unwrap();
@@ -119,6 +125,7 @@ async fn a_full_queue_refuses_with_the_limit_named_and_the_pool_goes_on() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_images_are_refused_naming_the_field_and_the_pool_stays_up() {
+    needs!("detector_pool", Pip);
     let pool = pool("detr", PoolSettings::default());
     let wrong_size = pool.detect(png(&picture(100, 50, 1)), (W, H), None).await.unwrap_err();
     assert!(matches!(wrong_size, Error::InvalidInput { .. }));
@@ -143,6 +150,7 @@ async fn bad_images_are_refused_naming_the_field_and_the_pool_stays_up() {
 
 #[test]
 fn a_missing_model_is_a_clear_configuration_error() {
+    needs!("detector_pool", Pip);
     let settings =
         cylindtrack::detector::DetectorSettings { model: Some("/nonexistent/model.onnx".into()), ..Default::default() };
     let e = settings.start(|_| PoolMetrics::default()).unwrap_err().to_string();

@@ -7,6 +7,9 @@
 //! Needs the project's venv (`tools/setup_venv.sh`) and the ONNX Runtime
 //! library (`tools/setup_ort.sh`); both are built when missing.
 
+#[macro_use]
+mod tiers;
+
 mod detector_common;
 
 use cylindtrack::detector::{self, Engine, EngineOptions, ModelSpec, RgbFrame};
@@ -124,31 +127,37 @@ fn check_against_reference(model: &str) {
 
 #[test]
 fn yolo_decoder_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("yolo");
 }
 
 #[test]
 fn transposed_yolo_decoder_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("yolo_t");
 }
 
 #[test]
 fn detr_decoder_with_depth_and_seam_padding_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("detr");
 }
 
 #[test]
 fn detr_softmax_decoder_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("detr_softmax");
 }
 
 #[test]
 fn boxes_decoder_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("boxes");
 }
 
 #[test]
 fn fixed_batch_one_model_matches_the_reference() {
+    needs!("detector_reference", Pip);
     check_against_reference("boxes_b1");
 }
 
@@ -171,6 +180,7 @@ fn batched_equals_one_by_one(mut engine: Engine, frames: &[RgbFrame]) {
 
 #[test]
 fn batched_and_unbatched_inference_agree_for_every_synthetic_model() {
+    needs!("detector_reference", Pip);
     let dir = tempfile::tempdir().unwrap();
     let frames: Vec<RgbFrame> = images(dir.path()).into_iter().map(|i| i.frame).collect();
     for model in ["yolo", "detr", "boxes", "boxes_b1"] {
@@ -180,6 +190,7 @@ fn batched_and_unbatched_inference_agree_for_every_synthetic_model() {
 
 #[test]
 fn batched_and_unbatched_inference_agree_for_the_reference_detector() {
+    needs!("detector_reference", Pip);
     let model = root().join("models/reference/detector.onnx");
     let spec = Arc::new(ModelSpec::load(&model, None).unwrap());
     let engine = Engine::load(&runtime(), &model, spec, &EngineOptions::default()).unwrap();
@@ -194,6 +205,7 @@ fn batched_and_unbatched_inference_agree_for_the_reference_detector() {
 
 #[test]
 fn a_contract_that_does_not_fit_the_model_is_refused_at_load() {
+    needs!("detector_reference", Pip);
     let dir = tempfile::tempdir().unwrap();
     let model = dir.path().join("m.onnx");
     std::fs::copy(models().join("detr.onnx"), &model).unwrap();
@@ -206,6 +218,7 @@ fn a_contract_that_does_not_fit_the_model_is_refused_at_load() {
 
 #[test]
 fn a_gpu_provider_that_does_not_register_fails_unless_fallback_is_allowed() {
+    needs!("detector_reference", Pip);
     let model = models().join("boxes.onnx");
     let spec = Arc::new(ModelSpec::load(&model, None).unwrap());
     let cuda = EngineOptions { provider: detector::Provider::Cuda, ..EngineOptions::default() };

@@ -6,6 +6,9 @@
 //! tracking from rendered frames against tracking from the simulator's own
 //! detections, both scored by `cylindtrack eval`.
 
+#[macro_use]
+mod tiers;
+
 mod detector_common;
 mod http_common;
 mod store_common;
@@ -101,6 +104,7 @@ async fn http_get(server: &Server, path: &str) -> (u16, String) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() {
+    needs!("detector_service", Pip);
     let server = service::start(config_with_detector()).await.unwrap();
     let frames = rendered(40);
     let mut requests = vec![open("robot-1/cam-0")];
@@ -154,6 +158,7 @@ async fn image_frames_come_back_as_tracks_and_bad_images_are_answered_in_band() 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_share_batches_and_each_keeps_its_frame_order() {
+    needs!("detector_service", Pip);
     let mut config = config_with_detector();
     // long enough for the four streams' frames to meet in the queue
     config.detector.max_queue_delay_us = 100_000;
@@ -228,6 +233,7 @@ async fn http_post_to(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_clients_post_images_and_get_tracks() {
+    needs!("detector_service", Pip);
     let mut config = config_with_detector();
     // The provider's default: one frame per call on CPU, so a lone frame
     // never waits max_queue_delay_us for company.
@@ -273,6 +279,7 @@ async fn http_clients_post_images_and_get_tracks() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn retrying_the_last_image_frame_replays_without_detecting_again() {
+    needs!("detector_service", Pip);
     let server = service::start(config_with_detector()).await.unwrap();
     let frames = rendered(3);
     let requests = vec![
@@ -293,6 +300,7 @@ async fn retrying_the_last_image_frame_replays_without_detecting_again() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_detector_that_cannot_load_stops_the_start_or_is_reported_per_frame() {
+    needs!("detector_service", Pip);
     let mut config = config_with_detector();
     config.detector.model = Some("/nonexistent/detector.onnx".into());
     let e = service::start(config.clone()).await.err().expect("a required detector that cannot load stops the start");
@@ -352,6 +360,7 @@ fn idf1(gt: &std::path::Path, tracks: &std::path::Path) -> f64 {
 /// from the simulator's own detections, for comparison.
 #[test]
 fn tracking_from_rendered_frames_comes_within_reach_of_tracking_from_simulated_detections() {
+    needs!("detector_service", Pip);
     setup("setup_ort.sh");
     let dir = tempfile::tempdir().unwrap();
     let status = cylindtrack()
@@ -413,6 +422,7 @@ async fn http_get_bytes(server: &Server, path: &str) -> (u16, String, Vec<u8>) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_watched_image_session_keeps_its_latest_image_for_the_page() {
+    needs!("detector_service", Pip);
     let server = service::start(config_with_detector()).await.unwrap();
     let create = format!(r#"{{"session_id":"eye","width":{W},"height":{H},"input":"images"}}"#);
     assert_eq!(http_post(&server, "/v1/sessions", "application/json", create.as_bytes()).await.0, 200);
@@ -456,6 +466,7 @@ fn gauge(metrics: &str, name: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn image_sessions_have_a_pixel_limit_and_decodes_share_one_memory_budget() {
+    needs!("detector_service", Pip);
     let mut config = config_with_detector();
     // Room for one frame of 2048x480 at a time (about 7 MiB with its
     // preprocessing buffers), so four sessions posting at once must queue.

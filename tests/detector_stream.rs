@@ -10,6 +10,9 @@
 //! `depth_t = 1 + x_t + 0.5 x_{t-1} + 0.25 x_{t-2}`. The expected depths
 //! below are that formula, computed here from the grey levels sent.
 
+#[macro_use]
+mod tiers;
+
 mod detector_common;
 mod store_common;
 
@@ -106,6 +109,7 @@ impl Sequence {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_sequence_carries_its_state_frame_to_frame_and_a_gap_restarts_it() {
+    needs!("detector_stream", Pip);
     let pool = pool(settings(1, 0));
     assert_eq!(pool.spec().stream.as_ref().unwrap().reset_gap, RESET_GAP);
     let mut s = Sequence::new(1);
@@ -123,6 +127,7 @@ async fn a_sequence_carries_its_state_frame_to_frame_and_a_gap_restarts_it() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn interleaved_sequences_in_shared_batches_get_what_each_gets_alone() {
+    needs!("detector_stream", Pip);
     let shared = Arc::new(pool(settings(4, 30_000)));
     let alone = pool(settings(1, 0));
     let levels = |seq: u64, f: u64| ((seq * 37 + f * f * 11) % 256) as u8;
@@ -162,6 +167,7 @@ async fn interleaved_sequences_in_shared_batches_get_what_each_gets_alone() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_batch_never_holds_two_frames_of_one_sequence() {
+    needs!("detector_stream", Pip);
     let metrics = PoolMetrics::default();
     let batch_size = metrics.batch_size.clone();
     let spec = Arc::new(ModelSpec::load(&model(), None).unwrap());
@@ -196,6 +202,7 @@ async fn a_batch_never_holds_two_frames_of_one_sequence() {
 
 #[test]
 fn a_stateful_model_without_its_contract_or_with_another_shape_is_refused_by_name() {
+    needs!("detector_stream", Pip);
     let dir = tempfile::tempdir().unwrap();
     let onnx = dir.path().join("m.onnx");
     std::fs::copy(model(), &onnx).unwrap();
@@ -304,6 +311,7 @@ impl Checked {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_detect_as_each_alone_through_cancels_replays_evictions_and_reopens() {
+    needs!("detector_stream", Pip);
     let server = cylindtrack::service::start(config()).await.unwrap();
     let m = server.manager.clone();
     let mut a = Checked::new("robot-a/cam-0");
@@ -405,6 +413,7 @@ async fn tracked_depth(s: &mut Stream, f: u64, level: u8) -> Option<f64> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_resumed_after_kill_9_detects_exactly_as_one_that_never_stopped() {
+    needs!("detector_stream", Pip);
     setup("setup_ort.sh");
     let dir = tempfile::tempdir().unwrap();
     let env = vec![
@@ -457,6 +466,7 @@ async fn a_session_resumed_after_kill_9_detects_exactly_as_one_that_never_stoppe
 
 #[test]
 fn the_detector_bench_measures_a_stateful_model_round_by_round_beside_a_baseline() {
+    needs!("detector_stream", Pip);
     setup("setup_ort.sh");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_cylindtrack"))
         .args(["bench", "detector", "--batches", "1,2", "--frames", "4", "--repeats", "1", "--stream-frames", "6"])
@@ -488,6 +498,7 @@ fn the_detector_bench_measures_a_stateful_model_round_by_round_beside_a_baseline
 /// frame with its own state.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_shipped_sstc_model_streams_two_sessions_in_shared_batches_as_each_alone() {
+    needs!("detector_stream", Pip);
     use cylindtrack::commands::simulate::SimulateArgs;
     use cylindtrack::detector::{Engine, RgbFrame};
     let path = detector_common::root().join("models/sstc/detector.onnx");

@@ -19,6 +19,9 @@
 //!
 //! The venv is not optional: when it cannot be built this test fails.
 
+#[macro_use]
+mod tiers;
+
 use cylindtrack::commands::eval::{COMBINED, EvalArgs, Report, evaluate};
 use cylindtrack::eval::{Metrics, Preproc};
 use rand::{RngExt, SeedableRng};
@@ -427,6 +430,7 @@ fn simulate(seed: u64, targets: usize, frames: u64, width: f64, height: f64) -> 
 
 #[test]
 fn tud_sequences_with_the_shipped_tracker() {
+    needs!("eval_trackeval_parity", Pip);
     let dir = tempfile::tempdir().unwrap();
     let (gt_root, tracks) = (dir.path().join("gt"), dir.path().join("trackers").join("test"));
     let tud = tud_dir();
@@ -476,6 +480,7 @@ fn tud_sequences_with_the_shipped_tracker() {
 
 #[test]
 fn our_tracker_on_detections_from_tud_ground_truth() {
+    needs!("eval_trackeval_parity", Pip);
     let dir = tempfile::tempdir().unwrap();
     let tree = dir.path().join("gt");
     let tud = tud_dir();
@@ -495,6 +500,7 @@ fn our_tracker_on_detections_from_tud_ground_truth() {
 
 #[test]
 fn simulated_panoramic_sequences() {
+    needs!("eval_trackeval_parity", Pip);
     let dir = tempfile::tempdir().unwrap();
     let tree = dir.path().join("gt");
     let edited = dir.path().join("trackers").join("edited");
@@ -514,6 +520,7 @@ fn simulated_panoramic_sequences() {
 
 #[test]
 fn integer_boxes_ties_and_empty_inputs() {
+    needs!("eval_trackeval_parity", Pip);
     let dir = tempfile::tempdir().unwrap();
     let (tree, tracks) = (dir.path().join("gt"), dir.path().join("trackers").join("ties"));
     let mut rng = ChaCha8Rng::seed_from_u64(5);
@@ -568,6 +575,7 @@ fn integer_boxes_ties_and_empty_inputs() {
 
 #[test]
 fn motchallenge_preprocessing() {
+    needs!("eval_trackeval_parity", Pip);
     let dir = tempfile::tempdir().unwrap();
     let (tree, tracks) = (dir.path().join("gt"), dir.path().join("trackers").join("pre"));
     let mut rng = ChaCha8Rng::seed_from_u64(9);

@@ -3,6 +3,9 @@
 //! session changes, the documented subjects and de-duplication key, and a
 //! bus that is down never holding a frame back.
 
+#[macro_use]
+mod tiers;
+
 mod http_common;
 
 use async_nats::jetstream::{self, consumer};
@@ -99,6 +102,7 @@ async fn metric(server: &service::Server, name: &str) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_frame_and_session_change_reaches_jetstream_once_under_the_documented_subjects() {
+    needs!("events_nats", Nats);
     require_jetstream();
     let (prefix, stream_name) = (unique("cttest"), unique("CTTEST"));
     let server = service::start(config(&prefix, &stream_name)).await.unwrap();
@@ -219,6 +223,7 @@ async fn http(server: &service::Server, method: &str, path: &str, body: &str) ->
 /// the publisher sent it again forever and no other event was published.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_event_over_the_bus_limit_is_capped_and_every_other_event_still_publishes() {
+    needs!("events_nats", Nats);
     require_jetstream();
     let (prefix, stream_name) = (unique("cttest"), unique("CTTEST"));
     let server = service::start(config(&prefix, &stream_name)).await.unwrap();

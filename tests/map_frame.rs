@@ -4,6 +4,9 @@
 //! the service's plumbing (gRPC, JSON, history, checkpoints, the ego yaw
 //! rule when both a pose and `ego_yaw` are sent).
 
+#[macro_use]
+mod tiers;
+
 use cylindtrack::commands::map_accuracy::{self, map_errors, summarize};
 use cylindtrack::commands::simulate::SimulateArgs;
 use cylindtrack::geometry::{BBox, ErpFrame, wrap};
@@ -121,6 +124,10 @@ fn a_driving_turning_robot_sees_standing_people_stand_and_a_walker_walk() {
 
 #[test]
 fn map_positions_from_the_reference_detector_on_rendered_frames() {
+    needs!("map_frame", Pip);
+    // The ONNX Runtime library from its PyPI wheel (idempotent; make test has run it).
+    let setup = std::process::Command::new("bash").arg("tools/setup_ort.sh").status().unwrap();
+    assert!(setup.success(), "tools/setup_ort.sh failed");
     let seq = sequence("turning", 202, 60);
     let model = std::path::Path::new("models/reference/detector.onnx");
     let detected = map_accuracy::detected(model, &seq).unwrap();

@@ -4,6 +4,9 @@
 //! server with a store and the reference detector, and the rules file has
 //! the structure Prometheus loads.
 
+#[macro_use]
+mod tiers;
+
 mod detector_common;
 
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
@@ -110,6 +113,7 @@ async fn metrics_text(addr: std::net::SocketAddr) -> String {
 
 #[tokio::test]
 async fn every_metric_the_dashboard_and_alerts_query_is_served() {
+    needs!("ops_kit", Pip);
     setup("setup_ort.sh");
     let dir = tempfile::tempdir().unwrap();
     let mut config =

@@ -7,6 +7,9 @@
 //! `tools/requirements.txt`) is built by `tools/setup_venv.sh`; this test
 //! runs it and fails when it cannot: it never skips.
 
+#[macro_use]
+mod tiers;
+
 mod serve_common;
 
 use serve_common::{Server, output_within};
@@ -48,6 +51,7 @@ fn run_ok(cmd: &mut Command) -> Output {
 
 #[test]
 fn python_client_streams_the_same_tracks_as_the_offline_command() {
+    needs!("python_client", Pip);
     let python = python();
     let dir = tempfile::tempdir().unwrap();
     let det = dir.path().join("det.txt");

@@ -8,6 +8,9 @@
 //! through a server kill and its own restart. The venv comes from
 //! `tools/setup_venv.sh`; this test never skips.
 
+#[macro_use]
+mod tiers;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -40,6 +43,7 @@ fn only_wheel(dir: &Path) -> PathBuf {
 
 #[test]
 fn the_python_client_wheel_builds_and_passes_its_tests_against_a_real_server() {
+    needs!("python_package", Pip);
     let python = python();
     let dir = tempfile::tempdir().unwrap();
     let dist = dir.path().join("dist");

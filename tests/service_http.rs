@@ -3,6 +3,9 @@
 //! sessions in the store are visible and closable, a rejected create writes
 //! nothing, and the metrics a scraper expects are there.
 
+#[macro_use]
+mod tiers;
+
 mod http_common;
 
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
@@ -87,6 +90,7 @@ async fn every_http_error_is_the_documented_json() {
 /// document, and the images route describes binary bodies of all three types.
 #[tokio::test]
 async fn the_openapi_document_passes_a_validator() {
+    needs!("service_http", Pip);
     let server = service::start(memory_config()).await.unwrap();
     let (status, _, spec) = request(server.http_addr, "GET", "/openapi.json", None, "").await;
     assert_eq!(status, 200);

@@ -4,6 +4,9 @@
 //! refused when mutual TLS is required, and a plaintext client fails with a
 //! clear error; new certificates are taken without a restart.
 
+#[macro_use]
+mod tiers;
+
 use cylindtrack::service::auth::{CertIdentity, KeyEntry, Role, hash_key};
 use cylindtrack::service::config::ServiceConfig;
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
@@ -80,6 +83,7 @@ fn det_file(dir: &Path) -> PathBuf {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
+    needs!("service_tls", Pip);
     let dir = tempfile::tempdir().unwrap();
     make_certs(dir.path());
     let server = service::start(tls_config(dir.path(), true)).await.unwrap();

@@ -4,6 +4,9 @@
 //! database" cuts every proxied connection and refuses new ones, which is
 //! what a client sees of a stopped or unreachable server.
 
+#[macro_use]
+mod tiers;
+
 mod store_common;
 mod store_pg;
 
@@ -88,6 +91,7 @@ async fn rows(db: &TestDb) -> i64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tracking_goes_on_through_a_database_outage_and_the_drop_counter_is_exact() {
+    needs!("store_outage", Postgres);
     let db = TestDb::create("outage").await;
     let proxy = Proxy::start("127.0.0.1:5432").await;
     let capacity = 30;

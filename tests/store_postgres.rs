@@ -3,6 +3,9 @@
 //! session over after the lease from the last checkpoint, and the stale
 //! owner, resumed, can no longer write.
 
+#[macro_use]
+mod tiers;
+
 mod store_common;
 mod store_pg;
 
@@ -17,6 +20,7 @@ async fn max_checkpoint(db: &TestDb) -> Option<i64> {
 
 #[tokio::test]
 async fn the_other_replica_takes_over_after_the_lease_and_the_stale_owner_is_fenced() {
+    needs!("store_postgres", Postgres);
     let db = TestDb::create("takeover").await;
     let dir = tempfile::tempdir().unwrap();
     let env = vec![

@@ -6,6 +6,9 @@
 //! strip, and the map shows the robot. Screenshots go to
 //! `CYLINDTRACK_UI_SCREENSHOTS` when set (`make ui-screenshots`: docs/img).
 
+#[macro_use]
+mod tiers;
+
 use cylindtrack::commands::map_accuracy::pose_of;
 use cylindtrack::commands::simulate::SimulateArgs;
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
@@ -24,6 +27,7 @@ fn chromium() -> String {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_page_shows_the_session_its_tracks_one_id_across_the_seam_and_the_robot_on_the_map() {
+    needs!("ui_browser", Chromium);
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     assert!(
         Path::new(&chromium()).is_file() && root.join("tests/ui/node_modules/playwright-core").is_dir(),

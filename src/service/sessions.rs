@@ -701,8 +701,14 @@ impl SessionManager {
                     self.final_checkpoint(&session, &state, "close", Release::Closed);
                 }
                 self.gone(&session, "closed");
-                if let (true, Some(store)) = (purge, store) {
-                    store.close_stored(key, true).await?;
+                if let Some(store) = store {
+                    // The close's checkpoint and release land before the
+                    // answer, so that a listing right after it does not
+                    // show the session as stored.
+                    store.wait_for_pending_checkpoint(key).await;
+                    if purge {
+                        store.close_stored(key, true).await?;
+                    }
                 }
                 Ok(())
             }

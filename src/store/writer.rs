@@ -26,7 +26,7 @@ const RETENTION_CHUNK: i64 = 5000;
 
 impl Store {
     /// Waits (bounded) until no checkpoint of `key` is queued or being written.
-    pub(super) async fn wait_for_pending_checkpoint(&self, key: &SessionKey) {
+    pub async fn wait_for_pending_checkpoint(&self, key: &SessionKey) {
         // A checkpoint of this session still queued or being written (an
         // eviction or close just before this attach) is newer than anything
         // in the database: reading before it lands would resume a closed

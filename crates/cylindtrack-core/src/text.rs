@@ -122,3 +122,41 @@ mod tests {
         assert!(cut.len() <= 1024 + 32 && cut.ends_with("bytes)"), "{cut}");
     }
 }
+
+/// `in_api_terms` reads serde's wording: these pin it to the locked serde
+/// and serde_json with their real messages.
+#[cfg(all(test, feature = "serde"))]
+mod pinned {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    #[allow(dead_code)]
+    struct Probe {
+        n: u64,
+        i: i64,
+        f: f64,
+        list: Vec<u8>,
+    }
+
+    fn said(json: &str) -> String {
+        in_api_terms(&serde_json::from_str::<Probe>(json).unwrap_err().to_string())
+    }
+
+    #[test]
+    fn serdes_real_messages_come_out_in_json_terms() {
+        let base = |field: &str, value: &str| {
+            let mut v = serde_json::json!({"n": 1, "i": 1, "f": 1.0, "list": []});
+            v[field] = serde_json::from_str(value).unwrap();
+            said(&v.to_string())
+        };
+        assert!(base("n", "-1").contains("expected a non-negative integer"), "{}", base("n", "-1"));
+        assert!(base("i", "1.5").contains("number `1.5`, expected an integer"), "{}", base("i", "1.5"));
+        assert!(base("f", "\"x\"").contains("expected a number"), "{}", base("f", "\"x\""));
+        assert!(base("list", "{}").contains("invalid type: object, expected an array"), "{}", base("list", "{}"));
+        assert!(said("[1]").contains("expected an object"), "{}", said("[1]"));
+        assert_eq!(
+            serde_reason(&serde_json::from_str::<u64>("true").unwrap_err().to_string()),
+            "expected u64 at line 1 column 4".replace("u64", "a non-negative integer")
+        );
+    }
+}

@@ -117,3 +117,71 @@ pub fn unreadable_request(status: &tonic::Status, max_message_bytes: usize) -> O
         _ => None,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! The restatements above read upstream wording (prost's decode
+    //! errors as tonic reports them, axum's rejection texts): these pin
+    //! that wording to the locked versions, so an upgrade that changes it
+    //! fails here rather than leaking "Failed to deserialize ..." or
+    //! "malformed message" to clients.
+    use super::*;
+    use axum::extract::{FromRequest, FromRequestParts};
+    use prost::Message;
+
+    #[test]
+    fn prost_decode_errors_read_as_tonic_reports_them_name_their_reason() {
+        use crate::service::proto as pb;
+        // A field with wire type 7, a varint that never ends, a length past the end.
+        for (bytes, reason) in [
+            (&[0x0f_u8][..], "invalid wire type"),
+            (&[0x08, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff][..], "invalid varint"),
+            (&[0x12, 0x05, 0x01][..], "buffer underflow"),
+        ] {
+            let e = pb::TrackRequest::decode(bytes).unwrap_err();
+            // tonic-prost's decoder turns a DecodeError into Internal with its Display.
+            let status = tonic::Status::internal(e.to_string());
+            let restated = unreadable_request(&status, 1024).expect("an unreadable request is restated");
+            assert_eq!(restated.code(), tonic::Code::InvalidArgument);
+            assert!(restated.message().contains(reason), "{bytes:?}: {} -> {}", status.message(), restated.message());
+        }
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[allow(dead_code)]
+    struct Probe {
+        x: u64,
+    }
+
+    fn json_request(body: &'static str) -> axum::extract::Request {
+        http::Request::builder()
+            .method("POST")
+            .header("content-type", "application/json")
+            .body(axum::body::Body::from(body))
+            .unwrap()
+    }
+
+    #[tokio::test]
+    async fn axum_rejection_texts_are_the_ones_restated() {
+        let wrong_type = axum::Json::<Probe>::from_request(json_request(r#"{"x": "a"}"#), &()).await.unwrap_err();
+        let text = wrong_type.body_text();
+        assert!(text.starts_with("Failed to deserialize the JSON body into the target type: "), "{text}");
+        let said = ApiError::from(wrong_type).0.to_string();
+        assert!(!said.contains("Failed to") && said.contains("a non-negative integer"), "{said}");
+
+        let not_json = axum::Json::<Probe>::from_request(json_request("{x"), &()).await.unwrap_err();
+        assert!(
+            not_json.body_text().starts_with("Failed to parse the request body as JSON: "),
+            "{}",
+            not_json.body_text()
+        );
+        let said = ApiError::from(not_json).0.to_string();
+        assert!(said.contains("not JSON: ") && !said.contains("Failed to"), "{said}");
+
+        let (mut parts, ()) = http::Request::builder().uri("/x?x=-1").body(()).unwrap().into_parts();
+        let bad_query = axum::extract::Query::<Probe>::from_request_parts(&mut parts, &()).await.unwrap_err();
+        assert!(bad_query.body_text().starts_with("Failed to deserialize query string: "), "{}", bad_query.body_text());
+        let said = ApiError::from(bad_query).0.to_string();
+        assert!(!said.contains("Failed to") && said.starts_with("invalid query: "), "{said}");
+    }
+}
