@@ -132,10 +132,11 @@ mod tests {
     #[test]
     fn prost_decode_errors_read_as_tonic_reports_them_name_their_reason() {
         use crate::service::proto as pb;
-        // A field with wire type 7, a varint that never ends, a length past the end.
+        // A key with wire type 7, an unknown varint field (15) whose value
+        // never ends, a length past the end.
         for (bytes, reason) in [
             (&[0x0f_u8][..], "invalid wire type"),
-            (&[0x08, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff][..], "invalid varint"),
+            (&[0x78, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff][..], "invalid varint"),
             (&[0x12, 0x05, 0x01][..], "buffer underflow"),
         ] {
             let e = pb::TrackRequest::decode(bytes).unwrap_err();
