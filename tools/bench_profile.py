@@ -49,10 +49,12 @@ def outputs(binary, tag):
                        capture_output=True)
         seq = os.path.join(root, os.listdir(root)[0])
         tracks = os.path.join(root, "tracks.txt")
+        # simulate's default frame, 2048x480
         subprocess.run([binary, "track", "--detections", os.path.join(seq, "det", "det.txt"), "--ego",
-                        os.path.join(seq, "ego.txt"), "--out", tracks], check=True, capture_output=True)
-        table = subprocess.run([binary, "eval", "--gt", os.path.join(seq, "gt", "gt.txt"), "--tracks", tracks],
-                               check=True, capture_output=True).stdout
+                        os.path.join(seq, "ego.txt"), "--width", "2048", "--height", "480", "--out", tracks],
+                       check=True, capture_output=True)
+        table = subprocess.run([binary, "eval", "--gt", os.path.join(seq, "gt", "gt.txt"), "--tracks", tracks,
+                                "--width", "2048", "--height", "480"], check=True, capture_output=True).stdout
         with open(os.path.join(root, "eval.txt"), "wb") as f:
             f.write(table)
         for dirpath, _, names in os.walk(root):
