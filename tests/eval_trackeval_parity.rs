@@ -17,7 +17,8 @@
 //! - MOTChallenge-classed GT with distractors under `--preproc` (MOT17 and
 //!   MOT20 rules).
 //!
-//! The venv is not optional: when it cannot be built this test fails.
+//! The venv is not optional: when it cannot be built this test fails (and
+//! with no Python and pip at all it is left out, except under make test).
 
 #[macro_use]
 mod tiers;
@@ -47,7 +48,7 @@ fn python() -> &'static Path {
         let out = Command::new("bash").arg(&script).output().expect("bash runs");
         assert!(
             out.status.success(),
-            "{} failed, so the TrackEval reference cannot run (this test never skips):\n{}\n{}",
+            "{} failed, so the TrackEval reference cannot run (under make test this never skips):\n{}\n{}",
             script.display(),
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)

@@ -5,7 +5,8 @@
 //!
 //! The client's venv (grpcio, grpcio-tools, protobuf from
 //! `tools/requirements.txt`) is built by `tools/setup_venv.sh`; this test
-//! runs it and fails when it cannot: it never skips.
+//! runs it and fails when it cannot (without Python and pip at all it is
+//! left out, except under make test).
 
 #[macro_use]
 mod tiers;
@@ -30,7 +31,7 @@ fn python() -> PathBuf {
     let out = Command::new("bash").arg(root().join("tools/setup_venv.sh")).output().expect("bash runs");
     assert!(
         out.status.success(),
-        "tools/setup_venv.sh failed, so the Python client cannot run (this test never skips):\n{}\n{}",
+        "tools/setup_venv.sh failed, so the Python client cannot run (under make test this never skips):\n{}\n{}",
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );

@@ -6,7 +6,8 @@
 //! mutual TLS, no server, the README's example, and
 //! `examples/fleet_backend.py` writing two cameras' tracks to PostgreSQL
 //! through a server kill and its own restart. The venv comes from
-//! `tools/setup_venv.sh`; this test never skips.
+//! `tools/setup_venv.sh`; under make test it never
+//! skips (tests/tiers/mod.rs).
 
 #[macro_use]
 mod tiers;

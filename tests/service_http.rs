@@ -107,7 +107,7 @@ async fn the_openapi_document_passes_a_validator() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("openapi.json");
     std::fs::write(&path, &spec).unwrap();
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    let python = tiers::venv_python();
     let out = std::process::Command::new(&python)
         .args(["-m", "openapi_spec_validator"])
         .arg(&path)

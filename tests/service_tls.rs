@@ -145,7 +145,7 @@ async fn mutual_tls_maps_the_certificate_to_an_identity_and_refuses_the_rest() {
     assert!(String::from_utf8_lossy(&out.stdout).lines().count() > 100);
 
     // The Python grpcio client.
-    let python = root().join(".venv/bin/python");
+    let python = tiers::venv_python();
     let out = Command::new(&python)
         .arg(root().join("tools/client_example.py"))
         .args(["--target", &format!("localhost:{}", server.grpc_addr.port()), "--width", "3840", "--height", "1920"])

@@ -107,3 +107,25 @@ macro_rules! needs {
         }
     };
 }
+
+/// The interpreter of the project's `.venv` (or `$VENV`), built first by
+/// `tools/setup_venv.sh` (idempotent, once per test binary).
+pub fn venv_python() -> std::path::PathBuf {
+    static READY: OnceLock<std::path::PathBuf> = OnceLock::new();
+    READY
+        .get_or_init(|| {
+            let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+            let out = Command::new("bash").arg(root.join("tools/setup_venv.sh")).output().expect("bash runs");
+            assert!(
+                out.status.success(),
+                "tools/setup_venv.sh failed:\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+            std::env::var_os("VENV")
+                .map(std::path::PathBuf::from)
+                .unwrap_or_else(|| root.join(".venv"))
+                .join("bin/python")
+        })
+        .clone()
+}

@@ -127,7 +127,7 @@ proptest! {
             let out = tracker.step(next, &detections, yaw).unwrap_or_else(|e| panic!("refused: {e}"));
             index = Some(next);
             for t in &out.tracks {
-                let numbers = [t.bbox.x, t.bbox.y, t.bbox.w, t.bbox.h, t.theta, t.theta_velocity, t.y, t.a, t.h];
+                let numbers = [t.bbox.x, t.bbox.y, t.bbox.w, t.bbox.h, t.theta, t.theta_velocity, t.y_center, t.aspect, t.height];
                 prop_assert!(numbers.iter().all(|v| v.is_finite()), "track {t:?}");
                 prop_assert!(t.depth.is_none_or(f64::is_finite) && t.depth_velocity.is_none_or(f64::is_finite));
                 prop_assert!(t.ground_position().is_none_or(|(x, z)| x.is_finite() && z.is_finite()));

@@ -72,18 +72,19 @@ pub struct TrackOutput {
     pub theta: f64,
     /// Radians per frame.
     pub theta_velocity: f64,
-    /// Vertical box centre, aspect `w / h`, height, and their velocities.
-    pub y: f64,
+    /// Vertical box centre, pixels. The state's names are the wire's
+    /// (`y_center`, `aspect`, `height`), so no door renames them.
+    pub y_center: f64,
     /// Aspect ratio `w / h`.
-    pub a: f64,
+    pub aspect: f64,
     /// Height, pixels.
-    pub h: f64,
+    pub height: f64,
     /// Vertical centre velocity, pixels per frame.
-    pub y_velocity: f64,
+    pub y_center_velocity: f64,
     /// Aspect-ratio velocity, per frame.
-    pub a_velocity: f64,
+    pub aspect_velocity: f64,
     /// Height velocity, pixels per frame.
-    pub h_velocity: f64,
+    pub height_velocity: f64,
     /// Filtered (DTM) depth and its velocity, once the track has seen depth.
     pub depth: Option<f64>,
     /// Filtered (DTM) depth change per frame.
@@ -970,12 +971,12 @@ impl Tracker {
             bbox: self.track_box(t),
             theta,
             theta_velocity,
-            y: m[1],
-            a: m[2],
-            h: m[3],
-            y_velocity: m[5],
-            a_velocity: m[6],
-            h_velocity: m[7],
+            y_center: m[1],
+            aspect: m[2],
+            height: m[3],
+            y_center_velocity: m[5],
+            aspect_velocity: m[6],
+            height_velocity: m[7],
             depth: t.depth.as_ref().map(|d| d.filter.depth()),
             depth_velocity: t.depth.as_ref().map(|d| d.filter.velocity()),
             observed_depth: t.depth.as_ref().map(|d| d.observed),
