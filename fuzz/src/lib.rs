@@ -39,7 +39,8 @@ pub fn step(tracker: &mut Tracker, frame: u64, detections: &[Detection], ego_yaw
             check_storable(tracker);
         }
         Err(e) => {
-            check_error(&e);
+            // As the service answers it: the tracker's error in the wire's table.
+            check_error(&Error::from(e));
             assert!(*tracker == before, "a refused frame changed the tracker");
         }
     }
