@@ -196,11 +196,10 @@ mod tests {
     use super::*;
 
     #[test]
-    fn echoed_input_and_wire_messages_are_bounded() {
+    fn wire_messages_are_bounded() {
+        // How much of an input a message repeats is the core's rule
+        // (`text::echo`, tested there); the wire bounds the whole message.
         let long = "v".repeat(1 << 20);
-        let echoed = echo(&long);
-        assert!(echoed.len() < MAX_ECHO + 32 && echoed.starts_with("\"vvv") && echoed.ends_with("bytes)"), "{echoed}");
-        assert_eq!(echo("short"), "\"short\"");
         let e = Error::invalid("settings", long);
         assert!(e.wire_message().len() <= MAX_WIRE_MESSAGE + 32);
         // A cut never splits a character.

@@ -21,10 +21,7 @@ fn root() -> PathBuf {
 }
 
 fn python() -> PathBuf {
-    let venv = std::env::var_os("VENV").map(PathBuf::from).unwrap_or_else(|| root().join(".venv"));
-    let status = Command::new("bash").arg(root().join("tools/setup_venv.sh")).status().expect("bash runs");
-    assert!(status.success(), "tools/setup_venv.sh failed: the ByteTrack reference cannot be installed");
-    venv.join("bin/python")
+    tiers::venv_python()
 }
 
 #[test]

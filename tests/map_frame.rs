@@ -6,6 +6,7 @@
 
 #[macro_use]
 mod tiers;
+mod detector_common;
 
 use cylindtrack::commands::map_accuracy::{self, map_errors, summarize};
 use cylindtrack::commands::simulate::SimulateArgs;
@@ -125,9 +126,7 @@ fn a_driving_turning_robot_sees_standing_people_stand_and_a_walker_walk() {
 #[test]
 fn map_positions_from_the_reference_detector_on_rendered_frames() {
     needs!("map_frame", Pip);
-    // The ONNX Runtime library from its PyPI wheel (idempotent; make test has run it).
-    let setup = std::process::Command::new("bash").arg("tools/setup_ort.sh").status().unwrap();
-    assert!(setup.success(), "tools/setup_ort.sh failed");
+    detector_common::setup("setup_ort.sh");
     let seq = sequence("turning", 202, 60);
     let model = std::path::Path::new("models/reference/detector.onnx");
     let detected = map_accuracy::detected(model, &seq).unwrap();

@@ -27,15 +27,7 @@ fn cylindtrack() -> Command {
 }
 
 fn python() -> PathBuf {
-    let venv = std::env::var_os("VENV").map(PathBuf::from).unwrap_or_else(|| root().join(".venv"));
-    let out = Command::new("bash").arg(root().join("tools/setup_venv.sh")).output().expect("bash runs");
-    assert!(
-        out.status.success(),
-        "tools/setup_venv.sh failed, so the Python client cannot run (under make test this never skips):\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    venv.join("bin/python")
+    tiers::venv_python()
 }
 
 fn run_ok(cmd: &mut Command) -> Output {

@@ -27,9 +27,7 @@ fn run_ok(cmd: &mut Command) -> String {
 }
 
 fn python() -> PathBuf {
-    run_ok(Command::new("bash").arg(root().join("tools/setup_venv.sh")));
-    let venv = std::env::var_os("VENV").map(PathBuf::from).unwrap_or_else(|| root().join(".venv"));
-    venv.join("bin/python")
+    tiers::venv_python()
 }
 
 fn only_wheel(dir: &Path) -> PathBuf {

@@ -360,18 +360,11 @@ async fn reopening_a_session_just_closed_always_starts_afresh() {
 }
 
 async fn post_frame(addr: &str, id: &str, frame: u64) -> serde_json::Value {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let body = frame_json(frame);
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let req = format!(
-        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nhost: test\r\nconnection: close\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
-        body.len()
-    );
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
-    serde_json::from_str(out.split_once("\r\n\r\n").unwrap().1).unwrap()
+    let path = format!("/v1/sessions/{id}/frames");
+    let (status, _, body) =
+        http_common::request(addr.parse().unwrap(), "POST", &path, Some("application/json"), &frame_json(frame)).await;
+    assert_eq!(status, 200, "{body}");
+    serde_json::from_str(&body).unwrap()
 }
 
 #[tokio::test]

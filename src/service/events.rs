@@ -18,7 +18,7 @@
 use crate::service::auth::Caller;
 use crate::service::auth::Identity;
 use crate::service::metrics::Metrics;
-pub use crate::service::published::{FrameEvent, SessionChange};
+use crate::service::published::{FrameEvent, SessionChange};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;

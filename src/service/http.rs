@@ -75,9 +75,9 @@ impl FromRequest<HttpState> for Body {
         let mut data = Vec::with_capacity(declared.min(limit));
         let mut chunks = body.into_data_stream();
         while let Some(chunk) = chunks.next().await {
-            let chunk = chunk.map_err(|e| ApiError(Error::invalid("body", format!("could not be read: {e}"))))?;
+            let chunk = chunk.map_err(|e| ApiError::from(Error::invalid("body", format!("could not be read: {e}"))))?;
             if data.len() + chunk.len() > limit {
-                return Err(ApiError(Error::TooLarge(format!(
+                return Err(ApiError::from(Error::TooLarge(format!(
                     "the body is larger than limits.max_message_bytes ({limit})"
                 ))));
             }
@@ -127,10 +127,10 @@ pub fn router(state: HttpState) -> axum::Router {
         )
         .merge(super::ui::router())
         .fallback(|uri: axum::http::Uri| async move {
-            ApiError(Error::NotFound(format!("no route {}; the API is described at /openapi.json", uri.path())))
+            ApiError::from(Error::NotFound(format!("no route {}; the API is described at /openapi.json", uri.path())))
         })
         .method_not_allowed_fallback(|method: axum::http::Method, uri: axum::http::Uri| async move {
-            ApiError(Error::MethodNotAllowed(format!("{} does not take {method}", uri.path())))
+            ApiError::from(Error::MethodNotAllowed(format!("{} does not take {method}", uri.path())))
         })
         .layer(body_limit)
         .layer(axum::middleware::from_fn_with_state(body_limits, super::doors::BodyLimits::check))
@@ -552,7 +552,7 @@ async fn get_image(
 ) -> Result<Response, ApiError> {
     let session = state.manager.get(&key(&caller, &id)?)?;
     let Some((frame, image)) = session.last_image() else {
-        return Err(ApiError(Error::NotFound(format!(
+        return Err(ApiError::from(Error::NotFound(format!(
             "session {id:?} has no image kept: images are kept for sessions fed images while an event stream watches them"
         ))));
     };
@@ -562,7 +562,7 @@ async fn get_image(
         ImageFormat::Rgb8 => {
             let data = tokio::task::spawn_blocking(move || rgb8_as_png(&image))
                 .await
-                .map_err(|e| ApiError(Error::Internal(e.to_string())))??;
+                .map_err(|e| ApiError::from(Error::Internal(e.to_string())))??;
             ("image/png", data)
         }
     };
@@ -571,13 +571,13 @@ async fn get_image(
 
 fn rgb8_as_png(image: &ImageInput) -> Result<Vec<u8>, ApiError> {
     let (Some(w), Some(h)) = (image.width, image.height) else {
-        return Err(ApiError(Error::Internal("a kept RGB8 image without its size".into())));
+        return Err(ApiError::from(Error::Internal("a kept RGB8 image without its size".into())));
     };
     let buffer = image::RgbImage::from_raw(w, h, image.data.clone())
-        .ok_or_else(|| ApiError(Error::Internal("a kept RGB8 image of the wrong length".into())))?;
+        .ok_or_else(|| ApiError::from(Error::Internal("a kept RGB8 image of the wrong length".into())))?;
     let mut out = std::io::Cursor::new(Vec::new());
     buffer
         .write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| ApiError(Error::Internal(format!("PNG encoding: {e}"))))?;
+        .map_err(|e| ApiError::from(Error::Internal(format!("PNG encoding: {e}"))))?;
     Ok(out.into_inner())
 }

@@ -28,8 +28,7 @@
 //! server refuses outright is dropped, counted by reason and warned about
 //! at most once per `WARN_EVERY`.
 
-pub use super::metrics::DropReason;
-use super::metrics::Metrics;
+use super::metrics::{DropReason, Metrics};
 use super::published::{FrameEvent, SessionChange};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};

@@ -4,8 +4,9 @@
 
 use super::auth::Caller;
 use super::config::ServiceConfig;
-use super::events::{EventHub, FrameEvent, SessionEvent, SessionEvents};
+use super::events::{EventHub, SessionEvent, SessionEvents};
 use super::metrics::Metrics;
+use super::published::FrameEvent;
 use crate::detector::{DetectorPool, ImageInput, StreamState};
 use crate::map::{CameraInMap, Pose};
 use crate::session::{InputKind, SessionInfo, SessionKey, SessionSpec, SessionStatus};
@@ -209,7 +210,7 @@ impl Session {
     /// A frame event of this session.
     pub(super) fn frame_event(
         &self,
-        step: Arc<crate::tracker::StepOutput>,
+        step: Arc<StepOutput>,
         timings: super::wire::frame::Timings,
         pose: Option<Pose>,
         has_image: bool,
@@ -263,13 +264,13 @@ impl Session {
         self.last_input.store(code, Ordering::Relaxed);
     }
 
-    /// Counts a stream as attached until the guard drops.
     /// The checkpoint frame to report with an HTTP frame answer: the
     /// first answer after a resume carries it, later ones do not.
     pub fn report_resume_once(&self) -> Option<u64> {
         self.resumed_from.filter(|_| !self.resume_reported.swap(true, Ordering::Relaxed))
     }
 
+    /// Counts a stream as attached until the guard drops.
     pub fn attach(self: &Arc<Self>) -> StreamAttachment {
         self.streams.fetch_add(1, Ordering::SeqCst);
         StreamAttachment(self.clone())
@@ -701,14 +702,13 @@ impl SessionManager {
                     self.final_checkpoint(&session, &state, "close", Release::Closed);
                 }
                 self.gone(&session, "closed");
-                if let Some(store) = store {
-                    // The close's checkpoint and release land before the
-                    // answer, so that a listing right after it does not
-                    // show the session as stored.
-                    store.wait_for_pending_checkpoint(key).await;
-                    if purge {
-                        store.close_stored(key, true).await?;
-                    }
+                // The close's checkpoint and release land before the answer,
+                // so that a listing right after it does not show the session
+                // as stored (a purge waits for them itself).
+                match (store, purge) {
+                    (Some(store), true) => store.close_stored(key, true).await?,
+                    (Some(store), false) => store.wait_for_pending_checkpoint(key).await,
+                    (None, _) => {}
                 }
                 Ok(())
             }

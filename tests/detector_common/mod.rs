@@ -19,13 +19,7 @@ pub fn setup(script: &str) {
 }
 
 pub fn python() -> PathBuf {
-    static READY: OnceLock<PathBuf> = OnceLock::new();
-    READY
-        .get_or_init(|| {
-            setup("setup_venv.sh");
-            root().join(".venv/bin/python")
-        })
-        .clone()
+    crate::tiers::venv_python()
 }
 
 pub fn runtime() -> detector::Runtime {

@@ -44,6 +44,14 @@ fn runs(program: &str, args: &[&str]) -> bool {
 }
 
 impl Need {
+    const ALL: [Need; 4] = [Need::Postgres, Need::Nats, Need::Chromium, Need::Pip];
+
+    /// [`Need::check`], once per test binary.
+    fn verdict(self) -> &'static Result<(), String> {
+        static VERDICTS: [OnceLock<Result<(), String>>; Need::ALL.len()] = [const { OnceLock::new() }; Need::ALL.len()];
+        VERDICTS[self as usize].get_or_init(|| self.check())
+    }
+
     /// Why it is missing, or `Ok` when this machine has it.
     pub fn check(self) -> Result<(), String> {
         match self {
@@ -83,12 +91,11 @@ impl Need {
 /// so each test returns at once; under `CYLINDTRACK_TEST_EVERYTHING=1` it
 /// panics instead, naming what is missing.
 pub fn can_run(suite: &str, needs: &[Need]) -> bool {
-    static VERDICT: OnceLock<Option<String>> = OnceLock::new();
-    let missing = VERDICT.get_or_init(|| {
-        let missing: Vec<String> = needs.iter().filter_map(|n| n.check().err()).collect();
-        (!missing.is_empty()).then(|| missing.join("; "))
-    });
-    let Some(why) = missing else { return true };
+    let missing: Vec<&str> = needs.iter().filter_map(|n| n.verdict().as_ref().err().map(String::as_str)).collect();
+    if missing.is_empty() {
+        return true;
+    }
+    let why = missing.join("; ");
     if std::env::var_os("CYLINDTRACK_TEST_EVERYTHING").is_some_and(|v| v == "1") {
         panic!("suite {suite} cannot run here, and make test runs every suite: {why}");
     }

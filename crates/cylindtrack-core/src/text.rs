@@ -156,7 +156,7 @@ mod pinned {
         assert!(said("[1]").contains("expected an object"), "{}", said("[1]"));
         assert_eq!(
             serde_reason(&serde_json::from_str::<u64>("true").unwrap_err().to_string()),
-            "expected u64 at line 1 column 4".replace("u64", "a non-negative integer")
+            "expected a non-negative integer at line 1 column 4"
         );
     }
 }

@@ -24,7 +24,7 @@ impl From<&Error> for ErrorBody {
 }
 
 /// An [`Error`] as an HTTP answer: its status and an [`ErrorBody`].
-pub struct ApiError(pub Error);
+pub struct ApiError(Error);
 
 impl From<Error> for ApiError {
     fn from(e: Error) -> Self {
