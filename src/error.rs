@@ -104,6 +104,18 @@ impl From<cylindtrack_core::Error> for Error {
     }
 }
 
+impl From<cylindtrack_eval::Error> for Error {
+    fn from(e: cylindtrack_eval::Error) -> Self {
+        match e {
+            cylindtrack_eval::Error::InvalidInput { field, message } => Error::InvalidInput { field, message },
+            cylindtrack_eval::Error::Parse { path, line, reason } => Error::Parse { path, line, reason },
+            cylindtrack_eval::Error::Io { path, source } => Error::Io { path, source },
+            cylindtrack_eval::Error::Internal(message) => Error::Internal(message),
+            cylindtrack_eval::Error::Tracker(e) => Error::from(e),
+        }
+    }
+}
+
 /// The one table from error kinds to wire codes: every front door (gRPC
 /// status, in-band frame error, HTTP status) goes through it.
 impl Error {

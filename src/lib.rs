@@ -4,14 +4,14 @@
 //! This package is the service and the command line. The tracker itself
 //! (`geometry`, `motion`, `tracker`, `map`) is the `cylindtrack-core` crate,
 //! plain synchronous Rust with no runtime, I/O or network, which a robot or
-//! a Python extension links without any of this (docs/architecture.md).
+//! a Python extension links without any of this; the evaluator and the
+//! MOTChallenge files (`eval`, `io`) are `cylindtrack-eval`
+//! (docs/architecture.md).
 
 pub mod client;
 pub mod commands;
 pub mod detector;
 pub mod error;
-pub mod eval;
-pub mod io;
 pub mod progress;
 pub mod service;
 pub mod session;
@@ -23,3 +23,6 @@ pub use error::{Error, Result};
 // The tracker lives in its own crate (crates/cylindtrack-core) so that it can
 // be used without the service; these keep its modules at their old paths.
 pub use cylindtrack_core::{geometry, map, motion, tracker};
+// The evaluator and the MOTChallenge files are crates/cylindtrack-eval.
+pub use cylindtrack_eval as eval;
+pub use cylindtrack_eval::io;

@@ -79,7 +79,7 @@ fn top_level_modules_form_no_circle() {
 #[test]
 fn nothing_below_the_service_imports_from_it() {
     let graph = imports();
-    for lower in ["session", "store", "detector", "eval", "sim", "io", "progress"] {
+    for lower in ["session", "store", "detector", "sim", "progress"] {
         let used = graph.get(lower).unwrap_or_else(|| panic!("no module {lower}"));
         for upper in ["service", "client", "commands"] {
             assert!(!used.contains(upper), "{lower} imports {upper}: {used:?}");
@@ -407,22 +407,42 @@ fn the_repository_cites_only_what_it_holds() {
 
 #[test]
 fn the_tracker_crate_links_nothing_async_networked_or_io() {
+    let crates = normal_dependencies("cylindtrack-core");
+    assert!(crates.contains("cylindtrack-core") && crates.contains("nalgebra"), "{crates:?}");
+    assert!(crates.len() <= 15, "cylindtrack-core pulls in {} crates: {crates:?}", crates.len());
+    for heavy in HEAVY.iter().chain(&["serde_json"]) {
+        assert!(!crates.contains(*heavy), "cylindtrack-core depends on {heavy}");
+    }
+}
+
+/// What the service needs and a library user must not be made to link.
+const HEAVY: &[&str] = &["tokio", "tonic", "axum", "sqlx", "ort", "prometheus", "hyper", "async-nats", "plotters"];
+
+/// The evaluator is what the Python bindings link beside the tracker: the
+/// same bar, files being its business.
+#[test]
+fn the_evaluator_crate_links_the_tracker_and_nothing_of_the_service() {
+    let crates = normal_dependencies("cylindtrack-eval");
+    assert!(crates.contains("cylindtrack-core") && crates.contains("rust-ini"), "{crates:?}");
+    assert!(!crates.contains("cylindtrack"), "cylindtrack-eval depends on the service: {crates:?}");
+    for heavy in HEAVY {
+        assert!(!crates.contains(*heavy), "cylindtrack-eval depends on {heavy}");
+    }
+}
+
+/// The crates `package` links (its normal dependencies, itself included).
+fn normal_dependencies(package: &str) -> BTreeSet<String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = std::process::Command::new(cargo)
-        .args(["tree", "--offline", "-p", "cylindtrack-core", "-e", "normal", "--prefix", "none"])
+        .args(["tree", "--offline", "-p", package, "-e", "normal", "--prefix", "none"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let crates: BTreeSet<String> = String::from_utf8(out.stdout)
+    String::from_utf8(out.stdout)
         .unwrap()
         .lines()
         .filter_map(|line| line.split_whitespace().next())
         .map(str::to_string)
-        .collect();
-    assert!(crates.contains("cylindtrack-core") && crates.contains("nalgebra"), "{crates:?}");
-    assert!(crates.len() <= 15, "cylindtrack-core pulls in {} crates: {crates:?}", crates.len());
-    for heavy in ["tokio", "tonic", "axum", "sqlx", "ort", "prometheus", "hyper", "serde_json", "async-nats"] {
-        assert!(!crates.contains(heavy), "cylindtrack-core depends on {heavy}");
-    }
+        .collect()
 }

@@ -124,7 +124,7 @@ pub fn read_inputs(args: &EvalArgs) -> Result<Vec<RawSequence>> {
                 return Err(Error::invalid(flag, "directory mode reads it from each <seq>/seqinfo.ini"));
             }
         }
-        return eval::mot::read_tree(&args.gt, &args.tracks);
+        return Ok(eval::mot::read_tree(&args.gt, &args.tracks)?);
     }
     let (Some(w), Some(h)) = (args.width, args.height) else {
         return Err(Error::invalid("--width/--height", "required when --gt is a file"));
@@ -149,7 +149,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<Report> {
     // Sequences are scored independently, one worker per core; the results
     // come back in sequence order, so the report never depends on the cores.
     let workers = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let sequences = super::parallel(inputs, workers, |raw| eval::evaluate_raw(raw, &options))?;
+    let sequences = super::parallel(inputs, workers, |raw| Ok(eval::evaluate_raw(raw, &options)?))?;
     if args.timings {
         let metrics = started.elapsed() - read;
         eprintln!(
@@ -174,81 +174,10 @@ pub fn run(args: &EvalArgs) -> Result<String> {
     }
 }
 
-/// The headline numbers of one row, in output order: name, value, and
-/// whether it is a count.
-fn summary(m: &Metrics) -> Vec<(&'static str, Option<f64>, bool)> {
-    let pct = |v: f64| Some(100.0 * v);
-    let hota = |f: &[f64; eval::hota::NUM_ALPHAS]| pct(eval::Hota::mean_of(f));
-    let count = |v: u64| Some(v as f64);
-    let (h, c, i) = (&m.hota, &m.clear, &m.identity);
-    vec![
-        ("HOTA", hota(&h.hota), false),
-        ("DetA", hota(&h.det_a), false),
-        ("AssA", hota(&h.ass_a), false),
-        ("LocA", hota(&h.loc_a), false),
-        ("DetRe", hota(&h.det_re), false),
-        ("DetPr", hota(&h.det_pr), false),
-        ("AssRe", hota(&h.ass_re), false),
-        ("AssPr", hota(&h.ass_pr), false),
-        ("MOTA", pct(c.mota), false),
-        ("MOTP", pct(c.motp), false),
-        ("IDF1", pct(i.idf1), false),
-        ("IDP", pct(i.idp), false),
-        ("IDR", pct(i.idr), false),
-        ("IDSW", count(c.idsw), true),
-        ("MT", count(c.mt), true),
-        ("ML", count(c.ml), true),
-        ("Frag", count(c.frag), true),
-        ("BCIC", m.bcic.value().map(|v| 100.0 * v), false),
-    ]
-}
-
-fn extra_counts(m: &Metrics) -> [(&'static str, u64); 8] {
-    let (c, i) = (&m.clear, &m.identity);
-    [
-        ("PT", c.pt),
-        ("CLR_TP", c.clr_tp),
-        ("CLR_FN", c.clr_fn),
-        ("CLR_FP", c.clr_fp),
-        ("IDTP", i.idtp),
-        ("IDFN", i.idfn),
-        ("IDFP", i.idfp),
-        ("BCIC_events", m.bcic.num_events() as u64),
-    ]
-}
-
-fn json_number(v: Option<f64>, is_count: bool) -> String {
-    match v {
-        None => "null".into(),
-        Some(v) if is_count => format!("{}", v as u64),
-        Some(v) => serde_json::to_string(&v).expect("finite numbers serialize"),
-    }
-}
-
-/// One object per sequence, then `COMBINED`, one member per line.
+/// One object per sequence, then `COMBINED`, one member per line
+/// ([`eval::report_json`], which the Python bindings print too).
 pub fn json(report: &Report) -> String {
-    let mut out = String::from("{\n");
-    let rows: Vec<&Metrics> = report.sequences.iter().chain(std::iter::once(&report.combined)).collect();
-    for (k, m) in rows.iter().enumerate() {
-        let mut fields: Vec<String> = summary(m)
-            .into_iter()
-            .map(|(key, v, is_count)| format!("\"{key}\": {}", json_number(v, is_count)))
-            .chain(extra_counts(m).into_iter().map(|(key, v)| format!("\"{key}\": {v}")))
-            .collect();
-        if !m.bcic_sweep.is_empty() {
-            let sweep: Vec<String> = m
-                .bcic_sweep
-                .iter()
-                .map(|(d, b)| format!("\"{d}\": {}", json_number(b.value().map(|v| 100.0 * v), false)))
-                .collect();
-            fields.push(format!("\"BCIC_sweep\": {{{}}}", sweep.join(", ")));
-        }
-        let name = serde_json::to_string(&m.name).expect("strings serialize");
-        let sep = if k + 1 < rows.len() { "," } else { "" };
-        let _ = writeln!(out, "  {name}: {{{}}}{sep}", fields.join(", "));
-    }
-    out.push_str("}\n");
-    out
+    eval::report_json(&report.sequences, &report.combined)
 }
 
 fn cell(v: Option<f64>, is_count: bool) -> String {
@@ -265,7 +194,7 @@ pub fn table(report: &Report) -> String {
     let rows: Vec<&Metrics> = report.sequences.iter().chain(std::iter::once(&report.combined)).collect();
     let name_w = rows.iter().map(|m| m.name.len()).max().unwrap_or(0).max("Sequence".len());
     let mut out = String::new();
-    let header = summary(&report.combined);
+    let header = report.combined.summary();
     let _ = write!(out, "{:<name_w$}", "Sequence");
     for (key, _, _) in &header {
         let _ = write!(out, " {key:>8}");
@@ -273,7 +202,7 @@ pub fn table(report: &Report) -> String {
     let _ = writeln!(out, " {:>8}", "M");
     for m in &rows {
         let _ = write!(out, "{:<name_w$}", m.name);
-        for (_, v, is_count) in summary(m) {
+        for (_, v, is_count) in m.summary() {
             let _ = write!(out, " {:>8}", cell(v, is_count));
         }
         let _ = writeln!(out, " {:>8}", m.bcic.num_events());

@@ -200,7 +200,7 @@ impl RowSink for Vec<u8> {
 
 impl RowSink for io::AtomicFile {
     fn write_rows(&mut self, rows: &[u8]) -> Result<()> {
-        self.write_all(rows)
+        Ok(self.write_all(rows)?)
     }
 }
 

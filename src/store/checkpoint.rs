@@ -30,10 +30,7 @@ impl Checkpoint {
         })?;
         checkpoint.tracker.check_restored()?;
         if let Some(c) = &checkpoint.camera {
-            c.pose.validate("checkpoint.camera.pose")?;
-            if ![c.x, c.y, c.heading, c.vx, c.vy].iter().all(|v| v.is_finite()) {
-                return Err(crate::Error::invalid("checkpoint.camera", "holds a value that is not finite"));
-            }
+            c.check_restored("checkpoint.camera")?;
         }
         Ok(checkpoint)
     }

@@ -166,6 +166,7 @@ mod tests {
             state: TrackState::Lost,
             age: 3,
             hits: 2,
+            detection: None,
             map: None,
         };
         let placed = crate::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };

@@ -134,6 +134,16 @@ impl CameraInMap {
         CameraInMap { frame, pose, x, y, heading: pose.yaw + mounting.yaw, vx, vy }
     }
 
+    /// Checks a camera read back from a checkpoint: a valid pose and finite
+    /// derived values (`field` names it in the error).
+    pub fn check_restored(&self, field: &str) -> Result<()> {
+        self.pose.validate(&format!("{field}.pose"))?;
+        if ![self.x, self.y, self.heading, self.vx, self.vy].iter().all(|v| v.is_finite()) {
+            return Err(Error::invalid(field, "holds a value that is not finite"));
+        }
+        Ok(())
+    }
+
     /// The ego yaw from the previous pose to this one, when there was one.
     pub fn ego_yaw_since(&self, previous: Option<&CameraInMap>) -> Option<f64> {
         previous.filter(|p| self.frame > p.frame).map(|p| -wrap(self.pose.yaw - p.pose.yaw))
@@ -196,6 +206,7 @@ mod tests {
             state: TrackState::Tracked,
             age: 0,
             hits: 1,
+            detection: None,
             map: None,
         }
     }

@@ -291,7 +291,14 @@ fn snapshot_round_trip_continues_identically() {
         let a = original.step(i as u64 + 1, d, Some(0.001)).unwrap();
         let b = restored.step(i as u64 + 1, d, Some(0.001)).unwrap();
         assert_eq!(a, b, "frame {}", i + 1);
-        assert_eq!(restored.last_output().as_ref(), Some(&b), "the last output is rebuilt exactly");
+        // Which detection each track took is the step's own answer, not
+        // state: the rebuilt output has everything else, exactly.
+        let mut rebuilt = restored.last_output().unwrap();
+        assert!(rebuilt.tracks.iter().all(|t| t.detection.is_none()));
+        for (r, t) in rebuilt.tracks.iter_mut().zip(&b.tracks) {
+            r.detection = t.detection;
+        }
+        assert_eq!(rebuilt, b, "the last output is rebuilt exactly");
     }
 }
 
@@ -504,4 +511,38 @@ fn two_people_each_touching_an_edge_are_not_joined() {
     let out = run(&mut t, &frames);
     assert_eq!(ids(&out).len(), 2);
     assert!(out.iter().all(|s| s.tracks.len() == 2 && s.tracks.iter().all(|tr| (tr.bbox.w - 20.0).abs() < 1.0)));
+}
+
+/// Five people apart, listed in another order every frame, with a
+/// low-score false positive in between: every output track names the
+/// detection it took, and that is always the same person's.
+#[test]
+fn each_track_names_the_detection_it_took_whatever_the_order() {
+    for preset in Preset::ALL {
+        let mut t = tracker(preset.config());
+        let mut person_of_track = std::collections::HashMap::new();
+        for f in 1..=60u64 {
+            let mut order: Vec<usize> = (0..6).collect();
+            order.rotate_left(f as usize % 6);
+            if f % 2 == 1 {
+                order.reverse();
+            }
+            // Person 5 is the false positive: too weak to start a track.
+            let detections: Vec<Detection> = order
+                .iter()
+                .map(|&k| {
+                    let score = if k == 5 { 0.3 } else { 0.9 };
+                    det(100.0 + 350.0 * k as f64 + 2.0 * f as f64, 150.0, 40.0, 100.0, score).with_depth(3.0)
+                })
+                .collect();
+            let out = t.step(f, &detections, None).unwrap();
+            assert_eq!(out.tracks.len(), 5, "{preset:?} frame {f}");
+            for track in &out.tracks {
+                let j = track.detection.unwrap_or_else(|| panic!("{preset:?} frame {f}: track {} names none", track.id));
+                let person = order[j];
+                assert_ne!(person, 5, "{preset:?} frame {f}: a track took the false positive");
+                assert_eq!(*person_of_track.entry(track.id).or_insert(person), person, "{preset:?} frame {f}");
+            }
+        }
+    }
 }

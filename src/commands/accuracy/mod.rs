@@ -164,7 +164,7 @@ pub fn raw_sequence(sequence: &SimSequence, tracks: Vec<TrackRow>) -> RawSequenc
 
 /// Tracks and evaluates one sequence.
 pub fn evaluate(config: &TrackerConfig, sequence: &SimSequence, options: &EvalOptions) -> Result<Metrics> {
-    eval::evaluate_raw(&raw_sequence(sequence, track(config, sequence)?), options)
+    Ok(eval::evaluate_raw(&raw_sequence(sequence, track(config, sequence)?), options)?)
 }
 
 /// A row's metrics: per sequence, per scenario, and over the whole suite.

@@ -454,9 +454,145 @@ impl TrackerConfig {
     }
 }
 
+/// The values a setting takes: what [`TrackerConfig::validate`] and the
+/// settings' types accept, for a caller that lists settings or checks them
+/// before building a config (the Python bindings' `settings()`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SettingValues {
+    /// A number in `[low, high]`, `low` itself excluded when `low_open`;
+    /// `nullable`: may also be unset (`null`, Python's `None`).
+    Number {
+        /// Smallest value (or bound, when `low_open`).
+        low: f64,
+        /// Largest value.
+        high: f64,
+        /// `low` is not a value.
+        low_open: bool,
+        /// `null` is a value.
+        nullable: bool,
+    },
+    /// A whole number in `[low, high]`.
+    Integer {
+        /// Smallest value.
+        low: u64,
+        /// Largest value.
+        high: u64,
+    },
+    /// `true` or `false`.
+    Flag,
+    /// One of these words.
+    Choice(&'static [&'static str]),
+}
+
+/// One setting of [`TrackerConfig`]: its key and its values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setting {
+    /// The key, as `key=value` overrides and the serde form spell it.
+    pub name: &'static str,
+    /// What it takes.
+    pub values: SettingValues,
+}
+
+/// Every setting of [`TrackerConfig`], in the order of its fields. Beside
+/// the cross rule `tau_low <= tau_high`, these are all the rules there are.
+pub fn settings() -> Vec<Setting> {
+    use SettingValues::*;
+    let unit = Number { low: 0.0, high: 1.0, low_open: false, nullable: false };
+    let bounded = Number { low: 0.0, high: MAX_SETTING, low_open: false, nullable: false };
+    let positive_or_unset = Number { low: 0.0, high: MAX_SETTING, low_open: true, nullable: true };
+    let whole = Integer { low: 0, high: u32::MAX as u64 };
+    let table = [
+        ("motion", Choice(&["cylindrical", "planar"])),
+        ("overlap", Choice(&["img", "hpv", "cyl", "sph"])),
+        ("iou_plus_one_pixel", Flag),
+        ("depth", Choice(&["off", "raw", "dtm"])),
+        ("lambda_z", unit),
+        ("depth_cost_scale", positive_or_unset),
+        ("lambda_theta", unit),
+        ("lambda_a", unit),
+        ("embedding_momentum", unit),
+        ("fuse_score", Flag),
+        ("tau_high", unit),
+        ("tau_low", unit),
+        ("tau_new", Number { low: 0.0, high: MAX_SETTING, low_open: false, nullable: true }),
+        ("tau_match", bounded),
+        ("tau_second", bounded),
+        ("tau_unconfirmed", bounded),
+        ("duplicate_threshold", bounded),
+        ("track_buffer", whole),
+        ("strict_high_threshold", Flag),
+        ("motion_q_scale", bounded),
+        ("motion_r_scale", bounded),
+        ("depth_q_scale", bounded),
+        ("depth_r_scale", bounded),
+        ("ego_compensation", Flag),
+        ("depth_gate", positive_or_unset),
+        ("recovery_gate", positive_or_unset),
+        ("recovery_frames", whole),
+        ("estimate_turn", Flag),
+        ("join_seam_splits", Flag),
+    ];
+    table.into_iter().map(|(name, values)| Setting { name, values }).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The catalogue against the rules themselves: every key is a field,
+    /// every field is listed, and each bound is exactly where
+    /// `with_overrides` and `validate` start refusing.
+    #[cfg(feature = "serde")]
+    #[test]
+    fn the_settings_catalogue_is_what_the_config_accepts() {
+        let fields = serde_json::to_value(TrackerConfig::default()).unwrap();
+        let keys: Vec<&String> = fields.as_object().unwrap().keys().collect();
+        let listed: Vec<&str> = settings().iter().map(|s| s.name).collect();
+        assert_eq!(keys.len(), listed.len(), "{keys:?} vs {listed:?}");
+        for key in &keys {
+            assert!(listed.contains(&key.as_str()), "{key} is not in the catalogue");
+        }
+        // The cross rule held apart: tau_low is probed under tau_high = 1,
+        // tau_high over tau_low = 0.
+        let accepts = |name: &str, raw: String| {
+            let base = match name {
+                "tau_low" => vec!["tau_high=1".to_string()],
+                "tau_high" => vec!["tau_low=0".to_string()],
+                _ => Vec::new(),
+            };
+            let all: Vec<String> = base.into_iter().chain([format!("{name}={raw}")]).collect();
+            TrackerConfig::default().with_overrides(all.iter().map(String::as_str)).is_ok()
+        };
+        for setting in settings() {
+            let name = setting.name;
+            match setting.values {
+                SettingValues::Number { low, high, low_open, nullable } => {
+                    let step = high.max(1.0) * 1e-9;
+                    assert_eq!(accepts(name, format!("{low:?}")), !low_open, "{name} at {low}");
+                    assert!(accepts(name, format!("{:?}", low + step)), "{name} just above {low}");
+                    assert!(accepts(name, format!("{high:?}")), "{name} at {high}");
+                    assert!(!accepts(name, format!("{:?}", high + step.max(high * 1e-9))), "{name} above {high}");
+                    assert!(!accepts(name, format!("{:?}", low - step)), "{name} below {low}");
+                    assert_eq!(accepts(name, "null".into()), nullable, "{name} = null");
+                }
+                SettingValues::Integer { low, high } => {
+                    assert!(accepts(name, low.to_string()) && accepts(name, high.to_string()), "{name}");
+                    assert!(!accepts(name, (high + 1).to_string()) && !accepts(name, "-1".into()), "{name}");
+                    assert!(!accepts(name, "1.5".into()), "{name} takes a fraction");
+                }
+                SettingValues::Flag => {
+                    assert!(accepts(name, "true".into()) && accepts(name, "false".into()), "{name}");
+                    assert!(!accepts(name, "1".into()), "{name} takes a number");
+                }
+                SettingValues::Choice(words) => {
+                    for word in words {
+                        assert!(accepts(name, word.to_string()), "{name} = {word}");
+                    }
+                    assert!(!accepts(name, "no_such_word".into()), "{name} takes any word");
+                }
+            }
+        }
+    }
 
     #[test]
     fn defaults_are_the_papers() {

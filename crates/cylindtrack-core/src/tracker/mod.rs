@@ -6,7 +6,7 @@ pub mod config;
 mod cost;
 mod track;
 
-pub use config::{AblationRow, DepthMode, MotionModel, Preset, TrackerConfig, ablation_rows};
+pub use config::{AblationRow, DepthMode, MotionModel, Preset, Setting, SettingValues, TrackerConfig, ablation_rows, settings};
 pub use track::{
     Compact, Detection, MAX_DEPTH, MAX_EMBEDDING_LEN, MAX_EMBEDDING_VALUE, MIN_BOX_SIDE, Sentinel, Track, TrackDepth,
     TrackState,
@@ -101,6 +101,12 @@ pub struct TrackOutput {
     pub age: u64,
     /// Detections matched, the first included.
     pub hits: u64,
+    /// The index, in the detections given to this step, of the detection
+    /// the track took in it (for a seam-joined pair, the left piece's):
+    /// what boxmot's `det_ind` column reports. `None` in an output rebuilt
+    /// by [`Tracker::last_output`]. Not part of any wire or stored form.
+    #[cfg_attr(feature = "serde", serde(skip))]
+    pub detection: Option<usize>,
     /// Position and velocity in the fleet's map frame: set by the session
     /// when its frames carry the robot's pose, never by the tracker.
     #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
@@ -216,6 +222,10 @@ struct Arena {
     /// `tracks[tracked_before..existing]` the lost list; new tracks follow.
     tracked_before: usize,
     existing: usize,
+    /// `(track, detection)` for every track that took a detection this
+    /// step, new tracks included, by position in `tracks` and in the
+    /// step's detection list.
+    matched: Vec<(usize, usize)>,
 }
 
 impl Tracker {
@@ -258,7 +268,7 @@ impl Tracker {
         let frame = self.last_frame?;
         let tracks = collect_within(
             self.tracked.len(),
-            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
+            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame, None)),
         );
         Some(StepOutput { frame, tracks, removed: self.last_removed.clone() })
     }
@@ -339,7 +349,10 @@ impl Tracker {
             self.take_out_estimated_turn(&mut arena, &pool, detections, &high);
         }
         let joined = if self.config.join_seam_splits { self.join_seam_splits(&arena, &pool, detections) } else { None };
-        let detections = joined.as_deref().unwrap_or(detections);
+        let (detections, joined_origin) = match &joined {
+            Some((joined, origin)) => (joined.as_slice(), Some(origin.as_slice())),
+            None => (detections, None),
+        };
         let (high, low) = self.split_by_score(detections);
 
         let mut activated = Vec::with_capacity(arena.tracks.len() + detections.len());
@@ -398,7 +411,7 @@ impl Tracker {
         self.expire_lost(&mut arena, frame);
         let (tracked, lost) = self.rebuild_lists(&arena, &activated, &refound, &newly_lost, frame);
         let (tracked, lost) = self.suppress_duplicates(&arena, tracked, lost);
-        Ok(self.finish(arena, tracked, lost, frame))
+        Ok(self.finish(arena, tracked, lost, frame, joined_origin))
     }
 
     /// Returns the stream's embedding length after this frame: fixed by the
@@ -445,7 +458,8 @@ impl Tracker {
         let mut tracks = std::mem::take(&mut self.tracked);
         tracks.append(&mut self.lost);
         let existing = tracks.len();
-        Arena { tracks, tracked_before, existing }
+        let matched = Vec::with_capacity(existing);
+        Arena { tracks, tracked_before, existing, matched }
     }
 
     /// The camera turned by `yaw` since the last frame: every longitude moves
@@ -565,7 +579,14 @@ impl Tracker {
     /// make a box twice as wide as either's track), their rows overlap by half or more, and their depths
     /// are within a quarter of each other where both have depth. `None`
     /// when there is nothing to join.
-    fn join_seam_splits(&self, arena: &Arena, pool: &[usize], detections: &[Detection]) -> Option<Vec<Detection>> {
+    /// The detections with each split pair joined, and for each the index
+    /// of the detection it came from (the left piece, for a joined one).
+    fn join_seam_splits(
+        &self,
+        arena: &Arena,
+        pool: &[usize],
+        detections: &[Detection],
+    ) -> Option<(Vec<Detection>, Vec<usize>)> {
         let w = self.frame.width;
         // Each over-the-seam prediction as (its end past the left edge, its
         // start before the right edge, its rows, its width).
@@ -635,14 +656,16 @@ impl Tracker {
             joined_away[rights[c]] = true;
         }
         let mut out = Vec::with_capacity(detections.len() - pairs.len());
+        let mut origin = Vec::with_capacity(detections.len() - pairs.len());
         for (i, d) in detections.iter().enumerate() {
             match right_piece_of[i] {
                 Some(j) => out.push(seam_joined(d, &detections[j], w)),
                 None if !joined_away[i] => out.push(d.clone()),
-                None => {}
+                None => continue,
             }
+            origin.push(i);
         }
-        Some(out)
+        Some((out, origin))
     }
 
     /// High `s >= tau_h` and low `tau_l < s < tau_h`, in detection order.
@@ -789,6 +812,7 @@ impl Tracker {
         activated: &mut Vec<usize>,
         refound: &mut Vec<usize>,
     ) {
+        arena.matched.extend_from_slice(matches);
         for &(i, j) in matches {
             let was_tracked = arena.tracks[i].state == TrackState::Tracked;
             self.update_track(&mut arena.tracks[i], &detections[j], frame);
@@ -871,6 +895,7 @@ impl Tracker {
             };
             self.next_id += 1;
             activated.push(arena.tracks.len());
+            arena.matched.push((arena.tracks.len(), j));
             arena.tracks.push(track);
         }
     }
@@ -946,7 +971,18 @@ impl Tracker {
 
     /// Puts the surviving tracks back, reports the confirmed tracks that left,
     /// and builds the output.
-    fn finish(&mut self, arena: Arena, tracked: Vec<usize>, lost: Vec<usize>, frame: u64) -> StepOutput {
+    fn finish(
+        &mut self,
+        arena: Arena,
+        tracked: Vec<usize>,
+        lost: Vec<usize>,
+        frame: u64,
+        joined_origin: Option<&[usize]>,
+    ) -> StepOutput {
+        let mut detection_of: Vec<Option<usize>> = vec![None; arena.tracks.len()];
+        for &(i, j) in &arena.matched {
+            detection_of[i] = Some(joined_origin.map_or(j, |origin| origin[j]));
+        }
         let mut slots: Vec<Option<Track>> = arena.tracks.into_iter().map(Some).collect();
         self.tracked = tracked.iter().map(|&i| slots[i].take().expect("a track is in one list")).collect();
         self.lost = lost.iter().map(|&i| slots[i].take().expect("a track is in one list")).collect();
@@ -954,12 +990,16 @@ impl Tracker {
         self.last_removed.clone_from(&removed);
         let tracks = collect_within(
             self.tracked.len(),
-            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
+            self.tracked
+                .iter()
+                .zip(&tracked)
+                .filter(|(t, _)| t.is_activated)
+                .map(|(t, &i)| self.output(t, frame, detection_of[i])),
         );
         StepOutput { frame, tracks, removed }
     }
 
-    fn output(&self, t: &Track, frame: u64) -> TrackOutput {
+    fn output(&self, t: &Track, frame: u64, detection: Option<usize>) -> TrackOutput {
         let m = &t.motion.mean;
         let k = self.frame.radians_per_pixel();
         let (theta, theta_velocity) = match self.config.motion {
@@ -985,6 +1025,7 @@ impl Tracker {
             state: t.state,
             age: frame - t.start_frame,
             hits: t.hits as u64,
+            detection,
             map: None,
         }
     }

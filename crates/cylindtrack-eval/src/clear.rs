@@ -191,7 +191,7 @@ pub fn combine(all: &[Clear]) -> Clear {
 mod tests {
     use super::*;
 
-    use crate::eval::data::sequence_of_frames as data;
+    use crate::data::sequence_of_frames as data;
 
     #[test]
     fn continuation_bonus_keeps_the_previous_match() {

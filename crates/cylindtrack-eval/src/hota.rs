@@ -260,7 +260,7 @@ pub fn combine(all: &[Hota]) -> Hota {
 mod tests {
     use super::*;
 
-    use crate::eval::data::sequence_of_frames as data;
+    use crate::data::sequence_of_frames as data;
 
     #[test]
     fn alpha_grid() {

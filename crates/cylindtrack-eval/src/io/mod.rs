@@ -1,8 +1,8 @@
 //! MOTChallenge files: detections in, tracker output out, sequence info and
 //! ego-yaw files. Every malformed line is an error naming the file and line.
 
-use crate::geometry::{BBox, ErpFrame};
-use crate::tracker::{Detection, StepOutput, TrackOutput};
+use cylindtrack_core::geometry::{BBox, ErpFrame};
+use cylindtrack_core::tracker::{Detection, StepOutput, TrackOutput};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -595,7 +595,7 @@ mod tests {
 
     #[test]
     fn track_rows_are_the_bytes_format_wrote() {
-        use crate::tracker::{TrackOutput, TrackState};
+        use cylindtrack_core::tracker::{TrackOutput, TrackState};
         use rand::{RngExt, SeedableRng};
         use std::fmt::Write as _;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
@@ -627,6 +627,7 @@ mod tests {
                 state: TrackState::Tracked,
                 age: 1,
                 hits: 1,
+                detection: None,
                 map: None,
             }
         };

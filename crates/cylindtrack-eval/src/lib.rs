@@ -1,5 +1,6 @@
 //! Evaluation: HOTA, CLEAR, Identity (as TrackEval computes them) and BCIC
-//! (as the paper's supplement defines it), over MOTChallenge files.
+//! (as the paper's supplement defines it), over MOTChallenge files; and
+//! [`io`], the MOTChallenge readers and writers the command line uses.
 //!
 //! The pipeline is TrackEval's: [`mot`] reads the files, [`data`] matches
 //! GT and predictions frame by frame into a [`SequenceData`] (similarity
@@ -8,7 +9,7 @@
 //! a `combine` that merges sequences the way TrackEval's
 //! `combine_sequences` does. Every matching goes through [`lsap`], which
 //! breaks ties as scipy does, so counts agree with TrackEval exactly
-//! (`tests/eval_trackeval_parity.rs` checks them against the PyPI package).
+//! (the service's `tests/eval_trackeval_parity.rs` checks them against the PyPI package).
 //!
 //! Options beyond TrackEval's defaults:
 //! - [`Similarity::WrapAware`] replaces planar IoU by HPV-IoU in every
@@ -18,6 +19,8 @@
 //!   (distractor classes); off by default.
 
 pub mod bcic;
+pub mod error;
+pub mod io;
 pub mod clear;
 pub mod data;
 pub mod hota;
@@ -27,6 +30,7 @@ pub mod mot;
 pub mod numeric;
 
 pub use bcic::{Bcic, BcicParams};
+pub use error::{Error, Result};
 pub use clear::Clear;
 pub use data::{Preproc, SequenceData, Similarity, Timestep};
 pub use hota::Hota;
@@ -80,7 +84,7 @@ pub fn evaluate(data: &SequenceData, options: &EvalOptions) -> Metrics {
 }
 
 /// Reads, prepares and evaluates one raw sequence.
-pub fn evaluate_raw(raw: &RawSequence, options: &EvalOptions) -> crate::Result<Metrics> {
+pub fn evaluate_raw(raw: &RawSequence, options: &EvalOptions) -> Result<Metrics> {
     Ok(evaluate(&SequenceData::prepare(raw, options.similarity, options.preproc)?, options))
 }
 
@@ -112,3 +116,92 @@ pub fn combine(name: impl Into<String>, all: &[Metrics]) -> Metrics {
         bcic_sweep: sweep,
     }
 }
+
+impl Metrics {
+/// The headline numbers, in output order: name, value (ratios in percent,
+/// as TrackEval prints them; `None` for an undefined BCIC), and whether it
+/// is a count.
+pub fn summary(&self) -> Vec<(&'static str, Option<f64>, bool)> {
+    let m = self;
+    let pct = |v: f64| Some(100.0 * v);
+    let hota = |f: &[f64; hota::NUM_ALPHAS]| pct(Hota::mean_of(f));
+    let count = |v: u64| Some(v as f64);
+    let (h, c, i) = (&m.hota, &m.clear, &m.identity);
+    vec![
+        ("HOTA", hota(&h.hota), false),
+        ("DetA", hota(&h.det_a), false),
+        ("AssA", hota(&h.ass_a), false),
+        ("LocA", hota(&h.loc_a), false),
+        ("DetRe", hota(&h.det_re), false),
+        ("DetPr", hota(&h.det_pr), false),
+        ("AssRe", hota(&h.ass_re), false),
+        ("AssPr", hota(&h.ass_pr), false),
+        ("MOTA", pct(c.mota), false),
+        ("MOTP", pct(c.motp), false),
+        ("IDF1", pct(i.idf1), false),
+        ("IDP", pct(i.idp), false),
+        ("IDR", pct(i.idr), false),
+        ("IDSW", count(c.idsw), true),
+        ("MT", count(c.mt), true),
+        ("ML", count(c.ml), true),
+        ("Frag", count(c.frag), true),
+        ("BCIC", m.bcic.value().map(|v| 100.0 * v), false),
+    ]
+}
+
+/// The counts behind the headline numbers.
+pub fn counts(&self) -> [(&'static str, u64); 8] {
+    let m = self;
+    let (c, i) = (&m.clear, &m.identity);
+    [
+        ("PT", c.pt),
+        ("CLR_TP", c.clr_tp),
+        ("CLR_FN", c.clr_fn),
+        ("CLR_FP", c.clr_fp),
+        ("IDTP", i.idtp),
+        ("IDFN", i.idfn),
+        ("IDFP", i.idfp),
+        ("BCIC_events", m.bcic.num_events() as u64),
+    ]
+}
+
+}
+
+fn json_number(v: Option<f64>, is_count: bool) -> String {
+    match v {
+        None => "null".into(),
+        Some(v) if is_count => format!("{}", v as u64),
+        Some(v) => serde_json::to_string(&v).expect("finite numbers serialize"),
+    }
+}
+
+/// What `cylindtrack eval --json` prints: one object per sequence, then
+/// `combined`, one member per line; each has the keys of
+/// [`Metrics::summary`] then of [`Metrics::counts`], and `BCIC_sweep` when
+/// a sweep was asked.
+pub fn report_json(sequences: &[Metrics], combined: &Metrics) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::from("{\n");
+    let rows: Vec<&Metrics> = sequences.iter().chain(std::iter::once(combined)).collect();
+    for (k, m) in rows.iter().enumerate() {
+        let mut fields: Vec<String> = m.summary()
+            .into_iter()
+            .map(|(key, v, is_count)| format!("\"{key}\": {}", json_number(v, is_count)))
+            .chain(m.counts().into_iter().map(|(key, v)| format!("\"{key}\": {v}")))
+            .collect();
+        if !m.bcic_sweep.is_empty() {
+            let sweep: Vec<String> = m
+                .bcic_sweep
+                .iter()
+                .map(|(d, b)| format!("\"{d}\": {}", json_number(b.value().map(|v| 100.0 * v), false)))
+                .collect();
+            fields.push(format!("\"BCIC_sweep\": {{{}}}", sweep.join(", ")));
+        }
+        let name = serde_json::to_string(&m.name).expect("strings serialize");
+        let sep = if k + 1 < rows.len() { "," } else { "" };
+        let _ = writeln!(out, "  {name}: {{{}}}{sep}", fields.join(", "));
+    }
+    out.push_str("}\n");
+    out
+}
+

@@ -2,7 +2,7 @@
 //! `scipy.optimize.linear_sum_assignment`, which TrackEval calls for every
 //! matching it does.
 //!
-//! Why not [`crate::tracker::assign`]: an optimal assignment is often not
+//! Why not [`cylindtrack_core::tracker::assign`]: an optimal assignment is often not
 //! unique (a GT box overlapped equally by two predictions, a row of zeros),
 //! and HOTA's AssA, CLEAR's IDSW and MOTP depend on *which* optimum is
 //! picked. Agreement with TrackEval to the last count therefore needs the

@@ -3,7 +3,7 @@
 //! column. Detections (`io`), ground truth and tracker output (`eval::mot`)
 //! are all read through it.
 
-use crate::geometry::BBox;
+use cylindtrack_core::geometry::BBox;
 use crate::{Error, Result};
 use std::path::Path;
 

@@ -19,7 +19,7 @@
 //!   box is legal and simply never matches);
 //! - one trailing comma is tolerated (TrackEval drops an empty last field).
 
-use crate::geometry::{BBox, ErpFrame};
+use cylindtrack_core::geometry::{BBox, ErpFrame};
 use crate::io::{SeqInfo, read_seqinfo};
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
@@ -67,17 +67,17 @@ pub struct RawSequence {
 
 use crate::io::records::{Fields, each_record, parse_error};
 
-fn read_rows<T>(
+fn parse_rows<T>(
+    text: &str,
     path: &Path,
     columns: std::ops::RangeInclusive<usize>,
     what: &str,
     mut row: impl FnMut(&Fields<'_>) -> Result<T>,
     key: impl Fn(&T) -> (u64, u64),
 ) -> Result<Vec<T>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut rows = Vec::new();
     let mut keys: Vec<(u64, u64, usize)> = Vec::new();
-    each_record(&text, |line, cols| {
+    each_record(text, |line, cols| {
         if !columns.contains(&cols.len()) {
             return Err(parse_error(
                 path,
@@ -112,9 +112,19 @@ fn read_rows<T>(
     Ok(rows)
 }
 
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
 /// Reads a ground-truth file (`gt.txt`).
 pub fn read_gt(path: &Path) -> Result<Vec<GtRow>> {
-    read_rows(
+    parse_gt(&read_text(path)?, path)
+}
+
+/// [`read_gt`] on text already read; `path` names it in errors.
+pub fn parse_gt(text: &str, path: &Path) -> Result<Vec<GtRow>> {
+    parse_rows(
+        text,
         path,
         7..=10,
         "ground-truth",
@@ -135,7 +145,13 @@ pub fn read_gt(path: &Path) -> Result<Vec<GtRow>> {
 
 /// Reads a tracker-output file (`<seq>.txt`).
 pub fn read_tracks(path: &Path) -> Result<Vec<TrackRow>> {
-    read_rows(
+    parse_tracks(&read_text(path)?, path)
+}
+
+/// [`read_tracks`] on text already read; `path` names it in errors.
+pub fn parse_tracks(text: &str, path: &Path) -> Result<Vec<TrackRow>> {
+    parse_rows(
+        text,
         path,
         6..=11,
         "tracker",
@@ -163,8 +179,18 @@ impl RawSequence {
         frame: ErpFrame,
         length: Option<u64>,
     ) -> Result<Self> {
-        let gt = read_gt(gt_path)?;
-        let tracks = read_tracks(tracks_path)?;
+        Self::from_rows(name, (gt_path, read_gt(gt_path)?), (tracks_path, read_tracks(tracks_path)?), frame, length)
+    }
+
+    /// A sequence from rows already read (`parse_gt`, `parse_tracks`), each
+    /// with the path that names it in errors; `length` as in [`Self::from_files`].
+    pub fn from_rows(
+        name: impl Into<String>,
+        (gt_path, gt): (&Path, Vec<GtRow>),
+        (tracks_path, tracks): (&Path, Vec<TrackRow>),
+        frame: ErpFrame,
+        length: Option<u64>,
+    ) -> Result<Self> {
         let last = gt.iter().map(|r| r.frame).chain(tracks.iter().map(|r| r.frame)).max().unwrap_or(0);
         let length = length.unwrap_or(last);
         let check = |path: &Path, line: usize, f: u64| {

@@ -5,7 +5,7 @@
 
 use super::lsap::linear_sum_assignment;
 use super::mot::RawSequence;
-use crate::geometry::{BBox, ErpFrame, Footprint, Overlap, OverlapMeasure};
+use cylindtrack_core::geometry::{BBox, ErpFrame, Footprint, Overlap, OverlapMeasure};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
 
@@ -325,7 +325,7 @@ pub(crate) fn sequence_of_frames(frames: &[(&[usize], &[usize], &[f64])]) -> Seq
     let n_tr = frames.iter().flat_map(|f| f.1.iter()).max().map_or(0, |m| m + 1);
     SequenceData {
         name: "t".into(),
-        frame: crate::geometry::ErpFrame::new(100.0, 100.0).unwrap(),
+        frame: cylindtrack_core::geometry::ErpFrame::new(100.0, 100.0).unwrap(),
         num_gt_dets: frames.iter().map(|f| f.0.len()).sum(),
         num_tracker_dets: frames.iter().map(|f| f.1.len()).sum(),
         timesteps: frames
@@ -346,7 +346,7 @@ pub(crate) fn sequence_of_frames(frames: &[(&[usize], &[usize], &[f64])]) -> Seq
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::mot::{GtRow, TrackRow};
+    use crate::mot::{GtRow, TrackRow};
 
     fn gt(frame: u64, id: u64, x: f64, conf: f64, class: f64) -> GtRow {
         GtRow {
