@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: python-bindings all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -10,7 +10,7 @@ build:
 
 # Everything CI checks: formatting, lints, all tests (unit, integration,
 # reference parity against the Python references), the deploy files.
-test: doctor fmt-check clippy python-env deploy-check ort-runtime browser-env unit fuzz-smoke serve-binary
+test: doctor fmt-check clippy python-env deploy-check ort-runtime browser-env unit python-bindings fuzz-smoke serve-binary
 
 # What `make test` needs from the machine (README, Prerequisites): one line
 # per missing thing and how to get it, before the build spends its time.
@@ -22,6 +22,7 @@ fmt-check:
 
 clippy:
 	$(CARGO) clippy --all-targets -- -D warnings
+	$(CARGO) clippy -p cylindtrack-python --all-targets -- -D warnings
 
 # Python references in local virtual environments (idempotent):
 # .venv: ByteTrack reference, supervision, trackforge, grpcio;
@@ -74,6 +75,11 @@ bench-sstc: build ort-runtime
 unit:
 	CYLINDTRACK_TEST_EVERYTHING=1 $(CARGO) test --all-targets
 	$(CARGO) test --doc -p cylindtrack-core
+
+# The Python package (bindings/python): `pip install ./bindings/python`
+# into .venv, then its tests against this checkout's `cylindtrack`.
+python-bindings: python-env
+	bash tools/test_python_bindings.sh
 
 # The release binary `make serve` runs, built last by `make test` so that
 # serving after it starts at once instead of after a ten-minute release

@@ -538,7 +538,8 @@ fn each_track_names_the_detection_it_took_whatever_the_order() {
             let out = t.step(f, &detections, None).unwrap();
             assert_eq!(out.tracks.len(), 5, "{preset:?} frame {f}");
             for track in &out.tracks {
-                let j = track.detection.unwrap_or_else(|| panic!("{preset:?} frame {f}: track {} names none", track.id));
+                let j =
+                    track.detection.unwrap_or_else(|| panic!("{preset:?} frame {f}: track {} names none", track.id));
                 let person = order[j];
                 assert_ne!(person, 5, "{preset:?} frame {f}: a track took the false positive");
                 assert_eq!(*person_of_track.entry(track.id).or_insert(person), person, "{preset:?} frame {f}");

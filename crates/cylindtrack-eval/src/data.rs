@@ -5,8 +5,8 @@
 
 use super::lsap::linear_sum_assignment;
 use super::mot::RawSequence;
-use cylindtrack_core::geometry::{BBox, ErpFrame, Footprint, Overlap, OverlapMeasure};
 use crate::{Error, Result};
+use cylindtrack_core::geometry::{BBox, ErpFrame, Footprint, Overlap, OverlapMeasure};
 use std::collections::BTreeMap;
 
 /// Similarity between a GT box and a predicted box, for every metric.

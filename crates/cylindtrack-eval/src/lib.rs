@@ -19,20 +19,20 @@
 //!   (distractor classes); off by default.
 
 pub mod bcic;
-pub mod error;
-pub mod io;
 pub mod clear;
 pub mod data;
+pub mod error;
 pub mod hota;
 pub mod identity;
+pub mod io;
 pub mod lsap;
 pub mod mot;
 pub mod numeric;
 
 pub use bcic::{Bcic, BcicParams};
-pub use error::{Error, Result};
 pub use clear::Clear;
 pub use data::{Preproc, SequenceData, Similarity, Timestep};
+pub use error::{Error, Result};
 pub use hota::Hota;
 pub use identity::Identity;
 pub use mot::RawSequence;
@@ -118,53 +118,52 @@ pub fn combine(name: impl Into<String>, all: &[Metrics]) -> Metrics {
 }
 
 impl Metrics {
-/// The headline numbers, in output order: name, value (ratios in percent,
-/// as TrackEval prints them; `None` for an undefined BCIC), and whether it
-/// is a count.
-pub fn summary(&self) -> Vec<(&'static str, Option<f64>, bool)> {
-    let m = self;
-    let pct = |v: f64| Some(100.0 * v);
-    let hota = |f: &[f64; hota::NUM_ALPHAS]| pct(Hota::mean_of(f));
-    let count = |v: u64| Some(v as f64);
-    let (h, c, i) = (&m.hota, &m.clear, &m.identity);
-    vec![
-        ("HOTA", hota(&h.hota), false),
-        ("DetA", hota(&h.det_a), false),
-        ("AssA", hota(&h.ass_a), false),
-        ("LocA", hota(&h.loc_a), false),
-        ("DetRe", hota(&h.det_re), false),
-        ("DetPr", hota(&h.det_pr), false),
-        ("AssRe", hota(&h.ass_re), false),
-        ("AssPr", hota(&h.ass_pr), false),
-        ("MOTA", pct(c.mota), false),
-        ("MOTP", pct(c.motp), false),
-        ("IDF1", pct(i.idf1), false),
-        ("IDP", pct(i.idp), false),
-        ("IDR", pct(i.idr), false),
-        ("IDSW", count(c.idsw), true),
-        ("MT", count(c.mt), true),
-        ("ML", count(c.ml), true),
-        ("Frag", count(c.frag), true),
-        ("BCIC", m.bcic.value().map(|v| 100.0 * v), false),
-    ]
-}
+    /// The headline numbers, in output order: name, value (ratios in percent,
+    /// as TrackEval prints them; `None` for an undefined BCIC), and whether it
+    /// is a count.
+    pub fn summary(&self) -> Vec<(&'static str, Option<f64>, bool)> {
+        let m = self;
+        let pct = |v: f64| Some(100.0 * v);
+        let hota = |f: &[f64; hota::NUM_ALPHAS]| pct(Hota::mean_of(f));
+        let count = |v: u64| Some(v as f64);
+        let (h, c, i) = (&m.hota, &m.clear, &m.identity);
+        vec![
+            ("HOTA", hota(&h.hota), false),
+            ("DetA", hota(&h.det_a), false),
+            ("AssA", hota(&h.ass_a), false),
+            ("LocA", hota(&h.loc_a), false),
+            ("DetRe", hota(&h.det_re), false),
+            ("DetPr", hota(&h.det_pr), false),
+            ("AssRe", hota(&h.ass_re), false),
+            ("AssPr", hota(&h.ass_pr), false),
+            ("MOTA", pct(c.mota), false),
+            ("MOTP", pct(c.motp), false),
+            ("IDF1", pct(i.idf1), false),
+            ("IDP", pct(i.idp), false),
+            ("IDR", pct(i.idr), false),
+            ("IDSW", count(c.idsw), true),
+            ("MT", count(c.mt), true),
+            ("ML", count(c.ml), true),
+            ("Frag", count(c.frag), true),
+            ("BCIC", m.bcic.value().map(|v| 100.0 * v), false),
+        ]
+    }
 
-/// The counts behind the headline numbers.
-pub fn counts(&self) -> [(&'static str, u64); 8] {
-    let m = self;
-    let (c, i) = (&m.clear, &m.identity);
-    [
-        ("PT", c.pt),
-        ("CLR_TP", c.clr_tp),
-        ("CLR_FN", c.clr_fn),
-        ("CLR_FP", c.clr_fp),
-        ("IDTP", i.idtp),
-        ("IDFN", i.idfn),
-        ("IDFP", i.idfp),
-        ("BCIC_events", m.bcic.num_events() as u64),
-    ]
-}
-
+    /// The counts behind the headline numbers.
+    pub fn counts(&self) -> [(&'static str, u64); 8] {
+        let m = self;
+        let (c, i) = (&m.clear, &m.identity);
+        [
+            ("PT", c.pt),
+            ("CLR_TP", c.clr_tp),
+            ("CLR_FN", c.clr_fn),
+            ("CLR_FP", c.clr_fp),
+            ("IDTP", i.idtp),
+            ("IDFN", i.idfn),
+            ("IDFP", i.idfp),
+            ("BCIC_events", m.bcic.num_events() as u64),
+        ]
+    }
 }
 
 fn json_number(v: Option<f64>, is_count: bool) -> String {
@@ -184,7 +183,8 @@ pub fn report_json(sequences: &[Metrics], combined: &Metrics) -> String {
     let mut out = String::from("{\n");
     let rows: Vec<&Metrics> = sequences.iter().chain(std::iter::once(combined)).collect();
     for (k, m) in rows.iter().enumerate() {
-        let mut fields: Vec<String> = m.summary()
+        let mut fields: Vec<String> = m
+            .summary()
             .into_iter()
             .map(|(key, v, is_count)| format!("\"{key}\": {}", json_number(v, is_count)))
             .chain(m.counts().into_iter().map(|(key, v)| format!("\"{key}\": {v}")))
@@ -204,4 +204,3 @@ pub fn report_json(sequences: &[Metrics], combined: &Metrics) -> String {
     out.push_str("}\n");
     out
 }
-

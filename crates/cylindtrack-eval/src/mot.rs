@@ -19,9 +19,9 @@
 //!   box is legal and simply never matches);
 //! - one trailing comma is tolerated (TrackEval drops an empty last field).
 
-use cylindtrack_core::geometry::{BBox, ErpFrame};
 use crate::io::{SeqInfo, read_seqinfo};
 use crate::{Error, Result};
+use cylindtrack_core::geometry::{BBox, ErpFrame};
 use std::path::{Path, PathBuf};
 
 /// One ground-truth row.

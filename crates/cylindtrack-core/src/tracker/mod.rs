@@ -6,7 +6,9 @@ pub mod config;
 mod cost;
 mod track;
 
-pub use config::{AblationRow, DepthMode, MotionModel, Preset, Setting, SettingValues, TrackerConfig, ablation_rows, settings};
+pub use config::{
+    AblationRow, DepthMode, MotionModel, Preset, Setting, SettingValues, TrackerConfig, ablation_rows, settings,
+};
 pub use track::{
     Compact, Detection, MAX_DEPTH, MAX_EMBEDDING_LEN, MAX_EMBEDDING_VALUE, MIN_BOX_SIDE, Sentinel, Track, TrackDepth,
     TrackState,
@@ -255,6 +257,11 @@ impl Tracker {
     /// The frame geometry of its stream.
     pub fn frame(&self) -> ErpFrame {
         self.frame
+    }
+
+    /// The stream's frame rate.
+    pub fn fps(&self) -> f64 {
+        self.fps
     }
 
     /// Index of the last frame stepped; `None` before the first.

@@ -1,9 +1,9 @@
 //! MOTChallenge files: detections in, tracker output out, sequence info and
 //! ego-yaw files. Every malformed line is an error naming the file and line.
 
+use crate::{Error, Result};
 use cylindtrack_core::geometry::{BBox, ErpFrame};
 use cylindtrack_core::tracker::{Detection, StepOutput, TrackOutput};
-use crate::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -3,8 +3,8 @@
 //! column. Detections (`io`), ground truth and tracker output (`eval::mot`)
 //! are all read through it.
 
-use cylindtrack_core::geometry::BBox;
 use crate::{Error, Result};
+use cylindtrack_core::geometry::BBox;
 use std::path::Path;
 
 pub(crate) fn parse_error(path: &Path, line: usize, reason: impl Into<String>) -> Error {
