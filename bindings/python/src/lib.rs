@@ -22,6 +22,7 @@ use pyo3::types::{PyDict, PyList, PyString};
 use std::fmt::Display;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// From this many detections on, a step lets other Python threads run
 /// while it works; below, handing the interpreter over and back costs more
@@ -325,11 +326,13 @@ impl PyTracker {
             let camera = pose.map(|p| CameraInMap::new(index, p, &mounting, self.camera.as_ref(), fps));
             let ego_yaw = ego_yaw.or_else(|| camera.and_then(|c| c.ego_yaw_since(self.camera.as_ref())));
             let tracker = &mut self.tracker;
-            let stepped = if detections.len() >= RELEASE_THE_GIL_FROM {
-                py.detach(|| catch_unwind(AssertUnwindSafe(|| tracker.step(index, &detections, ego_yaw))))
-            } else {
-                catch_unwind(AssertUnwindSafe(|| tracker.step(index, &detections, ego_yaw)))
+            let mut timed_step = || {
+                let started = Instant::now();
+                let result = catch_unwind(AssertUnwindSafe(|| tracker.step(index, &detections, ego_yaw)));
+                (result, started.elapsed())
             };
+            let (stepped, took) =
+                if detections.len() >= RELEASE_THE_GIL_FROM { py.detach(timed_step) } else { timed_step() };
             let mut step = match stepped {
                 Ok(result) => result.map_err(value_error)?,
                 Err(payload) => {
@@ -341,7 +344,7 @@ impl PyTracker {
                 c.place_all(&mut step, fps);
             }
             self.camera = camera;
-            Ok(Frame { step, placed: camera.is_some() })
+            Ok(Frame { step, placed: camera.is_some(), step_seconds: took.as_secs_f64() })
         })
     }
 
@@ -442,6 +445,7 @@ impl PyTracker {
 struct Frame {
     step: StepOutput,
     placed: bool,
+    step_seconds: f64,
 }
 
 impl Frame {
@@ -477,6 +481,13 @@ impl Frame {
     #[getter]
     fn frame(&self) -> u64 {
         self.step.frame
+    }
+
+    /// How long the tracker's own step took, seconds (the rest of the
+    /// call is the binding's: reading the array, building this object).
+    #[getter]
+    fn step_seconds(&self) -> f64 {
+        self.step_seconds
     }
 
     /// Track ids, int64.

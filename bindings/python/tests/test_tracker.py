@@ -192,6 +192,7 @@ def test_the_frame_arrays_agree_with_each_other():
     assert list(frame.detection_index) == [0, 1]
     assert frame.removed.shape == (0,)
     assert tracker.step(None).frame == 2
+    assert 0.0 < frame.step_seconds < 10.0
 
 
 def test_presets_and_settings_describe_what_the_tracker_takes():

@@ -15,6 +15,9 @@ class Frame:
     @property
     def frame(self) -> int: ...
     @property
+    def step_seconds(self) -> float:
+        """Time of the tracker's own step; the rest of the call is the binding's."""
+    @property
     def ids(self) -> npt.NDArray[np.int64]: ...
     @property
     def boxes(self) -> npt.NDArray[np.float64]:
