@@ -369,9 +369,13 @@ fn the_file_scan_finds_a_circle_through_a_reexport() {
 #[test]
 fn the_repository_cites_only_what_it_holds() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files =
-        vec![root.join("README.md"), root.join("CONTRIBUTING.md"), root.join("proto/cylindtrack/v1/tracking.proto")];
-    for code in ["src", "crates", "tests", "benches"] {
+    let mut files = vec![
+        root.join("README.md"),
+        root.join("CONTRIBUTING.md"),
+        root.join("proto/cylindtrack/v1/tracking.proto"),
+        root.join("bindings/python/README.md"),
+    ];
+    for code in ["src", "crates", "tests", "benches", "bindings"] {
         rust_files(&root.join(code), &mut files);
     }
     for entry in std::fs::read_dir(root.join("docs")).unwrap() {
@@ -427,6 +431,18 @@ fn the_evaluator_crate_links_the_tracker_and_nothing_of_the_service() {
     assert!(!crates.contains("cylindtrack"), "cylindtrack-eval depends on the service: {crates:?}");
     for heavy in HEAVY {
         assert!(!crates.contains(*heavy), "cylindtrack-eval depends on {heavy}");
+    }
+}
+
+/// The Python extension links the two crates above and PyO3, never the
+/// service (a wheel with tonic, sqlx and ort in it would be the service).
+#[test]
+fn the_python_extension_links_no_part_of_the_service() {
+    let crates = normal_dependencies("cylindtrack-python");
+    assert!(crates.contains("cylindtrack-core") && crates.contains("cylindtrack-eval"), "{crates:?}");
+    assert!(crates.contains("pyo3") && !crates.contains("cylindtrack"), "{crates:?}");
+    for heavy in HEAVY {
+        assert!(!crates.contains(*heavy), "cylindtrack-python depends on {heavy}");
     }
 }
 
