@@ -14,7 +14,6 @@ pub mod detector;
 pub mod error;
 pub mod progress;
 pub mod service;
-pub mod session;
 pub mod sim;
 pub mod store;
 
@@ -26,3 +25,6 @@ pub use cylindtrack_core::{geometry, map, motion, tracker};
 // The evaluator and the MOTChallenge files are crates/cylindtrack-eval.
 pub use cylindtrack_eval as eval;
 pub use cylindtrack_eval::io;
+// What a session is (its key, spec and rules) is the api crate's, below
+// both the service and the store.
+pub use cylindtrack_api::session;

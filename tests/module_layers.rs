@@ -49,7 +49,7 @@ fn imports() -> BTreeMap<String, BTreeSet<String>> {
 #[test]
 fn top_level_modules_form_no_circle() {
     let graph = imports();
-    assert!(graph.contains_key("service") && graph.contains_key("session"), "{graph:?}");
+    assert!(graph.contains_key("service") && graph.contains_key("store"), "{graph:?}");
     // Depth-first search for a back edge, reporting the circle it closes.
     fn visit(
         node: &str,
@@ -79,7 +79,7 @@ fn top_level_modules_form_no_circle() {
 #[test]
 fn nothing_below_the_service_imports_from_it() {
     let graph = imports();
-    for lower in ["session", "store", "detector", "sim", "progress"] {
+    for lower in ["store", "detector", "sim", "progress"] {
         let used = graph.get(lower).unwrap_or_else(|| panic!("no module {lower}"));
         for upper in ["service", "client", "commands"] {
             assert!(!used.contains(upper), "{lower} imports {upper}: {used:?}");
@@ -443,6 +443,19 @@ fn the_python_extension_links_no_part_of_the_service() {
     assert!(crates.contains("pyo3") && !crates.contains("cylindtrack"), "{crates:?}");
     for heavy in HEAVY {
         assert!(!crates.contains(*heavy), "cylindtrack-python depends on {heavy}");
+    }
+}
+
+/// The API crate is what a Rust client links for the messages: a gRPC
+/// client needs tonic (and so tokio and hyper), never the store, the
+/// detector, the HTTP server or the bus.
+#[test]
+fn the_api_crate_links_the_messages_and_none_of_the_services_machinery() {
+    let crates = normal_dependencies("cylindtrack-api");
+    assert!(crates.contains("cylindtrack-core") && crates.contains("prost"), "{crates:?}");
+    assert!(!crates.contains("cylindtrack") && !crates.contains("cylindtrack-eval"), "{crates:?}");
+    for heavy in ["sqlx", "ort", "axum", "async-nats", "prometheus", "plotters", "image", "rustls"] {
+        assert!(!crates.contains(heavy), "cylindtrack-api depends on {heavy}");
     }
 }
 

@@ -10,12 +10,12 @@ use prost::Message;
 
 fn open(open: &pb::SessionOpen) {
     if let Err(e) = cylindtrack::session::SessionKey::new("t", &open.session_id) {
-        cylindtrack_fuzz::check_error(&e);
+        cylindtrack_fuzz::check_error(&e.into());
     }
     let requested = spec_from_open(open);
     match requested.clone().with_defaults().tracker() {
         Ok(tracker) => cylindtrack_fuzz::check_storable(&tracker),
-        Err(e) => cylindtrack_fuzz::check_error(&e),
+        Err(e) => cylindtrack_fuzz::check_error(&e.into()),
     }
 }
 
@@ -27,7 +27,7 @@ fn frame(frame: pb::Frame) {
                 cylindtrack_fuzz::step(&mut tracker, input.frame_index, &d, input.ego_yaw);
             }
         }
-        Err(e) => cylindtrack_fuzz::check_error(&e),
+        Err(e) => cylindtrack_fuzz::check_error(&e.into()),
     }
 }
 

@@ -67,7 +67,7 @@ fuzz_target!(|stream: Stream| {
                 let FramePayload::Detections(detections) = input.payload else { panic!("detections became an image") };
                 cylindtrack_fuzz::step(&mut tracker, input.frame_index, &detections, input.ego_yaw);
             }
-            Err(e) => cylindtrack_fuzz::check_error(&e),
+            Err(e) => cylindtrack_fuzz::check_error(&e.into()),
         }
     }
 });

@@ -13,7 +13,7 @@ fuzz_target!(|data: &[u8]| {
         let input = ImageInput { format, data: data.to_vec(), width, height };
         match decode_image(&input, (64, 32)) {
             Ok(frame) => assert_eq!((frame.width, frame.height, frame.pixels.len()), (64, 32, 64 * 32 * 3)),
-            Err(e) => cylindtrack_fuzz::check_error(&e),
+            Err(e) => cylindtrack_fuzz::check_error(&e.into()),
         }
     }
 });

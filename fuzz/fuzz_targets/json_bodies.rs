@@ -23,7 +23,7 @@ fuzz_target!(|data: &[u8]| {
         let spec: SessionSpec = body.into();
         match spec.with_defaults().tracker() {
             Ok(t) => cylindtrack_fuzz::check_storable(&t),
-            Err(e) => cylindtrack_fuzz::check_error(&e),
+            Err(e) => cylindtrack_fuzz::check_error(&e.into()),
         }
     }
 });

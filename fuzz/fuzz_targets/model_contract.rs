@@ -9,6 +9,6 @@ fuzz_target!(|text: &str| {
             let _ = spec.output_names();
             assert!(spec.input_len() > 0);
         }
-        Err(e) => cylindtrack_fuzz::check_error(&e),
+        Err(e) => cylindtrack_fuzz::check_error(&e.into()),
     }
 });

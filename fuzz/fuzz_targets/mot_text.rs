@@ -16,9 +16,9 @@ fuzz_target!(|text: &str| {
                 cylindtrack_fuzz::step(&mut tracker, *f, detections, None);
             }
         }
-        Err(e) => cylindtrack_fuzz::check_error(&e),
+        Err(e) => cylindtrack_fuzz::check_error(&e.into()),
     }
     if let Err(e) = cylindtrack::io::parse_ego(text, path) {
-        cylindtrack_fuzz::check_error(&e);
+        cylindtrack_fuzz::check_error(&e.into());
     }
 });

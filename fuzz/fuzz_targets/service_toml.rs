@@ -7,6 +7,6 @@ fuzz_target!(|text: &str| {
     match cylindtrack::service::config::ServiceConfig::from_toml(text) {
         // What validates must be usable as it stands.
         Ok(config) => assert!(config.limits.max_message_bytes > 0 && config.limits.idle_timeout_secs > 0.0),
-        Err(e) => cylindtrack_fuzz::check_error(&e),
+        Err(e) => cylindtrack_fuzz::check_error(&e.into()),
     }
 });

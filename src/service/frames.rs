@@ -83,7 +83,7 @@ impl SessionManager {
             return self.track(session, frame);
         };
         session.note_input(InputKind::Images);
-        let _in_order = session.frame_gate.lock().await;
+        let _in_order = session.frame_gate().lock().await;
         // Only a watched session keeps its latest image, for `/image`.
         let kept = self.frame_watched(session).then(|| image.clone());
         let detected = match self.detect(session, frame.frame_index, image).await? {
@@ -135,15 +135,15 @@ impl SessionManager {
         if let Some(pose) = &frame.pose {
             pose.validate("frame.pose")?;
         }
-        let mut state = session.state.lock().expect("session lock");
+        let mut state = session.state().lock().expect("session lock");
         check_live(session, &state)?;
         state.last_active = Instant::now();
         if let Some(replay) = replay_or_reject(session, &state, frame.frame_index)? {
             return Ok(replay);
         }
         self.metrics.detections.observe(detections.len() as f64);
-        let fps = session.spec.fps;
-        let mounting = session.spec.mounting.unwrap_or_default();
+        let fps = session.spec().fps;
+        let mounting = session.spec().mounting.unwrap_or_default();
         let camera =
             frame.pose.map(|pose| CameraInMap::new(frame.frame_index, pose, &mounting, state.camera.as_ref(), fps));
         // An explicit ego yaw wins over the poses' (odometry is smooth
@@ -183,14 +183,14 @@ impl SessionManager {
     /// frames, a checkpoint. Returns the row's sequence number when the
     /// answer must wait for it (`durability = "sync"`).
     fn persist(&self, session: &Session, state: &mut SessionState, step: &Arc<StepOutput>) -> Option<u64> {
-        let (Some(store), Some(lease)) = (&self.store, &session.lease) else { return None };
+        let (Some(store), Some(lease)) = (&self.store, &session.lease()) else { return None };
         let seq = store.record_frame(lease, step.clone());
         state.since_checkpoint += 1;
         if state.since_checkpoint >= store.settings().checkpoint_every {
             state.since_checkpoint = 0;
             match state.checkpoint() {
                 Ok(encoded) => store.checkpoint(lease, step.frame, state.frames, Some(encoded), "periodic", None),
-                Err(e) => tracing::warn!(session = %session.key.id, error = %e, "no checkpoint"),
+                Err(e) => tracing::warn!(session = %session.key().id, error = %e, "no checkpoint"),
             }
         }
         seq.filter(|_| store.settings().durability == Durability::Sync)
@@ -222,7 +222,7 @@ impl SessionManager {
             }
         };
         let step = {
-            let state = session.state.lock().expect("session lock");
+            let state = session.state().lock().expect("session lock");
             check_live(session, &state)?;
             if let Some(replay) = replay_or_reject(session, &state, frame_index)? {
                 return Ok(ImageStep::Replayed(Box::new(replay)));
@@ -230,12 +230,12 @@ impl SessionManager {
             // A copy of the state, not a loan: a frame that never reaches the
             // tracker (a cancelled stream, a refused step) leaves it as it was.
             pool.spec().stream.as_ref().map(|stream| crate::detector::SequenceStep {
-                sequence: session.sequence,
+                sequence: session.sequence(),
                 frame: frame_index,
                 previous: stream.continued(state.detector_state.as_ref(), frame_index),
             })
         };
-        let (w, h) = (session.spec.width, session.spec.height);
+        let (w, h) = (session.spec().width, session.spec().height);
         let max_pixels = self.config.limits.max_image_pixels.unwrap_or_else(|| default_max_image_pixels(pool.spec()));
         if u64::from(w) * u64::from(h) > max_pixels {
             return Err(Error::invalid(
@@ -255,13 +255,13 @@ impl SessionManager {
     /// Whether anyone reads this session's frames now (its own stream, the
     /// tenant's frames stream); the bus does not keep images.
     fn frame_watched(&self, session: &Session) -> bool {
-        session.events.watched() || self.events.tenant_frames_wanted()
+        session.events().watched() || self.events.tenant_frames_wanted()
     }
 
     /// A tracked frame to its subscribers, the tenant stream and the bus;
     /// nothing is built when none of them wants it.
     fn publish(&self, session: &Session, r: &FrameResult) {
-        let watched = session.events.watched();
+        let watched = session.events().watched();
         let tenant = self.events.tenant_frames_wanted();
         let bus = self.events.bus.as_ref().filter(|b| b.wants_frames());
         if !(watched || tenant || bus.is_some()) {
@@ -269,7 +269,7 @@ impl SessionManager {
         }
         let event = Arc::new(session.frame_event(r.step.clone(), r.timings(), r.pose, r.detector.is_some()));
         if watched {
-            session.events.send(super::events::SessionEvent::Frame(event.clone()));
+            session.events().send(super::events::SessionEvent::Frame(event.clone()));
         }
         if tenant {
             self.events.send_tenant_frame(&event);
@@ -293,14 +293,15 @@ impl SessionManager {
 
 fn check_live(session: &Session, state: &SessionState) -> Result<()> {
     if state.closed {
-        return Err(Error::NotFound(format!("session {:?} was closed", session.key.id)));
+        return Err(Error::NotFound(format!("session {:?} was closed", session.key().id)));
     }
-    if let Some(lease) = &session.lease
+    if let Some(lease) = &session.lease()
         && lease.is_lost()
     {
         return Err(Error::LeaseLost(format!(
             "session {:?} was taken over by another replica (epoch {} here is stale); reattach",
-            session.key.id, lease.epoch
+            session.key().id,
+            lease.epoch
         )));
     }
     Ok(())

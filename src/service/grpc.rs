@@ -37,7 +37,7 @@ fn caller<T>(request: &Request<T>) -> Result<Caller, Status> {
 /// The request's session key, under the caller's tenant.
 fn key<T>(request: &Request<T>, session_id: &str) -> Result<(Caller, SessionKey), Status> {
     let caller = caller(request)?;
-    let key = SessionKey::new(&caller.tenant, session_id)?;
+    let key = SessionKey::new(&caller.tenant, session_id).map_err(Error::from)?;
     Ok((caller, key))
 }
 
@@ -55,7 +55,7 @@ impl GrpcService {
     ) -> Result<pb::TrackResponse, Error> {
         let received = Instant::now();
         let r = manager.answer(session, caller, wire::frame_from_proto(frame), received).await?;
-        Ok(wire::response_from_result(&session.key.id, &r))
+        Ok(wire::response_from_result(&session.key().id, &r))
     }
 }
 
@@ -73,17 +73,17 @@ impl TrackingService for GrpcService {
             Some(_) => return Err(Status::invalid_argument("the first message of a Track stream must be `open`")),
             None => return Err(Status::invalid_argument("the stream ended before its `open` message")),
         };
-        let key = SessionKey::new(&caller.tenant, &open.session_id)?;
+        let key = SessionKey::new(&caller.tenant, &open.session_id).map_err(Error::from)?;
         let (session, attached) = self.manager.attach_for(&caller, key, wire::spec_from_open(&open)).await?;
         let (tx, rx) = mpsc::channel(self.manager.config().limits.stream_buffer);
         let manager = self.manager.clone();
         let drain_expired = self.drain_expired.clone();
-        let span = info_span!("stream", session = %session.key.id, attached);
+        let span = info_span!("stream", session = %session.key().id, attached);
         self.streams.spawn(
             async move {
                 let _attachment = session.attach();
                 manager.metrics().open_streams.inc();
-                let mut resumed_from = session.resumed_from;
+                let mut resumed_from = session.resumed_from();
                 let mut last_index: Option<u64> = None;
                 // Made once for the stream, not once a message: each new
                 // wait registers with its token and each dropped one leaves.
@@ -113,7 +113,7 @@ impl TrackingService for GrpcService {
                             let mut response = match Self::frame(&manager, &session, &caller, frame).await {
                                 Ok(response) => response,
                                 // In-band: this frame was rejected, the stream goes on.
-                                Err(e) => wire::response_from_error(&session.key.id, frame_index, &e),
+                                Err(e) => wire::response_from_error(&session.key().id, frame_index, &e),
                             };
                             response.resumed_from_frame = resumed_from.take();
                             Ok(response)
@@ -122,7 +122,7 @@ impl TrackingService for GrpcService {
                         // (a client that reconnects its logic, or a load
                         // tool that cycles its messages); it gets no response.
                         Ok(Some(pb::TrackRequest { kind: Some(track_request::Kind::Open(o)) }))
-                            if o.session_id == session.key.id =>
+                            if o.session_id == session.key().id =>
                         {
                             continue;
                         }

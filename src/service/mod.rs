@@ -14,7 +14,8 @@ pub mod layers;
 pub mod log_fields;
 pub mod metrics;
 pub mod nats;
-pub mod proto;
+/// The generated gRPC types, generated once in crates/cylindtrack-api.
+pub use cylindtrack_api::proto;
 pub mod published;
 pub mod sessions;
 pub mod tls;

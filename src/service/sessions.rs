@@ -130,22 +130,22 @@ pub(super) struct Quota {
 }
 
 pub struct Session {
-    pub key: SessionKey,
-    pub spec: SessionSpec,
+    key: SessionKey,
+    spec: SessionSpec,
     /// When it was opened on this replica (the bus's message ids).
-    pub created: SystemTime,
+    created: SystemTime,
     /// When it was first created, across restarts and takeovers.
-    pub first_created: SystemTime,
-    pub(super) state: Mutex<SessionState>,
+    first_created: SystemTime,
+    state: Mutex<SessionState>,
     /// Streams attached now; an attached session is never evicted.
     streams: AtomicUsize,
     /// The kind of the last frame (an `InputKind` as u8), so that a session
     /// declared for detections and fed images says so.
     last_input: AtomicU8,
     /// This replica's claim, when persistence is on.
-    pub(super) lease: Option<Arc<Lease>>,
+    lease: Option<Arc<Lease>>,
     /// The checkpoint frame this session was restored from.
-    pub resumed_from: Option<u64>,
+    resumed_from: Option<u64>,
     /// Whether an HTTP frame answer has told the caller `resumed_from` yet:
     /// the first answer after a resume carries it, as the first answer of a
     /// gRPC stream does.
@@ -155,15 +155,15 @@ pub struct Session {
     /// Held by an image frame from its order check through detection to
     /// its tracker step, so that a session's frames reach the tracker in
     /// order while other sessions' frames share the detector.
-    pub(super) frame_gate: tokio::sync::Mutex<()>,
+    frame_gate: tokio::sync::Mutex<()>,
     /// Its subscribers' ring (made on the first).
-    pub(super) events: SessionEvents,
-    pub(super) last_image: Mutex<Option<LastImage>>,
+    events: SessionEvents,
+    last_image: Mutex<Option<LastImage>>,
     /// Server time of the last frame, µs.
     latency_us: AtomicU64,
     /// This session object's sequence for a stateful detector: unique for
     /// the process, so a closed and reopened id is a new sequence.
-    pub(super) sequence: u64,
+    sequence: u64,
 }
 
 /// The next [`Session::sequence`].
@@ -174,6 +174,55 @@ fn unix_secs(t: SystemTime) -> f64 {
 }
 
 impl Session {
+    /// Its tenant and id.
+    pub fn key(&self) -> &SessionKey {
+        &self.key
+    }
+
+    /// What it was opened with (defaults filled in).
+    pub fn spec(&self) -> &SessionSpec {
+        &self.spec
+    }
+
+    /// When it was opened on this replica (the bus's message ids).
+    pub fn created(&self) -> SystemTime {
+        self.created
+    }
+
+    /// When it was first created, across restarts and takeovers.
+    pub fn first_created(&self) -> SystemTime {
+        self.first_created
+    }
+
+    /// The checkpoint frame it was restored from, if it was.
+    pub fn resumed_from(&self) -> Option<u64> {
+        self.resumed_from
+    }
+
+    /// Its tracker and counters, for the frame path.
+    pub(super) fn state(&self) -> &Mutex<SessionState> {
+        &self.state
+    }
+
+    /// This replica's claim, when persistence is on.
+    pub(super) fn lease(&self) -> Option<&Arc<Lease>> {
+        self.lease.as_ref()
+    }
+
+    /// Held by an image frame from its order check to its tracker step.
+    pub(super) fn frame_gate(&self) -> &tokio::sync::Mutex<()> {
+        &self.frame_gate
+    }
+
+    /// Its subscribers' ring.
+    pub(super) fn events(&self) -> &SessionEvents {
+        &self.events
+    }
+
+    /// Its sequence for a stateful detector (unique in the process).
+    pub(super) fn sequence(&self) -> u64 {
+        self.sequence
+    }
     pub fn info(&self) -> SessionInfo {
         let state = self.state.lock().expect("session lock");
         SessionInfo {
@@ -486,7 +535,7 @@ impl SessionManager {
             Ok(claim) => claim,
             // Nothing to attach to, and the spec cannot create a session: its
             // own error says why.
-            Err(Error::NotFound(_)) if fresh.is_err() => return Err(fresh.expect_err("checked")),
+            Err(Error::NotFound(_)) if fresh.is_err() => return Err(fresh.expect_err("checked").into()),
             Err(e) => return Err(e),
         };
         let (tracker, resumed, counters) = match claim.restored {

@@ -32,6 +32,12 @@ impl From<Error> for ApiError {
     }
 }
 
+impl From<cylindtrack_core::Error> for ApiError {
+    fn from(e: cylindtrack_core::Error) -> Self {
+        ApiError(e.into())
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = StatusCode::from_u16(self.0.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);

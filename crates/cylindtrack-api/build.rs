@@ -9,7 +9,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     tonic_prost_build::configure()
         .file_descriptor_set_path(out_dir.join("cylindtrack_descriptor.bin"))
-        .compile_protos(&["proto/cylindtrack/v1/tracking.proto"], &["proto"])?;
-    println!("cargo:rerun-if-changed=proto");
+        .compile_protos(&["../../proto/cylindtrack/v1/tracking.proto"], &["../../proto"])?;
+    println!("cargo:rerun-if-changed=../../proto");
     Ok(())
 }

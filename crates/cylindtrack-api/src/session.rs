@@ -2,9 +2,9 @@
 //! spec a client opens it with, and the rules on a spec (validation and the
 //! geometry an attach must agree with), each stated once.
 
-use crate::geometry::ErpFrame;
-use crate::tracker::{Tracker, TrackerConfig};
-use crate::{Error, Result};
+use cylindtrack_core::geometry::ErpFrame;
+use cylindtrack_core::tracker::{Tracker, TrackerConfig};
+use cylindtrack_core::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -85,7 +85,7 @@ pub struct SessionSpec {
     /// Where the camera sits on the robot, for map-frame positions; absent
     /// means at the robot's origin facing forward.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mounting: Option<crate::map::Mounting>,
+    pub mounting: Option<cylindtrack_core::map::Mounting>,
 }
 
 impl SessionSpec {
@@ -105,7 +105,7 @@ impl SessionSpec {
     }
 
     /// The defaults a client may leave out (fps 0 means 30, no preset means
-    /// [`crate::tracker::Preset::DEFAULT`]), filled in once by the registry before a session
+    /// [`cylindtrack_core::tracker::Preset::DEFAULT`]), filled in once by the registry before a session
     /// is created, so every reader of a stored spec sees the values the
     /// tracker runs with (a session stored before the default changed keeps
     /// the preset it was created with).
@@ -114,7 +114,7 @@ impl SessionSpec {
             self.fps = 30.0;
         }
         if self.preset.is_empty() {
-            self.preset = crate::tracker::Preset::DEFAULT.name().into();
+            self.preset = cylindtrack_core::tracker::Preset::DEFAULT.name().into();
         }
         self
     }
@@ -133,7 +133,7 @@ impl SessionSpec {
         }
         let overrides: Vec<String> = self.settings.iter().map(|(k, v)| format!("{k}={v}")).collect();
         let config = TrackerConfig::named(&self.preset)?.with_overrides(overrides.iter().map(String::as_str))?;
-        Ok(Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)?)
+        Tracker::new(config, ErpFrame::new(self.width as f64, self.height as f64)?, self.fps)
     }
 
     /// The rule of an attach: a request for an existing session must name
@@ -159,7 +159,7 @@ impl SessionSpec {
             return Err(Error::FailedPrecondition(format!(
                 "session {id:?} exists with preset {:?}; the request asks for {}",
                 self.preset,
-                crate::error::echo(&requested.preset)
+                cylindtrack_core::text::echo(&requested.preset)
             )));
         }
         if requested.mounting.is_some() && requested.mounting != self.mounting {
@@ -176,8 +176,8 @@ impl SessionSpec {
                 |m: &BTreeMap<String, String>| m.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(", ");
             return Err(Error::FailedPrecondition(format!(
                 "session {id:?} exists with settings {{{}}}; the request asks for {}; leave settings out to attach",
-                crate::error::echo(&named(&self.settings)),
-                crate::error::echo(&named(&requested.settings)),
+                cylindtrack_core::text::echo(&named(&self.settings)),
+                cylindtrack_core::text::echo(&named(&requested.settings)),
             )));
         }
         Ok(())
@@ -221,7 +221,7 @@ pub struct SessionInfo {
     pub idle_seconds: f64,
     pub resumed_from_frame: Option<u64>,
     /// The robot's pose at the last frame, when it had one.
-    pub pose: Option<crate::map::Pose>,
+    pub pose: Option<cylindtrack_core::map::Pose>,
     /// Frames per second over the last few seconds (0 for a stored session).
     pub frame_rate: f64,
     /// Server time of the last frame, µs.
@@ -250,7 +250,7 @@ mod tests {
         assert!(live.check_attach("a", &spec(0, 0)).is_ok());
         assert!(live.check_attach("a", &spec(2048, 0)).is_ok());
         let e = live.check_attach("a", &spec(1024, 480)).unwrap_err();
-        assert_eq!(e.code_name(), "FAILED_PRECONDITION");
+        assert!(matches!(e, Error::FailedPrecondition(_)), "{e:?}");
         assert!(e.to_string().contains("2048x480") && e.to_string().contains("1024x480"), "{e}");
     }
 
@@ -272,12 +272,15 @@ mod tests {
             (asked("", &[("lambda_z", "0.4")], 0.0), "settings"),
             (asked("", &[], 10.0), "fps"),
             (
-                SessionSpec { mounting: Some(crate::map::Mounting { yaw: 0.1, x: 0.0, y: 0.0 }), ..spec(0, 0) },
+                SessionSpec {
+                    mounting: Some(cylindtrack_core::map::Mounting { yaw: 0.1, x: 0.0, y: 0.0 }),
+                    ..spec(0, 0)
+                },
                 "mounting",
             ),
         ] {
             let e = live.check_attach("a", &request).unwrap_err();
-            assert_eq!(e.code_name(), "FAILED_PRECONDITION", "{what}");
+            assert!(matches!(e, Error::FailedPrecondition(_)), "{what}: {e:?}");
             assert!(e.to_string().contains(what), "{what}: {e}");
         }
     }
@@ -290,17 +293,20 @@ mod tests {
         for fps in [f64::NAN, f64::INFINITY, -1.0, 1e9] {
             let s = SessionSpec { fps, ..spec(2048, 480) };
             let e = s.tracker().unwrap_err();
-            assert!(e.code_name() == "INVALID_ARGUMENT" && e.to_string().contains("fps"), "{fps}: {e}");
+            assert!(
+                matches!(e, Error::InvalidInput { .. } | Error::Config(_)) && e.to_string().contains("fps"),
+                "{fps}: {e}"
+            );
         }
         assert!(spec(2048, 0).tracker().unwrap_err().to_string().contains("height"));
         let mut s = spec(2048, 480);
         s.preset = "nope".into();
-        assert_eq!(s.tracker().unwrap_err().code_name(), "INVALID_ARGUMENT");
+        assert!(matches!(s.tracker().unwrap_err(), Error::InvalidInput { .. } | Error::Config(_)));
         let mut s = spec(2048, 480);
         s.settings.insert("not_a_key".into(), "1".into());
-        assert_eq!(s.tracker().unwrap_err().code_name(), "INVALID_ARGUMENT");
+        assert!(matches!(s.tracker().unwrap_err(), Error::InvalidInput { .. } | Error::Config(_)));
         let mut s = spec(2048, 480);
-        s.mounting = Some(crate::map::Mounting { yaw: f64::NAN, x: 0.0, y: 0.0 });
+        s.mounting = Some(cylindtrack_core::map::Mounting { yaw: f64::NAN, x: 0.0, y: 0.0 });
         assert!(s.tracker().unwrap_err().to_string().contains("mounting.yaw"));
         assert!(spec(2048, 480).tracker().is_ok());
     }
