@@ -497,6 +497,32 @@ fn the_gated_preset_joins_the_two_pieces_of_a_box_split_at_the_seam() {
     assert!(ids(&run(&mut t, &input)).len() >= 2, "unjoined, the second piece starts a track");
 }
 
+/// A joined box is no detection of the input: its track names the piece
+/// at the left edge, in the input's numbering.
+#[test]
+fn a_track_on_a_joined_seam_box_names_the_piece_at_the_left_edge() {
+    let bystander = det(900.0, 150.0, 40.0, 100.0, 0.9).with_depth(3.0);
+    let input: Vec<Vec<Detection>> =
+        split_seam_walker(60, 8.0).into_iter().map(|d| std::iter::once(bystander.clone()).chain(d).collect()).collect();
+    let mut t = tracker(Preset::Gated.config());
+    let mut split_frames = 0;
+    for (i, detections) in input.iter().enumerate() {
+        let out = t.step(i as u64 + 1, detections, None).unwrap();
+        let walker = out.tracks.iter().find(|t| (t.bbox.x - 900.0).abs() >= 50.0).expect("the walker is tracked");
+        let by = out.tracks.iter().find(|t| (t.bbox.x - 900.0).abs() < 50.0).expect("the bystander is tracked");
+        assert_eq!(by.detection, Some(0), "frame {}", i + 1);
+        let expected = match detections.len() {
+            3 => {
+                split_frames += 1;
+                detections.iter().position(|d| d.bbox.x == 0.0).expect("a piece at the left edge")
+            }
+            _ => 1,
+        };
+        assert_eq!(walker.detection, Some(expected), "frame {}", i + 1);
+    }
+    assert!(split_frames > 0, "some frames are split");
+}
+
 #[test]
 fn two_people_each_touching_an_edge_are_not_joined() {
     let frames: Vec<Vec<Detection>> = (0..30)
