@@ -118,8 +118,13 @@ bench:
 	$(CARGO) bench --bench tracker_step
 
 # The same scene through the Python trackers a user would pick instead.
-bench-python: build python-env
+# Then the Python package itself against the same peers from Python, boxmot's
+# trackers and TrackEval (docs/results/python_bindings.md).
+bench-python: build python-env python-bindings
 	.venv/bin/python tools/bench_trackers.py --objects 20,100,500 --frames 1000
+	bash tools/setup_bench_venv.sh
+	.venv/bin/python tools/bench_python_bindings.py --json docs/results/python_bindings.json \
+	  --markdown docs/results/python_bindings.md
 
 # The service against a bare tonic echo of the same messages (loopback; nine
 # back-to-back service/echo pairs per row, medians reported).

@@ -718,16 +718,23 @@ fn evaluate_json(
                         return Err(value_error("invalid width/height: required unless gt is a MOTChallenge tree"));
                     };
                     let frame = ErpFrame::new(w, h).map_err(value_error)?;
-                    let gt_rows = match &gt {
+                    let read_gt = || match &gt {
                         Source::Path(p) => cylindtrack_eval::mot::read_gt(p),
                         Source::Rows(r) => parse_gt(&rows_as_text(r), Path::new("gt")),
-                    }
-                    .map_err(value_error)?;
-                    let track_rows = match &tracks {
+                    };
+                    let read_tracks = || match &tracks {
                         Source::Path(p) => cylindtrack_eval::mot::read_tracks(p),
                         Source::Rows(r) => parse_tracks(&rows_as_text(r), Path::new("tracks")),
-                    }
-                    .map_err(value_error)?;
+                    };
+                    // The two sides are read at once, as `eval` reads its files.
+                    let (gt_rows, track_rows) = std::thread::scope(|scope| {
+                        let gt_rows = scope.spawn(read_gt);
+                        let track_rows = read_tracks();
+                        (gt_rows.join(), track_rows)
+                    });
+                    let gt_rows =
+                        gt_rows.unwrap_or_else(|payload| std::panic::resume_unwind(payload)).map_err(value_error)?;
+                    let track_rows = track_rows.map_err(value_error)?;
                     let label = |s: &Source, fallback: &'static str| match s {
                         Source::Path(p) => p.clone(),
                         Source::Rows(_) => PathBuf::from(fallback),

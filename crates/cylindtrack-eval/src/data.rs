@@ -163,8 +163,9 @@ impl SequenceData {
         }
 
         let scorer = Scorer::new(similarity, raw.frame);
-        let mut steps = Vec::with_capacity(length);
-        for t in 0..length {
+        // Each frame's matching is its own: the frames are split over the
+        // cores and come back in order, the same data on any number.
+        let steps = crate::parallel::map_in_order(length, |t| {
             let gt_rows = &gt_by_frame[t];
             let mut tr_rows = tr_by_frame[t].clone();
             let gt_boxes: Vec<BBox> = gt_rows.iter().map(|&k| raw.gt[k].bbox).collect();
@@ -199,14 +200,14 @@ impl SequenceData {
                 .collect();
             let m = tr_rows.len();
             let similarity = keep_gt.iter().flat_map(|&r| sim[r * m..(r + 1) * m].iter().copied()).collect();
-            steps.push((
+            (
                 keep_gt.iter().map(|&r| raw.gt[gt_rows[r]].id).collect::<Vec<u64>>(),
                 tr_rows.iter().map(|&k| raw.tracks[k].id).collect::<Vec<u64>>(),
                 keep_gt.iter().map(|&r| gt_boxes[r]).collect::<Vec<BBox>>(),
                 tr_boxes,
                 similarity,
-            ));
-        }
+            )
+        });
 
         // Contiguous ids in ascending order of the original id.
         let relabel = |ids: &mut dyn Iterator<Item = u64>| -> BTreeMap<u64, usize> {

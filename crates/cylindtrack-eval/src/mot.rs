@@ -179,7 +179,13 @@ impl RawSequence {
         frame: ErpFrame,
         length: Option<u64>,
     ) -> Result<Self> {
-        Self::from_rows(name, (gt_path, read_gt(gt_path)?), (tracks_path, read_tracks(tracks_path)?), frame, length)
+        // The two files are read at once, each on its own core.
+        let (gt, tracks) = std::thread::scope(|scope| {
+            let gt = scope.spawn(|| read_gt(gt_path));
+            let tracks = read_tracks(tracks_path);
+            (gt.join().expect("reading does not panic"), tracks)
+        });
+        Self::from_rows(name, (gt_path, gt?), (tracks_path, tracks?), frame, length)
     }
 
     /// A sequence from rows already read (`parse_gt`, `parse_tracks`), each
