@@ -14,7 +14,7 @@ use cylindtrack_core::tracker::{
 };
 use cylindtrack_eval::mot::{RawSequence, parse_gt, parse_tracks, read_tree};
 use cylindtrack_eval::{BcicParams, EvalOptions, Preproc, Similarity, bcic, combine, evaluate_raw, report_json};
-use numpy::ndarray::Array2;
+use numpy::ndarray::{Array2, ArrayView2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -85,7 +85,7 @@ fn float_rows(py: Python<'_>, value: &Bound<'_, PyAny>, field: &str) -> PyResult
 
 /// `(N, 5|6|7)` rows of `x, y, w, h, score[, depth[, class]]`; NaN depth
 /// or class is none. The tracker checks each box, score and depth itself.
-fn detections_of(rows: &Array2<f64>) -> PyResult<Vec<Detection>> {
+fn detections_of<T: Copy + Into<f64>>(rows: ArrayView2<'_, T>) -> PyResult<Vec<Detection>> {
     let columns = rows.ncols();
     if rows.nrows() > 0 && !(5..=7).contains(&columns) {
         return Err(value_error(format!(
@@ -96,12 +96,13 @@ fn detections_of(rows: &Array2<f64>) -> PyResult<Vec<Detection>> {
     rows.outer_iter()
         .enumerate()
         .map(|(i, r)| {
-            let mut d = Detection::new(BBox::new(r[0], r[1], r[2], r[3]), r[4]);
-            if columns >= 6 && !r[5].is_nan() {
-                d.depth = Some(r[5]);
+            let v = |k: usize| -> f64 { r[k].into() };
+            let mut d = Detection::new(BBox::new(v(0), v(1), v(2), v(3)), v(4));
+            if columns >= 6 && !v(5).is_nan() {
+                d.depth = Some(v(5));
             }
-            if columns == 7 && !r[6].is_nan() {
-                let class = r[6];
+            if columns == 7 && !v(6).is_nan() {
+                let class = v(6);
                 if !(class.is_finite() && class.fract() == 0.0 && class.abs() < 2f64.powi(53)) {
                     return Err(value_error(format!(
                         "invalid detections[{i}].class: must be a whole number or NaN, got {class}"
@@ -312,9 +313,17 @@ impl PyTracker {
     ) -> PyResult<Frame> {
         self.usable()?;
         guarded(|| {
-            let rows =
-                if detections.is_none() { Array2::zeros((0, 5)) } else { float_rows(py, detections, "detections")? };
-            let detections = detections_of(&rows)?;
+            // float64 and float32 arrays are read where they are; anything
+            // else goes through numpy.asarray first.
+            let detections = if detections.is_none() {
+                Vec::new()
+            } else if let Ok(a) = detections.extract::<PyReadonlyArray2<'_, f64>>() {
+                detections_of(a.as_array())?
+            } else if let Ok(a) = detections.extract::<PyReadonlyArray2<'_, f32>>() {
+                detections_of(a.as_array())?
+            } else {
+                detections_of(float_rows(py, detections, "detections")?.view())?
+            };
             let index = match frame {
                 Some(f) if f < 0 => return Err(value_error(format!("invalid frame: must be >= 0, got {f}"))),
                 Some(f) => f as u64,

@@ -291,14 +291,7 @@ fn snapshot_round_trip_continues_identically() {
         let a = original.step(i as u64 + 1, d, Some(0.001)).unwrap();
         let b = restored.step(i as u64 + 1, d, Some(0.001)).unwrap();
         assert_eq!(a, b, "frame {}", i + 1);
-        // Which detection each track took is the step's own answer, not
-        // state: the rebuilt output has everything else, exactly.
-        let mut rebuilt = restored.last_output().unwrap();
-        assert!(rebuilt.tracks.iter().all(|t| t.detection.is_none()));
-        for (r, t) in rebuilt.tracks.iter_mut().zip(&b.tracks) {
-            r.detection = t.detection;
-        }
-        assert_eq!(rebuilt, b, "the last output is rebuilt exactly");
+        assert_eq!(restored.last_output().as_ref(), Some(&b), "the last output is rebuilt exactly");
     }
 }
 

@@ -105,8 +105,7 @@ pub struct TrackOutput {
     pub hits: u64,
     /// The index, in the detections given to this step, of the detection
     /// the track took in it (for a seam-joined pair, the left piece's):
-    /// what boxmot's `det_ind` column reports. `None` in an output rebuilt
-    /// by [`Tracker::last_output`]. Not part of any wire or stored form.
+    /// what boxmot's `det_ind` column reports. Not on the service's wire.
     #[cfg_attr(feature = "serde", serde(skip))]
     pub detection: Option<usize>,
     /// Position and velocity in the fleet's map frame: set by the session
@@ -172,6 +171,11 @@ pub struct Tracker {
     embedding_dim: Option<usize>,
 }
 
+/// A detection's index as a track keeps it: none past sixteen bits.
+fn detection_index(j: usize) -> Compact<u16> {
+    Compact::or_none(u16::try_from(j).unwrap_or(u16::MAX))
+}
+
 /// The frame-rate rule of [`Tracker::new`], also checked on a restored state.
 fn check_fps(fps: f64) -> Result<()> {
     if !(fps.is_finite() && FPS_RANGE.contains(&fps)) {
@@ -224,10 +228,6 @@ struct Arena {
     /// `tracks[tracked_before..existing]` the lost list; new tracks follow.
     tracked_before: usize,
     existing: usize,
-    /// `(track, detection)` for every track that took a detection this
-    /// step, new tracks included, by position in `tracks` and in the
-    /// step's detection list.
-    matched: Vec<(usize, usize)>,
 }
 
 impl Tracker {
@@ -275,7 +275,7 @@ impl Tracker {
         let frame = self.last_frame?;
         let tracks = collect_within(
             self.tracked.len(),
-            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame, None)),
+            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
         );
         Some(StepOutput { frame, tracks, removed: self.last_removed.clone() })
     }
@@ -465,8 +465,7 @@ impl Tracker {
         let mut tracks = std::mem::take(&mut self.tracked);
         tracks.append(&mut self.lost);
         let existing = tracks.len();
-        let matched = Vec::with_capacity(existing);
-        Arena { tracks, tracked_before, existing, matched }
+        Arena { tracks, tracked_before, existing }
     }
 
     /// The camera turned by `yaw` since the last frame: every longitude moves
@@ -819,8 +818,8 @@ impl Tracker {
         activated: &mut Vec<usize>,
         refound: &mut Vec<usize>,
     ) {
-        arena.matched.extend_from_slice(matches);
         for &(i, j) in matches {
+            arena.tracks[i].detection = detection_index(j);
             let was_tracked = arena.tracks[i].state == TrackState::Tracked;
             self.update_track(&mut arena.tracks[i], &detections[j], frame);
             if was_tracked { activated.push(i) } else { refound.push(i) }
@@ -899,10 +898,10 @@ impl Tracker {
                 last_frame: frame,
                 hits: 1,
                 first_removed_frame: Compact::NONE,
+                detection: detection_index(j),
             };
             self.next_id += 1;
             activated.push(arena.tracks.len());
-            arena.matched.push((arena.tracks.len(), j));
             arena.tracks.push(track);
         }
     }
@@ -986,27 +985,27 @@ impl Tracker {
         frame: u64,
         joined_origin: Option<&[usize]>,
     ) -> StepOutput {
-        let mut detection_of: Vec<Option<usize>> = vec![None; arena.tracks.len()];
-        for &(i, j) in &arena.matched {
-            detection_of[i] = Some(joined_origin.map_or(j, |origin| origin[j]));
-        }
         let mut slots: Vec<Option<Track>> = arena.tracks.into_iter().map(Some).collect();
         self.tracked = tracked.iter().map(|&i| slots[i].take().expect("a track is in one list")).collect();
+        // A joined seam box stands in for two of the caller's: name theirs.
+        if let Some(origin) = joined_origin {
+            for t in &mut self.tracked {
+                if let Some(j) = t.detection.get() {
+                    t.detection = detection_index(origin[usize::from(j)]);
+                }
+            }
+        }
         self.lost = lost.iter().map(|&i| slots[i].take().expect("a track is in one list")).collect();
         let removed: Vec<u64> = slots.into_iter().flatten().filter(|t| t.is_activated).map(|t| t.id).collect();
         self.last_removed.clone_from(&removed);
         let tracks = collect_within(
             self.tracked.len(),
-            self.tracked
-                .iter()
-                .zip(&tracked)
-                .filter(|(t, _)| t.is_activated)
-                .map(|(t, &i)| self.output(t, frame, detection_of[i])),
+            self.tracked.iter().filter(|t| t.is_activated).map(|t| self.output(t, frame)),
         );
         StepOutput { frame, tracks, removed }
     }
 
-    fn output(&self, t: &Track, frame: u64, detection: Option<usize>) -> TrackOutput {
+    fn output(&self, t: &Track, frame: u64) -> TrackOutput {
         let m = &t.motion.mean;
         let k = self.frame.radians_per_pixel();
         let (theta, theta_velocity) = match self.config.motion {
@@ -1032,7 +1031,7 @@ impl Tracker {
             state: t.state,
             age: frame - t.start_frame,
             hits: t.hits as u64,
-            detection,
+            detection: t.detection.get().map(usize::from),
             map: None,
         }
     }

@@ -162,6 +162,20 @@ pub struct Track {
     /// list, so a track removed once leaves the lost list the next time it
     /// is in it after that frame.
     pub first_removed_frame: Compact<u64>,
+    /// The index of the detection it took in its last match, in that
+    /// step's list: what its output names (every output track took one in
+    /// its step), kept so that a rebuilt output is the step's exactly.
+    /// Sixteen bits keep `Track` in its size class; an index past them
+    /// (a frame of 65 535 detections or more) is kept as none.
+    /// Checkpoints written before it existed read as none.
+    #[cfg_attr(feature = "serde", serde(default = "no_detection"))]
+    pub detection: Compact<u16>,
+}
+
+/// [`Track::detection`] of a checkpoint that has none.
+#[cfg(feature = "serde")]
+fn no_detection() -> Compact<u16> {
+    Compact::NONE
 }
 
 /// A value with one reserved sentinel meaning "none".
@@ -173,6 +187,10 @@ pub trait Sentinel: Copy + PartialEq {
 impl Sentinel for u64 {
     /// Frame indices are refused above `MAX_FRAME_INDEX` (`Tracker::step`).
     const NONE: Self = u64::MAX;
+}
+
+impl Sentinel for u16 {
+    const NONE: Self = u16::MAX;
 }
 
 impl Sentinel for i64 {
@@ -188,6 +206,12 @@ pub struct Compact<T: Sentinel>(T);
 impl<T: Sentinel> Compact<T> {
     /// The `None` value: holds the sentinel.
     pub const NONE: Self = Self(T::NONE);
+
+    /// `value` if it is not the sentinel, else `None`: for a value that
+    /// may legitimately reach it and is then not kept.
+    pub fn or_none(value: T) -> Self {
+        Self(value)
+    }
 
     /// `value` must not be the sentinel; the edge refuses it.
     pub fn new(value: Option<T>) -> Self {
