@@ -116,6 +116,20 @@ impl From<cylindtrack_eval::Error> for Error {
     }
 }
 
+impl From<cylindtrack_detector::Error> for Error {
+    fn from(e: cylindtrack_detector::Error) -> Self {
+        use cylindtrack_detector::Error as D;
+        match e {
+            D::InvalidInput { field, message } => Error::InvalidInput { field, message },
+            D::Config(message) => Error::Config(message),
+            D::Unavailable(message) => Error::Unavailable(message),
+            D::ResourceExhausted(message) => Error::ResourceExhausted(message),
+            D::Internal(message) => Error::Internal(message),
+            D::Io { path, source } => Error::Io { path, source },
+        }
+    }
+}
+
 /// The one table from error kinds to wire codes: every front door (gRPC
 /// status, in-band frame error, HTTP status) goes through it.
 impl Error {

@@ -10,11 +10,9 @@
 
 pub mod client;
 pub mod commands;
-pub mod detector;
 pub mod error;
 pub mod progress;
 pub mod service;
-pub mod sim;
 pub mod store;
 
 pub use error::{Error, Result};
@@ -28,3 +26,7 @@ pub use cylindtrack_eval::io;
 // What a session is (its key, spec and rules) is the api crate's, below
 // both the service and the store.
 pub use cylindtrack_api::session;
+// The simulator and the detector are crates/cylindtrack-sim and
+// crates/cylindtrack-detector.
+pub use cylindtrack_detector as detector;
+pub use cylindtrack_sim as sim;

@@ -9,7 +9,7 @@ mod tiers;
 
 mod detector_common;
 
-use cylindtrack::Error;
+use cylindtrack::detector::Error;
 use cylindtrack::detector::{
     DetectorPool, Engine, EngineOptions, ImageFormat, ImageInput, ModelSpec, PoolMetrics, PoolSettings, RgbFrame,
 };

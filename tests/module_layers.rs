@@ -79,7 +79,7 @@ fn top_level_modules_form_no_circle() {
 #[test]
 fn nothing_below_the_service_imports_from_it() {
     let graph = imports();
-    for lower in ["store", "detector", "sim", "progress"] {
+    for lower in ["store", "progress"] {
         let used = graph.get(lower).unwrap_or_else(|| panic!("no module {lower}"));
         for upper in ["service", "client", "commands"] {
             assert!(!used.contains(upper), "{lower} imports {upper}: {used:?}");
@@ -457,6 +457,21 @@ fn the_api_crate_links_the_messages_and_none_of_the_services_machinery() {
     for heavy in ["sqlx", "ort", "axum", "async-nats", "prometheus", "plotters", "image", "rustls"] {
         assert!(!crates.contains(heavy), "cylindtrack-api depends on {heavy}");
     }
+}
+
+/// The simulator and the detector are libraries below the service: no
+/// door, store or bus in them (the detector's pool does use tokio's
+/// channels and prometheus's metric types, which it hands out).
+#[test]
+fn the_simulator_and_the_detector_link_nothing_of_the_services_doors() {
+    for package in ["cylindtrack-sim", "cylindtrack-detector"] {
+        let crates = normal_dependencies(package);
+        assert!(crates.contains("cylindtrack-core") && !crates.contains("cylindtrack"), "{package}: {crates:?}");
+        for heavy in ["tonic", "axum", "hyper", "sqlx", "async-nats", "rustls"] {
+            assert!(!crates.contains(heavy), "{package} depends on {heavy}");
+        }
+    }
+    assert!(!normal_dependencies("cylindtrack-sim").contains("ort"), "the simulator links ONNX Runtime");
 }
 
 /// The crates `package` links (its normal dependencies, itself included).

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Independent Python reference for the detector contract of docs/detector.md.
 
-The Rust service (src/detector/) and this script implement the same pipeline
+The Rust service (crates/cylindtrack-detector/) and this script implement the same pipeline
 from the same page, separately, and the Rust tests compare their outputs:
 
   1. seam padding          seam_pad()

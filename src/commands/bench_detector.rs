@@ -194,7 +194,8 @@ pub async fn run(args: &DetectorBenchArgs) -> Result<DetectorBenchReport> {
 
             let inputs: Vec<(Vec<f32>, InputGeometry)> = prepared.clone();
             let start = Instant::now();
-            let receivers: Vec<_> = inputs.into_iter().map(|(i, g)| pool.submit(i, g, None)).collect::<Result<_>>()?;
+            let receivers: Vec<_> =
+                inputs.into_iter().map(|(i, g)| pool.submit(i, g, None)).collect::<detector::Result<_>>()?;
             for r in receivers {
                 r.await.map_err(|_| Error::Internal("worker gone".into()))??;
             }
@@ -367,7 +368,7 @@ async fn stateful_row(
                     let step = SequenceStep { sequence: j as u64, frame: r as u64 + 1, previous: states[j].clone() };
                     pool.submit(input.clone(), *geometry, Some(step))
                 })
-                .collect::<Result<_>>()?;
+                .collect::<detector::Result<_>>()?;
             for (j, rx) in receivers.into_iter().enumerate() {
                 states[j] = rx.await.map_err(|_| Error::Internal("worker gone".into()))??.state;
             }

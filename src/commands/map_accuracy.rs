@@ -124,7 +124,7 @@ pub fn detected(model: &Path, seq: &SimSequence) -> Result<Vec<Vec<Detection>>> 
                 let p = crate::sim::raster::render_frame(&seq.frame, f);
                 detector::RgbFrame::new(p.width() as usize, p.height() as usize, p.into_raw())
             })
-            .collect::<Result<Vec<_>>>()?;
+            .collect::<detector::Result<Vec<_>>>()?;
         out.extend(engine.detect(&frames)?);
     }
     Ok(out)

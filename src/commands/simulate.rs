@@ -59,7 +59,7 @@ impl SimulateArgs {
     }
 
     pub fn sequence(&self) -> Result<SimSequence> {
-        sim::simulate(&self.config()?, self.seed)
+        Ok(sim::simulate(&self.config()?, self.seed)?)
     }
 }
 

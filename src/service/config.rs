@@ -268,7 +268,7 @@ impl ServiceConfig {
         self.tls.validate()?;
         self.events.validate()?;
         self.nats.validate()?;
-        self.detector.validate()
+        Ok(self.detector.validate()?)
     }
 
     /// The safe default: an open service (no credential configured and

@@ -249,7 +249,7 @@ impl SessionManager {
         }
         let _slot = self.acquire_inflight()?;
         let _room = self.decode_budget.reserve(decode_bytes(&image, (w, h), pool.spec()), &self.metrics).await?;
-        pool.detect(image, (w, h), step).await.map(ImageStep::Detected)
+        Ok(pool.detect(image, (w, h), step).await.map(ImageStep::Detected)?)
     }
 
     /// Whether anyone reads this session's frames now (its own stream, the

@@ -214,7 +214,7 @@ async fn start_detector(settings: &DetectorSettings, metrics: &Arc<Metrics>) -> 
             Ok(DetectorState::Running(Arc::new(pool)))
         }
         Ok(None) => Ok(DetectorState::Off),
-        Err(e) if required => Err(e),
+        Err(e) if required => Err(e.into()),
         Err(e) => {
             tracing::warn!(error = %e, "detector unavailable (detector.required = false): image frames will be refused");
             Ok(DetectorState::Failed(e.to_string()))

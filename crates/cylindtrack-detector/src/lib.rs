@@ -4,6 +4,7 @@
 
 pub mod decode;
 pub mod engine;
+pub mod error;
 pub mod image_input;
 pub mod model;
 pub mod pool;
@@ -12,6 +13,7 @@ pub mod runtime;
 pub mod stream;
 
 pub use engine::{Engine, EngineOptions};
+pub use error::{Error, Result};
 pub use image_input::{ImageFormat, ImageInput, decode_image};
 pub use model::{ModelSpec, StreamSpec};
 pub use pool::{Detected, DetectorPool, PoolMetrics, PoolSettings};
@@ -19,7 +21,6 @@ pub use preprocess::{InputGeometry, RgbFrame};
 pub use runtime::{Provider, Runtime};
 pub use stream::{SequenceStep, StreamState};
 
-use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -246,7 +246,7 @@ impl ModelSpec {
     /// A contract from its TOML text, checked; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self> {
         let spec: ModelSpec = Figment::from(Toml::string(text)).extract().map_err(|e| {
-            Error::Config(format!("{}: {}", origin.display(), crate::error::truncate(e.to_string(), 512)))
+            Error::Config(format!("{}: {}", origin.display(), cylindtrack_core::text::truncate(e.to_string(), 512)))
         })?;
         spec.validate().map_err(|e| match e {
             Error::Config(m) => Error::Config(format!("{}: {m}", origin.display())),

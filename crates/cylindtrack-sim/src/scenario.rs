@@ -4,8 +4,8 @@
 use super::camera::Shake;
 use super::detector::DetectorConfig;
 use super::world::{Population, RobotMotion};
-use crate::geometry::ErpFrame;
-use crate::{Error, Result};
+use cylindtrack_core::geometry::ErpFrame;
+use cylindtrack_eval::{Error, Result};
 
 /// A static look-alike (a poster, a coat stand, a mannequin) at a world
 /// position, which the detector now and then takes for a person.

@@ -4,9 +4,9 @@
 
 use super::model::{Activation, DecoderKind, ModelSpec};
 use super::preprocess::InputGeometry;
-use crate::geometry::{BBox, ErpFrame, Overlap, OverlapMeasure};
-use crate::tracker::Detection;
 use crate::{Error, Result};
+use cylindtrack_core::geometry::{BBox, ErpFrame, Overlap, OverlapMeasure};
+use cylindtrack_core::tracker::Detection;
 
 /// One output tensor of a whole batch.
 #[derive(Debug, Clone, PartialEq)]
@@ -254,8 +254,8 @@ pub fn decode(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::detector::model::ResizePolicy;
-    use crate::detector::preprocess::tests::spec;
+    use crate::model::ResizePolicy;
+    use crate::preprocess::tests::spec;
 
     fn geometry(spec: &ModelSpec, w: usize, h: usize) -> InputGeometry {
         InputGeometry::new(spec, w, h)

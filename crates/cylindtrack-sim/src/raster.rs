@@ -4,8 +4,8 @@
 
 use super::camera::elevation_of_row;
 use super::sequence::{SimFrame, SimSequence};
-use crate::geometry::ErpFrame;
-use crate::{Error, Result};
+use cylindtrack_core::geometry::ErpFrame;
+use cylindtrack_eval::{Error, Result};
 use image::{Rgb, RgbImage};
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};

@@ -6,7 +6,7 @@
 //! across the seam sees a person standing on it as two truncated people.
 
 use super::camera::Projection;
-use crate::geometry::{BBox, ErpFrame, wrap};
+use cylindtrack_core::geometry::{BBox, ErpFrame, wrap};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, Poisson};
@@ -330,7 +330,7 @@ impl Detector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::camera::{CameraPose, project};
+    use crate::camera::{CameraPose, project};
 
     #[test]
     fn the_nearer_person_hides_the_farther_one_not_the_reverse() {

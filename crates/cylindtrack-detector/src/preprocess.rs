@@ -162,7 +162,7 @@ pub fn preprocess_into(spec: &ModelSpec, frame: &RgbFrame, out: &mut [f32]) -> I
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::detector::model::{DecoderKind, DecoderSpec, SeamSpec};
+    use crate::model::{DecoderKind, DecoderSpec, SeamSpec};
 
     pub(crate) fn spec(width: usize, height: usize, resize: ResizePolicy, pad: f64) -> ModelSpec {
         ModelSpec {
@@ -183,7 +183,7 @@ pub(crate) mod tests {
                 boxes: "b".into(),
                 logits: "l".into(),
                 depth: None,
-                activation: crate::detector::model::Activation::Sigmoid,
+                activation: crate::model::Activation::Sigmoid,
                 transposed: false,
                 score_threshold: 0.1,
                 nms_iou: None,

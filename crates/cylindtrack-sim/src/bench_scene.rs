@@ -3,8 +3,8 @@
 //! noise sigma 1 px, 5 % of detections dropped, scores uniform in [0.3, 1].
 //! Objects wrap around the seam horizontally and bounce vertically.
 
-use crate::geometry::{BBox, ErpFrame};
-use crate::tracker::Detection;
+use cylindtrack_core::geometry::{BBox, ErpFrame};
+use cylindtrack_core::tracker::Detection;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};

@@ -9,9 +9,9 @@ use super::camera::{CameraPose, Projection, project};
 use super::detector::{Detector, Target};
 use super::scenario::ScenarioConfig;
 use super::world::{Look, Robot, World};
-use crate::geometry::{BBox, ErpFrame};
-use crate::tracker::Detection;
-use crate::{Error, Result};
+use cylindtrack_core::geometry::{BBox, ErpFrame};
+use cylindtrack_core::tracker::Detection;
+use cylindtrack_eval::{Error, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::PI;
@@ -270,23 +270,23 @@ impl SimSequence {
     /// and returns the sequence directory.
     pub fn write_tree(&self, root: &Path) -> Result<PathBuf> {
         let dir = root.join(&self.name);
-        crate::io::write_atomically(&dir.join("seqinfo.ini"), self.seqinfo())?;
-        crate::io::write_atomically(&dir.join("gt").join("gt.txt"), self.gt_text())?;
-        crate::io::write_atomically(&dir.join("gt").join("range.txt"), self.gt_range_text())?;
-        crate::io::write_atomically(&dir.join("det").join("det.txt"), self.det_text())?;
-        crate::io::write_atomically(&dir.join("ego.txt"), self.ego_text())?;
+        cylindtrack_eval::io::write_atomically(&dir.join("seqinfo.ini"), self.seqinfo())?;
+        cylindtrack_eval::io::write_atomically(&dir.join("gt").join("gt.txt"), self.gt_text())?;
+        cylindtrack_eval::io::write_atomically(&dir.join("gt").join("range.txt"), self.gt_range_text())?;
+        cylindtrack_eval::io::write_atomically(&dir.join("det").join("det.txt"), self.det_text())?;
+        cylindtrack_eval::io::write_atomically(&dir.join("ego.txt"), self.ego_text())?;
         Ok(dir)
     }
 
     /// The ground truth as the evaluator reads it from `gt.txt`.
-    pub fn gt_rows(&self) -> Vec<crate::eval::mot::GtRow> {
+    pub fn gt_rows(&self) -> Vec<cylindtrack_eval::mot::GtRow> {
         let mut line = 0;
         self.frames
             .iter()
             .flat_map(|f| f.gt.iter().map(move |g| (f.index, g)))
             .map(|(frame, g)| {
                 line += 1;
-                crate::eval::mot::GtRow {
+                cylindtrack_eval::mot::GtRow {
                     line,
                     frame,
                     id: g.id,

@@ -7,7 +7,7 @@
 //! `+x`, so a heading `h` walks along `(sin h, cos h)` and a point `(x, z)`
 //! lies at longitude `atan2(x, z)`.
 
-use crate::geometry::wrap;
+use cylindtrack_core::geometry::wrap;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};

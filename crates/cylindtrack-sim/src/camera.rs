@@ -8,7 +8,7 @@
 //! assumes the full sphere instead; only the `sph` overlap reads latitude
 //! non-linearly, so only it is affected by the difference.
 
-use crate::geometry::{BBox, ErpFrame, wrap};
+use cylindtrack_core::geometry::{BBox, ErpFrame, wrap};
 use std::f64::consts::{PI, TAU};
 
 /// Vertical camera motion of a legged robot: the body bounces and pitches

@@ -105,7 +105,7 @@ impl TryFrom<StoredStreamState> for StreamState {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::detector::model::StateTensor;
+    use crate::model::StateTensor;
 
     fn spec(gap: u64) -> StreamSpec {
         StreamSpec {
