@@ -130,6 +130,22 @@ impl From<cylindtrack_detector::Error> for Error {
     }
 }
 
+impl From<cylindtrack_store::Error> for Error {
+    fn from(e: cylindtrack_store::Error) -> Self {
+        use cylindtrack_store::Error as S;
+        match e {
+            S::InvalidInput { field, message } => Error::InvalidInput { field, message },
+            S::Config(message) => Error::Config(message),
+            S::NotFound(message) => Error::NotFound(message),
+            S::Unavailable(message) => Error::Unavailable(message),
+            S::Internal(message) => Error::Internal(message),
+            S::Io { path, source } => Error::Io { path, source },
+            S::Tracker(e) => Error::from(e),
+            S::Detector(e) => Error::from(e),
+        }
+    }
+}
+
 /// The one table from error kinds to wire codes: every front door (gRPC
 /// status, in-band frame error, HTTP status) goes through it.
 impl Error {

@@ -13,7 +13,6 @@ pub mod commands;
 pub mod error;
 pub mod progress;
 pub mod service;
-pub mod store;
 
 pub use error::{Error, Result};
 
@@ -29,4 +28,6 @@ pub use cylindtrack_api::session;
 // The simulator and the detector are crates/cylindtrack-sim and
 // crates/cylindtrack-detector.
 pub use cylindtrack_detector as detector;
+// Persistence is crates/cylindtrack-store.
 pub use cylindtrack_sim as sim;
+pub use cylindtrack_store as store;

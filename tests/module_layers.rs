@@ -49,7 +49,7 @@ fn imports() -> BTreeMap<String, BTreeSet<String>> {
 #[test]
 fn top_level_modules_form_no_circle() {
     let graph = imports();
-    assert!(graph.contains_key("service") && graph.contains_key("store"), "{graph:?}");
+    assert!(graph.contains_key("service") && graph.contains_key("commands"), "{graph:?}");
     // Depth-first search for a back edge, reporting the circle it closes.
     fn visit(
         node: &str,
@@ -79,7 +79,7 @@ fn top_level_modules_form_no_circle() {
 #[test]
 fn nothing_below_the_service_imports_from_it() {
     let graph = imports();
-    for lower in ["store", "progress"] {
+    for lower in ["progress", "error"] {
         let used = graph.get(lower).unwrap_or_else(|| panic!("no module {lower}"));
         for upper in ["service", "client", "commands"] {
             assert!(!used.contains(upper), "{lower} imports {upper}: {used:?}");
@@ -459,17 +459,19 @@ fn the_api_crate_links_the_messages_and_none_of_the_services_machinery() {
     }
 }
 
-/// The simulator and the detector are libraries below the service: no
-/// door, store or bus in them (the detector's pool does use tokio's
-/// channels and prometheus's metric types, which it hands out).
+/// The simulator, the detector and the store are libraries below the
+/// service: no door or bus in them (the detector's pool and the store's
+/// writer do use tokio and prometheus's metric types, which they hand out).
 #[test]
-fn the_simulator_and_the_detector_link_nothing_of_the_services_doors() {
-    for package in ["cylindtrack-sim", "cylindtrack-detector"] {
+fn the_simulator_the_detector_and_the_store_link_none_of_the_doors() {
+    for package in ["cylindtrack-sim", "cylindtrack-detector", "cylindtrack-store"] {
         let crates = normal_dependencies(package);
         assert!(crates.contains("cylindtrack-core") && !crates.contains("cylindtrack"), "{package}: {crates:?}");
-        for heavy in ["tonic", "axum", "hyper", "sqlx", "async-nats", "rustls"] {
+        for heavy in ["tonic", "axum", "hyper", "async-nats", "rustls"] {
             assert!(!crates.contains(heavy), "{package} depends on {heavy}");
         }
+        let database = package == "cylindtrack-store";
+        assert_eq!(crates.contains("sqlx"), database, "{package} and sqlx");
     }
     assert!(!normal_dependencies("cylindtrack-sim").contains("ort"), "the simulator links ONNX Runtime");
 }

@@ -1,6 +1,11 @@
 //! Compiles the proto with a vendored protoc (no system protoc needed) and
-//! writes the descriptor set that gRPC reflection serves.
+//! writes the descriptor set that gRPC reflection serves; nothing without
+//! the `grpc` feature.
 
+#[cfg(not(feature = "grpc"))]
+fn main() {}
+
+#[cfg(feature = "grpc")]
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protoc = protoc_bin_vendored::protoc_bin_path()?;
     // SAFETY: build scripts are single-threaded; nothing reads the

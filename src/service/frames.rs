@@ -199,7 +199,7 @@ impl SessionManager {
     /// With `durability = "sync"`: waits until the frame's history row is committed.
     async fn wait_durable(&self, result: &FrameResult) -> Result<()> {
         match (&self.store, result.sync_seq) {
-            (Some(store), Some(seq)) => store.wait_committed(seq).await,
+            (Some(store), Some(seq)) => Ok(store.wait_committed(seq).await?),
             _ => Ok(()),
         }
     }

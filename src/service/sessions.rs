@@ -68,13 +68,13 @@ impl SessionState {
     /// The stored form of this session at its last frame: tracker,
     /// counters, camera and detector state, all at one frame.
     pub(super) fn checkpoint(&self) -> Result<String> {
-        Checkpoint::encode(
+        Ok(Checkpoint::encode(
             &self.tracker,
             self.frames,
             self.last_tracker_us,
             self.camera.as_ref(),
             self.detector_state.as_deref(),
-        )
+        )?)
     }
 }
 
@@ -535,8 +535,10 @@ impl SessionManager {
             Ok(claim) => claim,
             // Nothing to attach to, and the spec cannot create a session: its
             // own error says why.
-            Err(Error::NotFound(_)) if fresh.is_err() => return Err(fresh.expect_err("checked").into()),
-            Err(e) => return Err(e),
+            Err(cylindtrack_store::Error::NotFound(_)) if fresh.is_err() => {
+                return Err(fresh.expect_err("checked").into());
+            }
+            Err(e) => return Err(e.into()),
         };
         let (tracker, resumed, counters) = match claim.restored {
             Some((frame, c)) => (
@@ -761,7 +763,7 @@ impl SessionManager {
                 }
                 Ok(())
             }
-            (None, Some(store)) => store.close_stored(key, purge).await,
+            (None, Some(store)) => Ok(store.close_stored(key, purge).await?),
             (None, None) => Err(not_found(key)),
         }
     }

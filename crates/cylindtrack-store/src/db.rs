@@ -4,8 +4,8 @@
 use super::claims::Lease;
 use super::config::{StoreSettings, Target};
 use super::queue::Queue;
-use crate::session::SessionKey;
 use crate::{Error, Result};
+use cylindtrack_api::session::SessionKey;
 use serde::Serialize;
 use sqlx::any::AnyPoolOptions;
 use sqlx::migrate::{Migration, MigrationType, Migrator};
@@ -100,14 +100,14 @@ pub(super) fn frame_i64(frame: u64) -> Option<i64> {
 fn migrator(backend: Backend) -> Migrator {
     let sqls: [&'static str; 3] = match backend {
         Backend::Sqlite => [
-            include_str!("../../migrations/sqlite/0001_sessions_checkpoints_history.sql"),
-            include_str!("../../migrations/sqlite/0002_history_retention.sql"),
-            include_str!("../../migrations/sqlite/0003_session_frames.sql"),
+            include_str!("../../../migrations/sqlite/0001_sessions_checkpoints_history.sql"),
+            include_str!("../../../migrations/sqlite/0002_history_retention.sql"),
+            include_str!("../../../migrations/sqlite/0003_session_frames.sql"),
         ],
         Backend::Postgres => [
-            include_str!("../../migrations/postgres/0001_sessions_checkpoints_history.sql"),
-            include_str!("../../migrations/postgres/0002_history_retention.sql"),
-            include_str!("../../migrations/postgres/0003_session_frames.sql"),
+            include_str!("../../../migrations/postgres/0001_sessions_checkpoints_history.sql"),
+            include_str!("../../../migrations/postgres/0002_history_retention.sql"),
+            include_str!("../../../migrations/postgres/0003_session_frames.sql"),
         ],
     };
     let names = ["sessions checkpoints history", "history retention", "session frames"];

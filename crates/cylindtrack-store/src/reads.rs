@@ -3,7 +3,7 @@
 use super::db::{Store, db_err, frame_i64, now_ms};
 use super::history;
 use crate::Result;
-use crate::session::{SessionKey, SessionSpec};
+use cylindtrack_api::session::{SessionKey, SessionSpec};
 use sqlx::Row;
 use sqlx::any::AnyRow;
 

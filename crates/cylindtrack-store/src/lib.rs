@@ -10,13 +10,14 @@
 //! (`lease`), so a replica that lost its lease cannot write. Reads (history,
 //! listings) are in `reads`.
 //!
-//! The store knows sessions (`crate::session`) and nothing of the service:
+//! The store knows sessions (`cylindtrack_api::session`) and nothing of the service:
 //! its metrics are handed in as [`StoreMetrics`], as the detector pool's are.
 
 mod checkpoint;
 mod claims;
 pub mod config;
 mod db;
+pub mod error;
 pub mod history;
 mod lease;
 mod queue;
@@ -27,5 +28,6 @@ pub use checkpoint::Checkpoint;
 pub use claims::{Claim, Lease};
 pub use config::{Durability, HistoryMode, StoreSettings, Target};
 pub use db::{Backend, Store, StoreHealth, StoreMetrics};
+pub use error::{Error, Result};
 pub use queue::Release;
 pub use reads::StoredSession;

@@ -2,8 +2,8 @@
 //! slot per session (a newer checkpoint supersedes an unwritten one).
 
 use super::claims::Lease;
-use crate::session::SessionKey;
-use crate::tracker::StepOutput;
+use cylindtrack_api::session::SessionKey;
+use cylindtrack_core::tracker::StepOutput;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 

@@ -11,8 +11,8 @@
 //! 8K wide, which is all a history reader needs; the live answer and the
 //! checkpoints stay in double precision.
 
-use crate::tracker::{TrackOutput, TrackState};
 use crate::{Error, Result};
+use cylindtrack_core::tracker::{TrackOutput, TrackState};
 use serde::Serialize;
 
 const VERSION: u8 = 2;
@@ -143,7 +143,7 @@ pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::BBox;
+    use cylindtrack_core::geometry::BBox;
 
     #[test]
     fn tracks_survive_the_round_trip_in_single_precision() {
@@ -169,7 +169,7 @@ mod tests {
             detection: None,
             map: None,
         };
-        let placed = crate::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };
+        let placed = cylindtrack_core::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };
         let with_depth =
             TrackOutput { id: 8, depth: Some(3.5), state: TrackState::Tracked, map: Some(placed), ..t.clone() };
         let frame = decode(12, &encode(&[t.clone(), with_depth])).unwrap();

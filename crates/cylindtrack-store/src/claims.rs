@@ -1,7 +1,7 @@
 //! A replica's claim on a session, and what claiming it gives back.
 
 use super::checkpoint::Checkpoint;
-use crate::session::{SessionKey, SessionSpec};
+use cylindtrack_api::session::{SessionKey, SessionSpec};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 

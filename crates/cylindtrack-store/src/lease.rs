@@ -4,8 +4,8 @@
 use super::checkpoint::Checkpoint;
 use super::claims::{Claim, Lease};
 use super::db::{Backend, Store, db_err, now_ms};
-use crate::session::{SessionKey, SessionSpec};
 use crate::{Error, Result};
+use cylindtrack_api::session::{SessionKey, SessionSpec};
 use sqlx::any::AnyRow;
 use sqlx::{AssertSqlSafe, Row};
 use std::collections::{HashMap, HashSet};
