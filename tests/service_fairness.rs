@@ -271,17 +271,25 @@ async fn concurrent_creates_hold_identity_tenant_and_service_quotas_on_the_sqlit
     assert_eq!(created, 2);
     assert!(refusals.iter().all(|r| r.contains("limits.max_sessions (12)")), "{refusals:?}");
     // Refused creates claimed nothing: a session closed frees its place.
+    // Which five of the 25 concurrent creates won is the scheduler's
+    // choice, so the one closed is taken from the listing.
     let writer = bearer("writer-b");
-    assert_eq!(http(&server, "DELETE", "/v1/sessions/b-0", &[&writer], "").await.0, 204, "one of b's");
+    let active = |listed: &str| -> Vec<String> {
+        serde_json::from_str::<serde_json::Value>(listed)
+            .unwrap()
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|s| s["status"] == "active")
+            .map(|s| s["session_id"].as_str().unwrap().to_string())
+            .collect()
+    };
+    let held = active(&http(&server, "GET", "/v1/sessions", &[&writer], "").await.2);
+    assert_eq!(held.len(), 5, "{held:?}");
+    let path = format!("/v1/sessions/{}", held[0]);
+    assert_eq!(http(&server, "DELETE", &path, &[&writer], "").await.0, 204, "one of b's");
     let listed = http(&server, "GET", "/v1/sessions", &[&writer], "").await.2;
-    let b_held = serde_json::from_str::<serde_json::Value>(&listed)
-        .unwrap()
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|s| s["status"] == "active")
-        .count();
-    assert_eq!(b_held, 4, "{listed}");
+    assert_eq!(active(&listed).len(), 4, "{listed}");
     server.shutdown().await.unwrap();
 }
 
