@@ -10,7 +10,7 @@
 use cylindtrack_core::geometry::{BBox, ErpFrame};
 use cylindtrack_core::map::{CameraInMap, Mounting, Pose};
 use cylindtrack_core::tracker::{
-    Detection, Preset, SettingValues, StepOutput, Tracker as CoreTracker, TrackerConfig, settings,
+    Detection, MAX_FRAME_INDEX, Preset, SettingValues, StepOutput, Tracker as CoreTracker, TrackerConfig, settings,
 };
 use cylindtrack_eval::mot::{RawSequence, parse_gt, parse_tracks, read_tree};
 use cylindtrack_eval::{BcicParams, EvalOptions, Preproc, Similarity, bcic, combine, evaluate_raw, report_json};
@@ -73,9 +73,11 @@ fn float_rows(py: Python<'_>, value: &Bound<'_, PyAny>, field: &str) -> PyResult
         .call_method1("asarray", (value, "float64"))
         .map_err(|e| value_error(format!("invalid {field}: not an array of numbers ({e})")))?;
     let shape: Vec<usize> = converted.getattr("shape")?.extract()?;
-    if shape.iter().product::<usize>() == 0 {
-        let columns = if shape.len() == 2 { shape[1] } else { 0 };
-        return Ok(Array2::zeros((0, columns)));
+    // No rows at all: `[]` (shape (0,)) or (0, k).
+    match shape.as_slice() {
+        [0] => return Ok(Array2::zeros((0, 0))),
+        [0, columns] => return Ok(Array2::zeros((0, *columns))),
+        _ => {}
     }
     let a = converted
         .extract::<PyReadonlyArray2<'_, f64>>()
@@ -115,40 +117,59 @@ fn detections_of<T: Copy + Into<f64>>(rows: ArrayView2<'_, T>) -> PyResult<Vec<D
         .collect()
 }
 
-/// A pose as `(x, y, yaw)` or a mapping with those keys.
-fn pose_of(value: &Bound<'_, PyAny>) -> PyResult<Pose> {
-    let (x, y, yaw) = if let Ok(d) = value.cast::<PyDict>() {
-        let get = |key: &str| -> PyResult<f64> {
-            d.get_item(key)?
-                .ok_or_else(|| value_error(format!("invalid pose: has no {key:?}")))?
-                .extract::<f64>()
-                .map_err(|_| value_error(format!("invalid pose.{key}: must be a number")))
-        };
-        (get("x")?, get("y")?, get("yaw")?)
-    } else {
-        value.extract::<(f64, f64, f64)>().map_err(|_| value_error("invalid pose: must be (x, y, yaw) or a dict"))?
+/// Three numbers given as a dict with exactly `keys` (absent ones
+/// `default`, or refused when there is none) or as any sequence of three in
+/// the order of `keys` (a tuple, a list, a numpy array).
+fn three_numbers(value: &Bound<'_, PyAny>, field: &str, keys: [&str; 3], default: Option<f64>) -> PyResult<[f64; 3]> {
+    let number = |v: &Bound<'_, PyAny>, key: &str| -> PyResult<f64> {
+        v.extract::<f64>().map_err(|_| value_error(format!("invalid {field}.{key}: must be a number")))
     };
+    if let Ok(d) = value.cast::<PyDict>() {
+        for k in d.keys() {
+            let name: String = k.extract().unwrap_or_else(|_| "?".into());
+            if !keys.contains(&name.as_str()) {
+                return Err(value_error(format!(
+                    "invalid {field}: unknown key {name:?}; it takes {}",
+                    keys.join(", ")
+                )));
+            }
+        }
+        let mut out = [0.0; 3];
+        for (slot, key) in out.iter_mut().zip(keys) {
+            *slot = match (d.get_item(key)?, default) {
+                (Some(v), _) => number(&v, key)?,
+                (None, Some(fallback)) => fallback,
+                (None, None) => return Err(value_error(format!("invalid {field}: has no {key:?}"))),
+            };
+        }
+        return Ok(out);
+    }
+    let items: Vec<Bound<'_, PyAny>> = value
+        .try_iter()
+        .and_then(|it| it.collect::<PyResult<Vec<_>>>())
+        .map_err(|_| value_error(format!("invalid {field}: must be ({}) or a dict", keys.join(", "))))?;
+    if items.len() != 3 {
+        return Err(value_error(format!(
+            "invalid {field}: must be ({}) or a dict, got {} values",
+            keys.join(", "),
+            items.len()
+        )));
+    }
+    Ok([number(&items[0], keys[0])?, number(&items[1], keys[1])?, number(&items[2], keys[2])?])
+}
+
+/// A pose as `(x, y, yaw)` or a dict with those keys.
+fn pose_of(value: &Bound<'_, PyAny>) -> PyResult<Pose> {
+    let [x, y, yaw] = three_numbers(value, "pose", ["x", "y", "yaw"], None)?;
     let pose = Pose { x, y, yaw };
     pose.validate("pose").map_err(value_error)?;
     Ok(pose)
 }
 
+/// A mounting as `(yaw, x, y)` or a dict with those keys (each absent one
+/// 0), as the service's `mounting` takes it.
 fn mounting_of(value: &Bound<'_, PyAny>) -> PyResult<Mounting> {
-    let (yaw, x, y) = if let Ok(d) = value.cast::<PyDict>() {
-        let get = |key: &str| -> PyResult<f64> {
-            match d.get_item(key)? {
-                Some(v) => {
-                    v.extract::<f64>().map_err(|_| value_error(format!("invalid mounting.{key}: must be a number")))
-                }
-                None => Ok(0.0),
-            }
-        };
-        (get("yaw")?, get("x")?, get("y")?)
-    } else {
-        value
-            .extract::<(f64, f64, f64)>()
-            .map_err(|_| value_error("invalid mounting: must be (yaw, x, y) or a dict"))?
-    };
+    let [yaw, x, y] = three_numbers(value, "mounting", ["yaw", "x", "y"], Some(0.0))?;
     let mounting = Mounting { yaw, x, y };
     mounting.validate("mounting").map_err(value_error)?;
     Ok(mounting)
@@ -309,7 +330,7 @@ impl PyTracker {
         detections: &Bound<'_, PyAny>,
         ego_yaw: Option<f64>,
         pose: Option<&Bound<'_, PyAny>>,
-        frame: Option<i64>,
+        frame: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Frame> {
         self.usable()?;
         guarded(|| {
@@ -325,9 +346,16 @@ impl PyTracker {
                 detections_of(float_rows(py, detections, "detections")?.view())?
             };
             let index = match frame {
-                Some(f) if f < 0 => return Err(value_error(format!("invalid frame: must be >= 0, got {f}"))),
-                Some(f) => f as u64,
-                None => self.tracker.last_frame().map_or(1, |last| last.saturating_add(1)),
+                Some(f) if !f.is_none() => match f.extract::<u64>() {
+                    Ok(v) if v <= MAX_FRAME_INDEX => v,
+                    _ => {
+                        let shown = f.repr().map_or_else(|_| "?".to_string(), |r| r.to_string());
+                        return Err(value_error(format!(
+                            "invalid frame: must be a whole number in [0, {MAX_FRAME_INDEX}], got {shown}"
+                        )));
+                    }
+                },
+                _ => self.tracker.last_frame().map_or(1, |last| last.saturating_add(1)),
             };
             let pose = pose.filter(|p| !p.is_none()).map(pose_of).transpose()?;
             let fps = self.tracker.fps();
@@ -432,7 +460,10 @@ impl PyTracker {
     fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (Bound<'py, PyAny>,))> {
         let py = slf.py();
         let restore = py.get_type::<PyTracker>().getattr("from_state_dict")?;
-        Ok((restore, (slf.borrow().state_dict(py)?,)))
+        // A step that released the interpreter still holds the tracker:
+        // try_borrow answers that as an exception, where borrow would panic.
+        let state = slf.try_borrow()?.state_dict(py)?;
+        Ok((restore, (state,)))
     }
 
     fn __repr__(&self) -> String {
@@ -690,14 +721,19 @@ fn evaluate_json(
     tracks: &Bound<'_, PyAny>,
     width: Option<f64>,
     height: Option<f64>,
-    length: Option<u64>,
+    length: Option<i64>,
     name: Option<&str>,
-    bcic_delta: u64,
+    bcic_delta: i64,
     bcic_sweep: bool,
     wrap_aware: bool,
     preproc: Option<&str>,
 ) -> PyResult<String> {
     guarded(|| {
+        let non_negative = |v: i64, field: &str| -> PyResult<u64> {
+            u64::try_from(v).map_err(|_| value_error(format!("invalid {field}: must be >= 0, got {v}")))
+        };
+        let length = length.map(|l| non_negative(l, "length")).transpose()?;
+        let bcic_delta = non_negative(bcic_delta, "bcic_delta")?;
         let preproc = preproc.map(|p| p.parse::<Preproc>().map_err(value_error)).transpose()?;
         let options = EvalOptions {
             similarity: if wrap_aware { Similarity::WrapAware } else { Similarity::Planar },
@@ -736,14 +772,8 @@ fn evaluate_json(
                         Source::Rows(r) => parse_tracks(&rows_as_text(r), Path::new("tracks")),
                     };
                     // The two sides are read at once, as `eval` reads its files.
-                    let (gt_rows, track_rows) = std::thread::scope(|scope| {
-                        let gt_rows = scope.spawn(read_gt);
-                        let track_rows = read_tracks();
-                        (gt_rows.join(), track_rows)
-                    });
-                    let gt_rows =
-                        gt_rows.unwrap_or_else(|payload| std::panic::resume_unwind(payload)).map_err(value_error)?;
-                    let track_rows = track_rows.map_err(value_error)?;
+                    let (gt_rows, track_rows) = cylindtrack_eval::parallel::both(read_gt, read_tracks);
+                    let (gt_rows, track_rows) = (gt_rows.map_err(value_error)?, track_rows.map_err(value_error)?);
                     let label = |s: &Source, fallback: &'static str| match s {
                         Source::Path(p) => p.clone(),
                         Source::Rows(_) => PathBuf::from(fallback),

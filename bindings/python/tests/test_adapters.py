@@ -77,6 +77,33 @@ def test_the_supervision_adapter_sets_tracker_ids():
     assert list(again.tracker_id) == [1, 2]
 
 
+def test_the_supervision_adapter_takes_empty_frames_and_missing_columns_and_resets():
+    sv = pytest.importorskip("supervision")
+    tracker = cylindtrack.SupervisionTracker(2048, 480)
+    assert len(tracker.update_with_detections(sv.Detections.empty())) == 0
+    bare = sv.Detections(xyxy=np.array([[100.0, 100.0, 140.0, 200.0]]))  # no confidence, no class
+    # As in ByteTrack, only the first frame's tracks are confirmed at once:
+    # after an empty first frame a new track shows from its second match.
+    assert len(tracker.update_with_detections(bare)) == 0
+    out = tracker.update_with_detections(bare)
+    assert list(out.tracker_id) == [1] and out.class_id is None
+    tracker.reset()
+    assert tracker.tracker.last_frame is None
+    assert list(tracker.update_with_detections(bare).tracker_id) == [1], "ids start again after reset"
+
+
+def test_the_boxmot_adapter_resets_to_new_ids():
+    tracker = cylindtrack.BoxmotTracker(2048, 480)
+    row = np.array([[100.0, 100.0, 140.0, 200.0, 0.9, 0.0]])
+    other = np.array([[900.0, 100.0, 940.0, 200.0, 0.9, 0.0]])
+    assert tracker.update(row)[0, 4] == 1
+    # A person first seen after the first frame shows from the next match.
+    assert tracker.update(np.vstack([row, other]))[:, 4].tolist() == [1]
+    assert tracker.update(np.vstack([row, other]))[:, 4].tolist() == [1, 2]
+    tracker.reset()
+    assert tracker.update(other)[:, 4].tolist() == [1]
+
+
 def test_the_example_pipeline_runs():
     globals_after = runpy.run_path(str(EXAMPLE), run_name="__main__")
     assert globals_after["frames_tracked"] == 60

@@ -52,13 +52,36 @@ def test_the_messages_are_the_services():
     assert str(caught.value) == "invalid detections[0].w: must be in [0.001, 2048], got -4"
 
 
+def test_shapes_without_rows_are_empty_only_when_they_have_no_rows():
+    t = tracker()
+    assert len(t.step([])) == 0
+    assert len(t.step(np.empty((0, 5), dtype=np.int64))) == 0
+    with pytest.raises(ValueError, match="invalid detections: must have 5, 6 or 7 columns"):
+        t.step(np.zeros((5, 0), dtype=np.int64))
+    with pytest.raises(ValueError, match="invalid detections: must be a 2-D array"):
+        t.step(np.zeros((0, 5, 3), dtype=np.int64))
+
+
+def test_evaluate_refuses_negative_counts_naming_them():
+    gt = np.array([[1, 1, 10, 10, 20, 40, 1, 1, 1.0]])
+    tracks = np.array([[1, 1, 10, 10, 20, 40]])
+    with pytest.raises(ValueError, match="invalid length: must be >= 0"):
+        cylindtrack.evaluate(gt, tracks, 100, 100, length=-1)
+    with pytest.raises(ValueError, match="invalid bcic_delta: must be >= 0"):
+        cylindtrack.evaluate(gt, tracks, 100, 100, bcic_delta=-1)
+
+
 def test_frames_ego_yaw_and_poses_are_checked():
     t = tracker()
     t.step([GOOD], frame=5)
     with pytest.raises(ValueError, match="does not follow the last frame 5"):
         t.step([GOOD], frame=5)
-    with pytest.raises(ValueError, match="invalid frame: must be >= 0"):
+    with pytest.raises(ValueError, match="invalid frame: must be a whole number in"):
         t.step([GOOD], frame=-1)
+    with pytest.raises(ValueError, match="invalid frame: must be a whole number in"):
+        t.step([GOOD], frame=2**63)
+    with pytest.raises(ValueError, match="invalid frame: must be a whole number in"):
+        t.step([GOOD], frame=6.5)
     with pytest.raises(ValueError, match="invalid ego_yaw"):
         t.step([GOOD], ego_yaw=float("inf"))
     with pytest.raises(ValueError, match="invalid pose"):

@@ -143,6 +143,103 @@ def test_a_restored_tracker_continues_exactly_like_an_uninterrupted_one(sequence
     assert run_through(first, frames, 70, last) == after
 
 
+def all_arrays(frame):
+    """Every array a Frame offers, for exact comparison."""
+    out = {name: getattr(frame, name) for name in (
+        "ids", "boxes", "scores", "classes", "theta", "depth", "depth_velocity", "states", "ages", "hits",
+        "detection_index", "removed")}
+    out["map"] = frame.map
+    return out
+
+
+def assert_same_frames(a, b):
+    assert len(a) == len(b)
+    for fa, fb in zip(a, b):
+        assert fa.frame == fb.frame
+        for (name, x), y in zip(all_arrays(fa).items(), all_arrays(fb).values()):
+            if x is None or y is None:
+                assert x is None and y is None, name
+            else:
+                np.testing.assert_array_equal(x, y, err_msg=f"frame {fa.frame}: {name}")
+
+
+def robot_walk(frames, start, stop):
+    """Poses of a robot turning and driving, with the seam walker's
+    detections: what the camera and the map part of the state carry."""
+    out = []
+    for f in range(start, stop):
+        dets = frames.get(f, np.empty((0, 6)))
+        pose = (0.05 * f, -0.02 * f, 0.3 + 0.01 * f)
+        out.append((dets, pose, f))
+    return out
+
+
+def test_a_restored_tracker_with_poses_and_a_mounting_continues_exactly(sequences):
+    seq = sequences["seam"]
+    width, height = info(seq)
+    frames = read_detections(seq)
+    last = max(frames) + 1
+    make = lambda: cylindtrack.Tracker(width, height, mounting=(0.4, 0.2, -0.1))  # noqa: E731
+    whole = make()
+    uninterrupted = [whole.step(d, pose=p, frame=f) for d, p, f in robot_walk(frames, 1, last)]
+    first = make()
+    before = [first.step(d, pose=p, frame=f) for d, p, f in robot_walk(frames, 1, 70)]
+    state = first.state_dict()
+    assert state["camera"] is not None and state["mounting"] is not None
+    second = cylindtrack.Tracker.from_state_dict(pickle.loads(pickle.dumps(state)))
+    after = [second.step(d, pose=p, frame=f) for d, p, f in robot_walk(frames, 70, last)]
+    assert sum(len(f) for f in after) > 0 and after[0].map is not None
+    assert_same_frames(before + after, uninterrupted)
+
+
+def test_the_turn_between_two_poses_is_the_ego_yaw(sequences):
+    """Without ego_yaw, consecutive poses' yaw change is the camera's turn
+    (the service's rule): the same tracks as a run told that turn."""
+    seq = sequences["turning"]
+    width, height = info(seq)
+    frames = read_detections(seq)
+    by_pose = cylindtrack.Tracker(width, height, preset="cylindtrack")
+    told = cylindtrack.Tracker(width, height, preset="cylindtrack")
+    yaw = 0.0
+    turned = 0
+    for f in range(1, max(frames) + 1):
+        dets = frames.get(f, np.empty((0, 6)))
+        step = 0.004 * np.sin(f / 9.0)
+        previous, yaw = yaw, yaw + step
+        a = by_pose.step(dets, pose=(1.0, 2.0, yaw), frame=f)
+        b = told.step(dets, ego_yaw=None if f == 1 else -(yaw - previous), frame=f)
+        turned += abs(step) > 1e-4
+        assert a.to_mot() == b.to_mot(), f"frame {f}"
+    assert turned > 50
+    # A constant pose is no turn: the poses do change the tracks here.
+    still = cylindtrack.Tracker(width, height, preset="cylindtrack")
+    plain = "".join(still.step(frames.get(f, np.empty((0, 6))), frame=f).to_mot() for f in range(1, max(frames) + 1))
+    assert plain != "".join(
+        cylindtrack.Tracker(width, height, preset="cylindtrack").step(frames.get(f, np.empty((0, 6))), frame=f,
+                                                                      ego_yaw=0.01).to_mot()
+        for f in range(1, max(frames) + 1)
+    )
+
+
+def test_poses_and_mountings_take_sequences_and_dicts_and_refuse_unknown_keys():
+    det = np.array([[1004.0, 190.0, 40.0, 100.0, 0.95, 4.0]])
+    for pose in ((10.0, 5.0, 0.5), [10.0, 5.0, 0.5], np.array([10.0, 5.0, 0.5]), {"x": 10.0, "y": 5.0, "yaw": 0.5}):
+        t = cylindtrack.Tracker(2048, 480, preset="cylindtrack")
+        assert t.step(det, pose=pose).map is not None, pose
+    with pytest.raises(ValueError, match=r'invalid pose: unknown key "yaw_rad"'):
+        cylindtrack.Tracker(2048, 480).step(det, pose={"x": 1.0, "y": 2.0, "yaw_rad": 0.1})
+    with pytest.raises(ValueError, match=r'invalid pose: has no "yaw"'):
+        cylindtrack.Tracker(2048, 480).step(det, pose={"x": 1.0, "y": 2.0})
+    with pytest.raises(ValueError, match=r'invalid mounting: unknown key "yaw_rad"'):
+        cylindtrack.Tracker(2048, 480, mounting={"yaw_rad": 1.57})
+    with pytest.raises(ValueError, match=r"invalid mounting.x: must be a number"):
+        cylindtrack.Tracker(2048, 480, mounting=(0.0, "left", 0.0))
+    # A dict mounting may leave keys out: the same as the tuple with zeros.
+    a = cylindtrack.Tracker(2048, 480, mounting={"yaw": 0.3}).step(det, pose=(0.0, 0.0, 0.0)).map
+    b = cylindtrack.Tracker(2048, 480, mounting=(0.3, 0.0, 0.0)).step(det, pose=(0.0, 0.0, 0.0)).map
+    np.testing.assert_array_equal(a, b)
+
+
 def test_a_damaged_state_is_refused_naming_what_is_wrong():
     tracker = cylindtrack.Tracker(2048, 480)
     tracker.step(np.array([[100.0, 100.0, 40.0, 100.0, 0.9]]))
@@ -185,8 +282,19 @@ def test_the_frame_arrays_agree_with_each_other():
     assert len(frame) == 2 and frame.frame == 1
     assert frame.ids.dtype == np.int64 and list(frame.ids) == [1, 2]
     assert frame.boxes.shape == (2, 4) and frame.states.shape == (2, len(cylindtrack.STATE_COLUMNS))
+    assert list(cylindtrack.STATE_COLUMNS) == [
+        "theta", "y_center", "aspect", "height", "theta_velocity", "y_center_velocity", "aspect_velocity",
+        "height_velocity"]
+    boxes = frame.boxes
     np.testing.assert_allclose(frame.states[:, 0], frame.theta)
-    np.testing.assert_allclose(frame.states[:, 3], frame.boxes[:, 3])
+    # The box is the state's: centre row, aspect w / h, height; the first
+    # frame's velocities are zero; theta is the box centre's longitude.
+    np.testing.assert_allclose(frame.states[:, 1], boxes[:, 1] + boxes[:, 3] / 2)
+    np.testing.assert_allclose(frame.states[:, 2], boxes[:, 2] / boxes[:, 3])
+    np.testing.assert_allclose(frame.states[:, 3], boxes[:, 3])
+    np.testing.assert_array_equal(frame.states[:, 4:], 0.0)
+    centre = boxes[:, 0] + boxes[:, 2] / 2
+    np.testing.assert_allclose(frame.theta, (centre / 2048 - 0.5) * 2 * np.pi, atol=1e-12)
     assert list(frame.classes) == [2, -1]
     assert frame.depth[0] == pytest.approx(3.0) and np.isnan(frame.depth[1])
     assert list(frame.detection_index) == [0, 1]

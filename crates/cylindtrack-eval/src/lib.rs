@@ -28,7 +28,7 @@ pub mod io;
 pub mod lsap;
 pub mod mot;
 pub mod numeric;
-mod parallel;
+pub mod parallel;
 
 pub use bcic::{Bcic, BcicParams};
 pub use clear::Clear;
@@ -73,26 +73,24 @@ pub fn evaluate(data: &SequenceData, options: &EvalOptions) -> Metrics {
     // 1000 frames x 50 objects: 16 ms against 12 + 2 + 1), so it runs on a
     // thread of its own; each metric is computed alone, so the numbers are
     // the same either way.
-    std::thread::scope(|scope| {
-        let hota = scope.spawn(|| hota::eval_sequence(data));
-        let events = bcic::extract_events(data, &options.bcic);
-        let clear = clear::eval_sequence(data);
-        let identity = identity::eval_sequence(data);
-        let bcic = bcic::score_events(data, &events, &options.bcic);
-        let bcic_sweep = options
-            .bcic_sweep
-            .iter()
-            .map(|&d| (d, bcic::score_events(data, &events, &options.bcic.with_delta(d))))
-            .collect();
-        Metrics {
-            name: data.name.clone(),
-            hota: hota.join().expect("HOTA does not panic"),
-            clear,
-            identity,
-            bcic,
-            bcic_sweep,
-        }
-    })
+    let (hota, (clear, identity, bcic, bcic_sweep)) = parallel::both(
+        || hota::eval_sequence(data),
+        || {
+            let events = bcic::extract_events(data, &options.bcic);
+            let sweep = options
+                .bcic_sweep
+                .iter()
+                .map(|&d| (d, bcic::score_events(data, &events, &options.bcic.with_delta(d))))
+                .collect();
+            (
+                clear::eval_sequence(data),
+                identity::eval_sequence(data),
+                bcic::score_events(data, &events, &options.bcic),
+                sweep,
+            )
+        },
+    );
+    Metrics { name: data.name.clone(), hota, clear, identity, bcic, bcic_sweep }
 }
 
 /// Reads, prepares and evaluates one raw sequence.

@@ -180,11 +180,7 @@ impl RawSequence {
         length: Option<u64>,
     ) -> Result<Self> {
         // The two files are read at once, each on its own core.
-        let (gt, tracks) = std::thread::scope(|scope| {
-            let gt = scope.spawn(|| read_gt(gt_path));
-            let tracks = read_tracks(tracks_path);
-            (gt.join().expect("reading does not panic"), tracks)
-        });
+        let (gt, tracks) = crate::parallel::both(|| read_gt(gt_path), || read_tracks(tracks_path));
         Self::from_rows(name, (gt_path, gt?), (tracks_path, tracks?), frame, length)
     }
 

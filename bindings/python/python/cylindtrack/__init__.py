@@ -93,7 +93,10 @@ class BoxmotTracker:
     `update(dets, img=None)` takes `(N, 6)` rows `x1, y1, x2, y2, conf, cls`
     (boxmot's detections; a seventh column is read as depth) and returns
     `(M, 8)` rows `x1, y1, x2, y2, id, conf, cls, det_ind`, where `det_ind`
-    is the row of `dets` the track took. `width` is the equirectangular
+    is the row of `dets` the track took (for a person the tracker joined
+    from two pieces split at the seam, the piece at the left edge; -1 only
+    in a frame of 65 535 rows or more). `cls` is -1 for a track whose
+    detections had no class. `width` is the equirectangular
     frame's full width (360 degrees); when it is left out, the first `img`
     passed gives it. The image itself is not used.
     """
@@ -177,9 +180,12 @@ class SupervisionTracker:
         class_id = detections.class_id
         rows[:, 6] = _np.nan if class_id is None else _np.asarray(class_id, dtype=_np.float64)
         frame = self.tracker.step(rows)
+        # A track names the row it took (for a box the tracker joined over
+        # the seam, the piece at the left edge); none only past 65 535 rows.
         taken = frame.detection_index
-        picked = detections[taken]
-        picked.tracker_id = frame.ids
+        named = taken >= 0
+        picked = detections[taken[named]]
+        picked.tracker_id = frame.ids[named]
         return picked
 
     def reset(self) -> None:

@@ -1,4 +1,4 @@
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -7,7 +7,10 @@ __version__: str
 DEFAULT_PRESET: str
 STATE_COLUMNS: List[str]
 
-PoseLike = Union[Tuple[float, float, float], Mapping[str, float]]
+# (x, y, yaw) as any sequence of three numbers, or a dict with those keys.
+PoseLike = Union[Sequence[float], Dict[str, float]]
+# (yaw, x, y) as any sequence of three numbers, or a dict with any of those keys (0 when absent).
+MountingLike = Union[Sequence[float], Dict[str, float]]
 
 class Frame:
     """One frame's tracks, as arrays (one row per confirmed track)."""
@@ -26,7 +29,7 @@ class Frame:
     def scores(self) -> npt.NDArray[np.float64]: ...
     @property
     def classes(self) -> npt.NDArray[np.int64]:
-        """-1 where no detection of the track had a class."""
+        """-1 where no detection of the track had a class (a class of -1 reads the same)."""
     @property
     def theta(self) -> npt.NDArray[np.float64]:
         """Longitude, radians in [-pi, pi)."""
@@ -44,7 +47,8 @@ class Frame:
     def hits(self) -> npt.NDArray[np.int64]: ...
     @property
     def detection_index(self) -> npt.NDArray[np.int64]:
-        """Row of the detection each track took this frame, -1 for none."""
+        """Row of the detection each track took this frame (the left-edge piece of a
+        pair joined over the seam); -1 only past 65 535 rows."""
     @property
     def map(self) -> Optional[npt.NDArray[np.float64]]:
         """(M, 4) map x, y, vx, vy when the frame came with a pose, else None."""
@@ -63,7 +67,7 @@ class Tracker:
         height: float,
         fps: float = 30.0,
         preset: str = "gated",
-        mounting: Optional[Union[Tuple[float, float, float], Mapping[str, float]]] = None,
+        mounting: Optional[MountingLike] = None,
         **settings: Any,
     ) -> None: ...
     def step(
@@ -88,7 +92,7 @@ class Tracker:
     def settings(self) -> Dict[str, Any]: ...
     def state_dict(self) -> Dict[str, Any]: ...
     @staticmethod
-    def from_state_dict(state: Mapping[str, Any]) -> "Tracker": ...
+    def from_state_dict(state: Dict[str, Any]) -> "Tracker": ...
 
 def presets() -> Dict[str, Dict[str, Any]]: ...
 def settings() -> Dict[str, Dict[str, Any]]: ...
