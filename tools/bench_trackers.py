@@ -22,12 +22,7 @@ from __future__ import annotations
 
 import os
 
-# Single-threaded everything, before numpy/scipy/cv2 are imported (also inherited
-# by the worker processes and by the cylindtrack binary).
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-           "VECLIB_MAXIMUM_THREADS", "BLIS_NUM_THREADS", "RAYON_NUM_THREADS", "POLARS_MAX_THREADS"):
-    os.environ[_v] = "1"
-os.environ.setdefault("OPENCV_FOR_THREADS_NUM", "1")
+import single_threaded  # noqa: F401  (before numpy & co.: one thread each)
 
 import argparse
 import json

@@ -37,7 +37,7 @@ GOOD = [100.0, 100.0, 40.0, 100.0, 0.9]
 def test_bad_detections_name_the_field(rows, message):
     t = tracker()
     with pytest.raises(ValueError, match=message):
-        t.step(np.array(rows, dtype=object) if isinstance(rows[0], list) and isinstance(rows[0][0], str) else rows)
+        t.step(rows)
     # Nothing was taken: the next good frame is frame 1.
     assert t.last_frame is None
     assert t.step(np.array([GOOD])).frame == 1

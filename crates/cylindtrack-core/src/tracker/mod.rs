@@ -173,7 +173,7 @@ pub struct Tracker {
 
 /// A detection's index as a track keeps it: none past sixteen bits.
 fn detection_index(j: usize) -> Compact<u16> {
-    Compact::or_none(u16::try_from(j).unwrap_or(u16::MAX))
+    Compact::new(u16::try_from(j).ok().filter(|&j| j != u16::MAX))
 }
 
 /// The frame-rate rule of [`Tracker::new`], also checked on a restored state.

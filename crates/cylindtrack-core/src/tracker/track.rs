@@ -207,12 +207,6 @@ impl<T: Sentinel> Compact<T> {
     /// The `None` value: holds the sentinel.
     pub const NONE: Self = Self(T::NONE);
 
-    /// `value` if it is not the sentinel, else `None`: for a value that
-    /// may legitimately reach it and is then not kept.
-    pub fn or_none(value: T) -> Self {
-        Self(value)
-    }
-
     /// `value` must not be the sentinel; the edge refuses it.
     pub fn new(value: Option<T>) -> Self {
         Self(value.unwrap_or(T::NONE))
