@@ -38,6 +38,7 @@
 #![warn(missing_docs)]
 
 pub mod error;
+pub mod fleet;
 pub mod geometry;
 pub mod map;
 pub mod motion;

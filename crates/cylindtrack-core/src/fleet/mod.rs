@@ -1,0 +1,1050 @@
+//! One identity per person across a fleet: every robot's tracks, placed in
+//! the map frame ([`crate::map`]), fused into fleet tracks
+//! (docs/method.md §13).
+//!
+//! Each robot's session tracker already keeps a person's identity in its
+//! own camera; what it cannot know is that robot B's track 4 is robot A's
+//! track 9. The fuser therefore treats a session track as a *feed*: an
+//! estimate of one person's map position and velocity, with a covariance
+//! worked out from the range and bearing it was measured at and from the
+//! localiser's uncertainty. A fleet track is the fusion of the feeds bound
+//! to it (track-to-track fusion, weighting each by its information), and:
+//!
+//! - a feed stays bound while it agrees with the fleet track's other feeds;
+//!   one that disagrees `split_after` times in a row is cut off (a split);
+//! - an unbound feed (a new session track) joins the fleet track it is
+//!   statistically closest to, within a chi-square gate, unless that fleet
+//!   track is fed by another of the same robot's tracks right now (one
+//!   robot seeing two people is two people): this is both the hand-over
+//!   and the merge of two robots' views of one person;
+//! - two fleet tracks fed by different robots that stay within the gate of
+//!   each other `merge_after` times in a row become one (the older id);
+//! - a fleet track without live feeds coasts, its uncertainty growing, and
+//!   is kept for `lost_seconds`, so that a person seen again anywhere within
+//!   that time gets the same id.
+//!
+//! Frames are taken in the order they arrive; one whose time is more than
+//! `max_lateness` behind the newest accepted frame is refused (late), so
+//! the fuser adds no buffering delay to any answer.
+
+use crate::{Error, Result};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// A 2x2 covariance on the map plane, metres squared.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Cov2 {
+    /// Variance along map `x`.
+    pub xx: f64,
+    /// Covariance of `x` and `y`.
+    pub xy: f64,
+    /// Variance along map `y`.
+    pub yy: f64,
+}
+
+impl Cov2 {
+    /// `v` times the identity.
+    pub fn isotropic(v: f64) -> Self {
+        Cov2 { xx: v, xy: 0.0, yy: v }
+    }
+
+    /// Standard deviations `along` and `across` the direction `phi`.
+    pub fn oriented(phi: f64, along: f64, across: f64) -> Self {
+        let (s, c) = phi.sin_cos();
+        let (a, b) = (along * along, across * across);
+        Cov2 { xx: a * c * c + b * s * s, xy: (a - b) * s * c, yy: a * s * s + b * c * c }
+    }
+
+    fn plus(self, o: Cov2) -> Cov2 {
+        Cov2 { xx: self.xx + o.xx, xy: self.xy + o.xy, yy: self.yy + o.yy }
+    }
+
+    fn determinant(self) -> f64 {
+        self.xx * self.yy - self.xy * self.xy
+    }
+
+    fn inverse(self) -> Cov2 {
+        // Every covariance the fuser builds has the localiser's isotropic
+        // floor in it, so the determinant is bounded away from zero.
+        let d = self.determinant().max(1e-18);
+        Cov2 { xx: self.yy / d, xy: -self.xy / d, yy: self.xx / d }
+    }
+
+    fn apply(self, x: f64, y: f64) -> (f64, f64) {
+        (self.xx * x + self.xy * y, self.xy * x + self.yy * y)
+    }
+
+    /// The squared Mahalanobis distance of `(dx, dy)` under this covariance.
+    pub fn mahalanobis(self, dx: f64, dy: f64) -> f64 {
+        let (a, b) = self.inverse().apply(dx, dy);
+        dx * a + dy * b
+    }
+
+    /// The largest standard deviation, metres.
+    pub fn major_sigma(self) -> f64 {
+        let mean = 0.5 * (self.xx + self.yy);
+        let spread = (0.25 * (self.xx - self.yy).powi(2) + self.xy * self.xy).sqrt();
+        (mean + spread).max(0.0).sqrt()
+    }
+}
+
+/// The fuser's constants (docs/method.md §13 says where each comes from).
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(default, deny_unknown_fields))]
+pub struct FleetConfig {
+    /// How far behind the newest accepted frame a frame may be, seconds.
+    pub max_lateness: f64,
+    /// How far a frame's own time may be from its arrival, seconds.
+    pub max_clock_skew: f64,
+    /// A feed updated within this long is live, seconds.
+    pub feed_live_seconds: f64,
+    /// How long a fleet track without live feeds is kept, seconds.
+    pub lost_seconds: f64,
+    /// How long a lost fleet track's position follows its last velocity, seconds.
+    pub coast_seconds: f64,
+    /// Chi-square gate (2 degrees of freedom) for joining and merging.
+    pub gate: f64,
+    /// Chi-square gate a bound feed must stay within.
+    pub keep_gate: f64,
+    /// Consecutive disagreements before a feed is cut off.
+    pub split_after: u32,
+    /// Consecutive agreements before two fleet tracks merge.
+    pub merge_after: u32,
+    /// Range error `base + relative * range`, metres.
+    pub range_sigma_base: f64,
+    /// Range error per metre of range.
+    pub range_sigma_relative: f64,
+    /// Bearing error of a track, radians.
+    pub bearing_sigma: f64,
+    /// The localiser's position error, metres.
+    pub pose_sigma_m: f64,
+    /// The localiser's yaw error, radians.
+    pub pose_sigma_yaw: f64,
+    /// Error growth of a feed predicted away from its time, metres per second.
+    pub velocity_sigma: f64,
+    /// Random-walk growth of a lost fleet track, metres per root second.
+    pub walk_sigma: f64,
+    /// A lost or distant fleet track is never joined beyond this, metres.
+    pub reacquire_radius: f64,
+    /// Fastest a robot moves, metres per second: faster is a pose jump.
+    pub max_robot_speed: f64,
+    /// Displacement beyond the fastest motion that counts as a jump, metres.
+    pub jump_tolerance: f64,
+    /// How long a robot's tracks feed nothing after its pose jumped, seconds.
+    pub jump_hold_seconds: f64,
+    /// Fastest a person moves, metres per second (velocities are clamped to it).
+    pub max_person_speed: f64,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        FleetConfig {
+            max_lateness: 0.2,
+            max_clock_skew: 2.0,
+            feed_live_seconds: 0.5,
+            lost_seconds: 10.0,
+            coast_seconds: 2.0,
+            gate: 9.21,
+            keep_gate: 13.82,
+            split_after: 5,
+            merge_after: 5,
+            range_sigma_base: 0.1,
+            range_sigma_relative: 0.08,
+            bearing_sigma: 0.01,
+            pose_sigma_m: 0.1,
+            pose_sigma_yaw: 0.0175,
+            velocity_sigma: 0.5,
+            walk_sigma: 0.7,
+            reacquire_radius: 4.0,
+            max_robot_speed: 2.0,
+            jump_tolerance: 0.3,
+            jump_hold_seconds: 1.0,
+            max_person_speed: 3.0,
+        }
+    }
+}
+
+impl FleetConfig {
+    /// Checks every constant; the message names the first bad one.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("max_lateness", self.max_lateness),
+            ("max_clock_skew", self.max_clock_skew),
+            ("feed_live_seconds", self.feed_live_seconds),
+            ("lost_seconds", self.lost_seconds),
+            ("gate", self.gate),
+            ("keep_gate", self.keep_gate),
+            ("range_sigma_base", self.range_sigma_base),
+            ("pose_sigma_m", self.pose_sigma_m),
+            ("velocity_sigma", self.velocity_sigma),
+            ("walk_sigma", self.walk_sigma),
+            ("reacquire_radius", self.reacquire_radius),
+            ("max_robot_speed", self.max_robot_speed),
+            ("max_person_speed", self.max_person_speed),
+        ];
+        let non_negative = [
+            ("coast_seconds", self.coast_seconds),
+            ("range_sigma_relative", self.range_sigma_relative),
+            ("bearing_sigma", self.bearing_sigma),
+            ("pose_sigma_yaw", self.pose_sigma_yaw),
+            ("jump_tolerance", self.jump_tolerance),
+            ("jump_hold_seconds", self.jump_hold_seconds),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0 && v < 1e6) {
+                return Err(Error::invalid(format!("fleet.{field}"), format!("must be in (0, 1e6), got {v}")));
+            }
+        }
+        for (field, v) in non_negative {
+            if !(v.is_finite() && (0.0..1e6).contains(&v)) {
+                return Err(Error::invalid(format!("fleet.{field}"), format!("must be in [0, 1e6), got {v}")));
+            }
+        }
+        if self.keep_gate < self.gate {
+            return Err(Error::invalid("fleet.keep_gate", format!("must be at least fleet.gate ({})", self.gate)));
+        }
+        for (field, v) in [("split_after", self.split_after), ("merge_after", self.merge_after)] {
+            if !(1..=10_000).contains(&v) {
+                return Err(Error::invalid(format!("fleet.{field}"), format!("must be in [1, 10000], got {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The covariance of a track at `(x, y)` seen from a camera at `camera`.
+    pub fn feed_covariance(&self, camera: (f64, f64), x: f64, y: f64) -> Cov2 {
+        let (dx, dy) = (x - camera.0, y - camera.1);
+        let range = dx.hypot(dy);
+        let along = self.range_sigma_base + self.range_sigma_relative * range;
+        let across = range * self.bearing_sigma.hypot(self.pose_sigma_yaw);
+        Cov2::oriented(dy.atan2(dx), along, across).plus(Cov2::isotropic(self.pose_sigma_m * self.pose_sigma_m))
+    }
+}
+
+/// One track of a session's step, as the fuser takes it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FleetInput {
+    /// The session's track id.
+    pub track: u64,
+    /// Matched to a detection in this frame (the tracker's `Tracked`): only
+    /// these feed the fleet; the others keep their binding.
+    pub observed: bool,
+    /// Map position and velocity (`None` without depth or pose).
+    pub map: Option<crate::map::MapMotion>,
+}
+
+/// One session frame for the fuser.
+#[derive(Debug, Clone, Copy)]
+pub struct FleetFrame<'a> {
+    /// The session (robot camera) it comes from.
+    pub session: &'a str,
+    /// The frame's time, seconds (the robot's clock, or the arrival time
+    /// when the frame carries none).
+    pub time: f64,
+    /// When it arrived, seconds, on the fuser's clock.
+    pub arrival: f64,
+    /// The camera's map position at this frame (`None` without a pose).
+    pub camera: Option<(f64, f64)>,
+    /// Every track the session's step answered with.
+    pub tracks: &'a [FleetInput],
+}
+
+/// Why the fuser did not take something (the `reason` label of
+/// `cylindtrack_fleet_rejected_total`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Rejection {
+    /// A frame more than `max_lateness` behind the newest.
+    Late,
+    /// A frame whose time is more than `max_clock_skew` from its arrival.
+    Clock,
+    /// A frame within the hold after the robot's pose jumped.
+    PoseJump,
+    /// A bound track that disagreed with the fleet track's other feeds.
+    Gate,
+}
+
+impl Rejection {
+    /// Every reason, in label order.
+    pub const ALL: [Rejection; 4] = [Rejection::Late, Rejection::Clock, Rejection::PoseJump, Rejection::Gate];
+
+    /// The metric label.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Rejection::Late => "late",
+            Rejection::Clock => "clock",
+            Rejection::PoseJump => "pose_jump",
+            Rejection::Gate => "gate",
+        }
+    }
+}
+
+/// What the fuser answers for one frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FleetAnswer {
+    /// The fleet id of each input track, in order; 0 for none.
+    pub fleet_ids: Vec<u64>,
+    /// Set when the whole frame was refused (its tracks keep the ids they had).
+    pub refused: Option<Rejection>,
+    /// Bound tracks the gate refused in this frame.
+    pub gated: u32,
+    /// Fleet tracks this frame changed (created, updated, merged into).
+    pub changed: Vec<u64>,
+}
+
+/// A session track bound to a fleet track, with its latest estimate.
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Feed {
+    /// The session it comes from.
+    pub session: String,
+    /// The session's track id.
+    pub track: u64,
+    /// When it was bound, seconds.
+    pub joined: f64,
+    /// The time of its latest estimate, seconds.
+    pub time: f64,
+    /// Map position, metres.
+    pub x: f64,
+    /// Map `y`, metres.
+    pub y: f64,
+    /// Velocity, metres per second.
+    pub vx: f64,
+    /// Map `y` velocity, metres per second.
+    pub vy: f64,
+    /// Covariance of the position.
+    pub cov: Cov2,
+    /// Consecutive disagreements with the other feeds.
+    pub failures: u32,
+}
+
+/// A position estimate at one time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct Estimate {
+    /// Seconds.
+    pub time: f64,
+    /// Map position, metres.
+    pub x: f64,
+    /// Map `y`, metres.
+    pub y: f64,
+    /// Velocity, metres per second.
+    pub vx: f64,
+    /// Map `y` velocity, metres per second.
+    pub vy: f64,
+    /// Covariance of the position.
+    pub cov: Cov2,
+}
+
+impl Feed {
+    fn live_at(&self, time: f64, config: &FleetConfig) -> bool {
+        time - self.time <= config.feed_live_seconds
+    }
+
+    fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
+        let dt = time - self.time;
+        let grow = config.velocity_sigma * dt.abs();
+        Estimate {
+            time,
+            x: self.x + self.vx * dt,
+            y: self.y + self.vy * dt,
+            vx: self.vx,
+            vy: self.vy,
+            cov: self.cov.plus(Cov2::isotropic(grow * grow)),
+        }
+    }
+}
+
+/// What updating a bound feed did.
+struct Bound {
+    agrees: bool,
+    with_other_robot: bool,
+    /// Feeds cut off; `usize::MAX` when it was this one.
+    cut: usize,
+}
+
+/// Information-weighted mean of independent estimates.
+fn fuse(estimates: &[Estimate]) -> Option<Estimate> {
+    let first = estimates.first()?;
+    if estimates.len() == 1 {
+        return Some(*first);
+    }
+    let mut info = Cov2::default();
+    let (mut px, mut py, mut wsum) = (0.0, 0.0, 0.0);
+    let (mut vx, mut vy) = (0.0, 0.0);
+    for e in estimates {
+        let inv = e.cov.inverse();
+        info = info.plus(inv);
+        let (a, b) = inv.apply(e.x, e.y);
+        px += a;
+        py += b;
+        // Velocities weighted by each estimate's overall information.
+        let w = 1.0 / (e.cov.xx + e.cov.yy);
+        vx += w * e.vx;
+        vy += w * e.vy;
+        wsum += w;
+    }
+    let cov = info.inverse();
+    let (x, y) = cov.apply(px, py);
+    Some(Estimate { time: first.time, x, y, vx: vx / wsum, vy: vy / wsum, cov })
+}
+
+/// One person as the fleet knows them.
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct FleetTrack {
+    /// The fleet id: stable, never reused within a tenant.
+    pub id: u64,
+    /// When it was created, seconds.
+    pub created: f64,
+    /// The latest time a feed updated it, seconds.
+    pub last_seen: f64,
+    /// The fused estimate at `last_seen`.
+    pub estimate: Estimate,
+    /// The session tracks bound to it.
+    pub feeds: Vec<Feed>,
+    /// A fleet track this one has agreed with, and how many times in a row.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub merge_streak: Option<(u64, u32)>,
+}
+
+impl FleetTrack {
+    /// The position estimate at `time` from the live feeds, or coasting
+    /// from the last fused one when none is live.
+    pub fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
+        self.at_excluding(time, config, None)
+    }
+
+    fn at_excluding(&self, time: f64, config: &FleetConfig, excluded: Option<usize>) -> Estimate {
+        let live: Vec<&Feed> = self
+            .feeds
+            .iter()
+            .enumerate()
+            .filter(|(k, f)| Some(*k) != excluded && f.live_at(time, config))
+            .map(|(_, f)| f)
+            .collect();
+        // A feed that disagrees with the others is left out of the fusion
+        // until it agrees again or is cut off, unless all of them do.
+        let trusted: Vec<Estimate> = live.iter().filter(|f| f.failures == 0).map(|f| f.at(time, config)).collect();
+        let chosen = if trusted.is_empty() { live.iter().map(|f| f.at(time, config)).collect() } else { trusted };
+        if let Some(e) = fuse(&chosen) {
+            return e;
+        }
+        let e = &self.estimate;
+        let dt = (time - e.time).max(0.0);
+        let coast = dt.min(config.coast_seconds);
+        Estimate {
+            time,
+            x: e.x + e.vx * coast,
+            y: e.y + e.vy * coast,
+            vx: if dt > config.coast_seconds { 0.0 } else { e.vx },
+            vy: if dt > config.coast_seconds { 0.0 } else { e.vy },
+            cov: e.cov.plus(Cov2::isotropic(config.walk_sigma * config.walk_sigma * dt)),
+        }
+    }
+
+    /// Whether a feed is live at `time`.
+    pub fn is_active(&self, time: f64, config: &FleetConfig) -> bool {
+        self.feeds.iter().any(|f| f.live_at(time, config))
+    }
+
+    fn live_sessions(&self, time: f64, config: &FleetConfig) -> BTreeSet<&str> {
+        self.feeds.iter().filter(|f| f.live_at(time, config)).map(|f| f.session.as_str()).collect()
+    }
+
+    fn refresh(&mut self, time: f64, config: &FleetConfig) {
+        if self.is_active(time, config) {
+            self.estimate = self.at(time, config);
+        }
+    }
+}
+
+/// Per session: its clock, its camera and what was refused from it.
+#[derive(Debug, Clone, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct SessionFeedState {
+    /// The camera's map position and time at the session's newest frame.
+    pub camera: Option<(f64, f64, f64)>,
+    /// Until when its frames feed nothing after a pose jump, seconds.
+    pub hold_until: Option<f64>,
+    /// Refusals by reason, in [`Rejection::ALL`] order.
+    pub rejected: [u64; 4],
+    /// After a pose jump, until when (at the latest) its tracks may not join
+    /// or merge with other robots' fleet tracks, seconds; cleared sooner
+    /// once one of its tracks agrees with another robot's `split_after`
+    /// times in a row.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub unverified_until: Option<f64>,
+    /// Consecutive agreements with another robot since the jump.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub agreements: u32,
+}
+
+impl SessionFeedState {
+    fn unverified_at(&self, time: f64) -> bool {
+        self.unverified_until.is_some_and(|until| time < until)
+    }
+}
+
+/// The fleet tracks of one tenant and the bindings that feed them.
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct FleetFuser {
+    config: FleetConfig,
+    next_id: u64,
+    /// By fleet id.
+    tracks: BTreeMap<u64, FleetTrack>,
+    sessions: BTreeMap<String, SessionFeedState>,
+    /// The newest accepted frame time, seconds.
+    watermark: Option<f64>,
+    merges: u64,
+    splits: u64,
+}
+
+/// Largest magnitude of a time taken, seconds (Unix time is about 1.8e9).
+pub const MAX_TIME: f64 = 1e11;
+/// Most fleet tracks one tenant keeps: beyond it the oldest lost ones go first.
+pub const MAX_FLEET_TRACKS: usize = 100_000;
+
+fn finite_within(field: &str, v: f64, bound: f64) -> Result<()> {
+    if !(v.is_finite() && v.abs() <= bound) {
+        return Err(Error::invalid(field, format!("must be a finite number within ±{bound}, got {v}")));
+    }
+    Ok(())
+}
+
+impl FleetFuser {
+    /// An empty fleet with `config` (checked).
+    pub fn new(config: FleetConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(FleetFuser {
+            config,
+            next_id: 1,
+            tracks: BTreeMap::new(),
+            sessions: BTreeMap::new(),
+            watermark: None,
+            merges: 0,
+            splits: 0,
+        })
+    }
+
+    /// The constants it runs with.
+    pub fn config(&self) -> &FleetConfig {
+        &self.config
+    }
+
+    /// Every fleet track, by id.
+    pub fn tracks(&self) -> impl Iterator<Item = &FleetTrack> {
+        self.tracks.values()
+    }
+
+    /// One fleet track.
+    pub fn track(&self, id: u64) -> Option<&FleetTrack> {
+        self.tracks.get(&id)
+    }
+
+    /// The newest accepted frame time.
+    pub fn watermark(&self) -> Option<f64> {
+        self.watermark
+    }
+
+    /// Merges and splits so far.
+    pub fn merges_and_splits(&self) -> (u64, u64) {
+        (self.merges, self.splits)
+    }
+
+    /// A session's refusals by reason.
+    pub fn rejections(&self, session: &str) -> Vec<(Rejection, u64)> {
+        let counts = self.sessions.get(session).map(|s| s.rejected).unwrap_or_default();
+        Rejection::ALL.iter().copied().zip(counts).collect()
+    }
+
+    /// The sessions the fuser holds state for.
+    pub fn sessions(&self) -> impl Iterator<Item = &str> {
+        self.sessions.keys().map(String::as_str)
+    }
+
+    /// The fleet id a session's track is bound to.
+    pub fn fleet_id_of(&self, session: &str, track: u64) -> Option<u64> {
+        self.tracks.values().find(|t| t.feeds.iter().any(|f| f.session == session && f.track == track)).map(|t| t.id)
+    }
+
+    fn bindings_of(&self, session: &str) -> BTreeMap<u64, u64> {
+        let mut out = BTreeMap::new();
+        for t in self.tracks.values() {
+            for f in t.feeds.iter().filter(|f| f.session == session) {
+                out.insert(f.track, t.id);
+            }
+        }
+        out
+    }
+
+    fn validate_frame(frame: &FleetFrame<'_>) -> Result<()> {
+        finite_within("frame.timestamp", frame.time, MAX_TIME)?;
+        finite_within("arrival", frame.arrival, MAX_TIME)?;
+        if let Some((x, y)) = frame.camera {
+            finite_within("camera.x", x, crate::map::MAX_MAP_COORDINATE)?;
+            finite_within("camera.y", y, crate::map::MAX_MAP_COORDINATE)?;
+        }
+        for (k, t) in frame.tracks.iter().enumerate() {
+            if let Some(m) = t.map {
+                let bound = crate::map::MAX_MAP_COORDINATE * 2.0;
+                finite_within(&format!("tracks[{k}].map.x"), m.x, bound)?;
+                finite_within(&format!("tracks[{k}].map.y"), m.y, bound)?;
+                finite_within(&format!("tracks[{k}].map.vx"), m.vx, 1e9)?;
+                finite_within(&format!("tracks[{k}].map.vy"), m.vy, 1e9)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes one session frame and answers each of its tracks' fleet ids.
+    ///
+    /// Bad numbers are refused before anything changes. A refused frame
+    /// (late, clock, pose jump) changes nothing but the session's counters
+    /// and answers the ids its tracks already had.
+    pub fn ingest(&mut self, frame: &FleetFrame<'_>) -> Result<FleetAnswer> {
+        Self::validate_frame(frame)?;
+        let config = self.config.clone();
+        let time = frame.time;
+        self.sessions.entry(frame.session.to_owned()).or_default();
+        // Tracks the session no longer reports are gone for good.
+        let present: BTreeSet<u64> = frame.tracks.iter().map(|t| t.track).collect();
+        let mut touched = Vec::new();
+        for t in self.tracks.values_mut() {
+            let before = t.feeds.len();
+            t.feeds.retain(|f| f.session != frame.session || present.contains(&f.track));
+            if t.feeds.len() != before {
+                touched.push(t.id);
+            }
+        }
+
+        let refusal = self.refusal(frame);
+        let state = self.sessions.get_mut(frame.session).expect("inserted above");
+        if let Some(reason) = refusal {
+            state.rejected[reason as usize] += 1;
+            let ids = self.bindings_of(frame.session);
+            return Ok(FleetAnswer {
+                fleet_ids: frame.tracks.iter().map(|t| ids.get(&t.track).copied().unwrap_or(0)).collect(),
+                refused: Some(reason),
+                gated: 0,
+                changed: touched,
+            });
+        }
+        self.watermark = Some(self.watermark.map_or(time, |w| w.max(time)));
+
+        let camera = frame.camera;
+        let mut gated = 0u32;
+        let mut unbound = Vec::new();
+        let bindings = self.bindings_of(frame.session);
+        for input in frame.tracks.iter().filter(|t| t.observed) {
+            let (Some(m), Some(cam)) = (input.map, camera) else { continue };
+            let speed = m.vx.hypot(m.vy);
+            let clamp = if speed > config.max_person_speed { config.max_person_speed / speed } else { 1.0 };
+            let feed = Feed {
+                session: frame.session.to_owned(),
+                track: input.track,
+                joined: time,
+                time,
+                x: m.x,
+                y: m.y,
+                vx: m.vx * clamp,
+                vy: m.vy * clamp,
+                cov: config.feed_covariance(cam, m.x, m.y),
+                failures: 0,
+            };
+            match bindings.get(&input.track) {
+                Some(&id) => {
+                    let blamed = self.sessions.get(frame.session).is_some_and(|s| s.unverified_at(time));
+                    let bound = self.update_bound(id, feed.clone(), blamed);
+                    if !bound.agrees {
+                        gated += 1;
+                    }
+                    if bound.with_other_robot {
+                        let state = self.sessions.get_mut(frame.session).expect("inserted above");
+                        state.agreements = if bound.agrees { state.agreements + 1 } else { 0 };
+                        if state.agreements >= config.split_after {
+                            state.unverified_until = None;
+                        }
+                    }
+                    touched.push(id);
+                    if bound.cut == usize::MAX {
+                        self.splits += 1;
+                        unbound.push((feed, Some(id)));
+                    } else {
+                        self.splits += bound.cut as u64;
+                    }
+                }
+                None => unbound.push((feed, None)),
+            }
+        }
+        if gated > 0 {
+            self.sessions.get_mut(frame.session).expect("inserted above").rejected[Rejection::Gate as usize] +=
+                gated as u64;
+        }
+        touched.extend(self.associate(frame, unbound));
+        touched.sort_unstable();
+        touched.dedup();
+        touched.extend(self.merge_pass(&touched, time));
+        self.expire(time);
+        touched.retain(|id| self.tracks.contains_key(id));
+        touched.sort_unstable();
+        touched.dedup();
+
+        let ids = self.bindings_of(frame.session);
+        Ok(FleetAnswer {
+            fleet_ids: frame.tracks.iter().map(|t| ids.get(&t.track).copied().unwrap_or(0)).collect(),
+            refused: None,
+            gated,
+            changed: touched,
+        })
+    }
+
+    /// Whether the whole frame is refused, updating the session's camera
+    /// and its pose-jump hold.
+    fn refusal(&mut self, frame: &FleetFrame<'_>) -> Option<Rejection> {
+        let config = &self.config;
+        let time = frame.time;
+        if (time - frame.arrival).abs() > config.max_clock_skew {
+            return Some(Rejection::Clock);
+        }
+        if self.watermark.is_some_and(|w| time < w - config.max_lateness) {
+            return Some(Rejection::Late);
+        }
+        let state = self.sessions.get_mut(frame.session).expect("inserted by ingest");
+        if let (Some((x, y)), Some((cx, cy, ct))) = (frame.camera, state.camera)
+            && time > ct
+        {
+            let moved = (x - cx).hypot(y - cy);
+            if moved > config.max_robot_speed * (time - ct) + config.jump_tolerance {
+                state.hold_until = Some(time + config.jump_hold_seconds);
+                state.unverified_until = Some(time + config.lost_seconds);
+                state.agreements = 0;
+            }
+        }
+        if let Some((x, y)) = frame.camera
+            && state.camera.is_none_or(|(_, _, ct)| time >= ct)
+        {
+            state.camera = Some((x, y, time));
+        }
+        if frame.camera.is_none() {
+            // Without a pose there is nothing to compare the next one with.
+            state.camera = None;
+        }
+        match state.hold_until {
+            Some(until) if time < until => Some(Rejection::PoseJump),
+            Some(_) => {
+                state.hold_until = None;
+                None
+            }
+            None => None,
+        }
+    }
+
+    /// Updates a bound feed; answers whether it agreed with the other feeds,
+    /// whether those included another robot's, and how many feeds were cut
+    /// off (`usize::MAX`: this one).
+    /// A robot whose pose jumped (`blamed`) is the one cut off, whatever
+    /// the order its feed joined in.
+    fn update_bound(&mut self, id: u64, mut feed: Feed, blamed: bool) -> Bound {
+        let config = self.config.clone();
+        let time = feed.time;
+        // Feeds of robots whose pose jumped are no evidence against anyone.
+        let suspects: BTreeSet<String> =
+            self.sessions.iter().filter(|(_, s)| s.unverified_at(time)).map(|(name, _)| name.clone()).collect();
+        let none = Bound { agrees: true, with_other_robot: false, cut: 0 };
+        let Some(track) = self.tracks.get_mut(&id) else { return none };
+        let Some(k) = track.feeds.iter().position(|f| f.session == feed.session && f.track == feed.track) else {
+            return none;
+        };
+        let witness = |j: usize, f: &Feed| j != k && f.live_at(time, &config) && !suspects.contains(&f.session);
+        let others_live = track.feeds.iter().enumerate().any(|(j, f)| witness(j, f));
+        let other_robot_live = track.feeds.iter().enumerate().any(|(j, f)| witness(j, f) && f.session != feed.session);
+        let agrees = if others_live {
+            let witnesses: Vec<Estimate> = track
+                .feeds
+                .iter()
+                .enumerate()
+                .filter(|(j, f)| witness(*j, f))
+                .map(|(_, f)| f.at(time, &config))
+                .collect();
+            let others = fuse(&witnesses).expect("one at least");
+            others.cov.plus(feed.cov).mahalanobis(feed.x - others.x, feed.y - others.y) <= config.keep_gate
+        } else {
+            true
+        };
+        let old = &track.feeds[k];
+        feed.joined = old.joined;
+        feed.failures = if agrees { 0 } else { old.failures + 1 };
+        // Out-of-step frames within the lateness window do not move a feed back.
+        if feed.time < old.time {
+            feed.time = old.time;
+            let failures = feed.failures;
+            feed = Feed { failures, ..old.clone() };
+        }
+        track.feeds[k] = feed;
+        let mut cut = 0;
+        if track.feeds[k].failures >= config.split_after {
+            // The younger side of a disagreement leaves; the fleet id stays
+            // with the feeds that fed it first. Those cut off come back
+            // unbound on their sessions' next frames.
+            let joined = track.feeds[k].joined;
+            let older_live =
+                track.feeds.iter().enumerate().any(|(j, f)| j != k && f.live_at(time, &config) && f.joined <= joined);
+            if older_live || blamed {
+                track.feeds.remove(k);
+                cut = usize::MAX;
+            } else {
+                let before = track.feeds.len();
+                track.feeds.retain(|f| f.joined <= joined || !f.live_at(time, &config));
+                cut = before - track.feeds.len();
+                for f in &mut track.feeds {
+                    f.failures = 0;
+                }
+            }
+        }
+        track.last_seen = track.last_seen.max(time);
+        track.refresh(track.last_seen, &config);
+        Bound { agrees, with_other_robot: other_robot_live, cut }
+    }
+
+    /// Joins unbound feeds to fleet tracks (greedily by statistical
+    /// distance) or starts new ones; answers the fleet tracks changed.
+    fn associate(&mut self, frame: &FleetFrame<'_>, unbound: Vec<(Feed, Option<u64>)>) -> Vec<u64> {
+        if unbound.is_empty() {
+            return Vec::new();
+        }
+        let config = self.config.clone();
+        let time = frame.time;
+        let unverified = self.sessions.get(frame.session).is_some_and(|s| s.unverified_at(time));
+        let observed: BTreeSet<u64> = frame.tracks.iter().filter(|t| t.observed).map(|t| t.track).collect();
+        let radius2 = config.reacquire_radius * config.reacquire_radius;
+        let mut pairs = Vec::new();
+        for track in self.tracks.values() {
+            // One robot seeing two people sees two people.
+            if track.feeds.iter().any(|f| f.session == frame.session && observed.contains(&f.track)) {
+                continue;
+            }
+            // A robot whose pose jumped joins none of the others' people
+            // until it agrees with them again.
+            let others = track.feeds.iter().any(|f| f.session != frame.session) || track.feeds.is_empty();
+            if unverified && others {
+                continue;
+            }
+            let e = track.at(time, &config);
+            for (k, (feed, cut_from)) in unbound.iter().enumerate() {
+                if *cut_from == Some(track.id) {
+                    continue;
+                }
+                let (dx, dy) = (feed.x - e.x, feed.y - e.y);
+                if dx * dx + dy * dy > radius2 {
+                    continue;
+                }
+                let d2 = e.cov.plus(feed.cov).mahalanobis(dx, dy);
+                if d2 <= config.gate {
+                    pairs.push((d2, track.id, k));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut taken_tracks = BTreeSet::new();
+        let mut placed = vec![false; unbound.len()];
+        let mut changed = Vec::new();
+        for (_, id, k) in pairs {
+            if placed[k] || taken_tracks.contains(&id) {
+                continue;
+            }
+            placed[k] = true;
+            taken_tracks.insert(id);
+            let track = self.tracks.get_mut(&id).expect("listed above");
+            track.feeds.push(unbound[k].0.clone());
+            track.last_seen = track.last_seen.max(time);
+            track.merge_streak = None;
+            track.refresh(track.last_seen, &config);
+            changed.push(id);
+        }
+        for (k, (feed, _)) in unbound.into_iter().enumerate() {
+            if placed[k] {
+                continue;
+            }
+            let id = self.next_id;
+            self.next_id += 1;
+            let estimate = Estimate { time, x: feed.x, y: feed.y, vx: feed.vx, vy: feed.vy, cov: feed.cov };
+            self.tracks.insert(
+                id,
+                FleetTrack { id, created: time, last_seen: time, estimate, feeds: vec![feed], merge_streak: None },
+            );
+            changed.push(id);
+        }
+        changed
+    }
+
+    /// Merges fleet tracks that different robots have agreed on for
+    /// `merge_after` checks in a row; answers the tracks that took others.
+    fn merge_pass(&mut self, touched: &[u64], time: f64) -> Vec<u64> {
+        let config = self.config.clone();
+        let radius2 = config.reacquire_radius * config.reacquire_radius;
+        let mut merged_into = Vec::new();
+        for &id in touched {
+            let Some(track) = self.tracks.get(&id) else { continue };
+            if !track.is_active(time, &config) {
+                continue;
+            }
+            let e = track.at(time, &config);
+            let sessions = track.live_sessions(time, &config);
+            let unverified = |names: &BTreeSet<&str>| {
+                names.iter().any(|s| self.sessions.get(*s).is_some_and(|st| st.unverified_at(time)))
+            };
+            if unverified(&sessions) {
+                continue;
+            }
+            let mut best: Option<(f64, u64)> = None;
+            for other in self.tracks.values() {
+                if other.id == id || !other.is_active(time, &config) {
+                    continue;
+                }
+                let o = other.at(time, &config);
+                let (dx, dy) = (e.x - o.x, e.y - o.y);
+                if dx * dx + dy * dy > radius2 {
+                    continue;
+                }
+                if other.feeds.iter().any(|f| sessions.contains(f.session.as_str()))
+                    || unverified(&other.live_sessions(time, &config))
+                {
+                    continue;
+                }
+                let d2 = e.cov.plus(o.cov).mahalanobis(dx, dy);
+                if d2 <= config.gate && best.is_none_or(|(b, _)| d2 < b) {
+                    best = Some((d2, other.id));
+                }
+            }
+            let (younger, older) = match best {
+                Some((_, other)) => (id.max(other), id.min(other)),
+                None => {
+                    if let Some(t) = self.tracks.get_mut(&id) {
+                        t.merge_streak = None;
+                    }
+                    continue;
+                }
+            };
+            let streak = {
+                let t = self.tracks.get_mut(&younger).expect("both exist");
+                let n = match t.merge_streak {
+                    Some((o, n)) if o == older => n + 1,
+                    _ => 1,
+                };
+                t.merge_streak = Some((older, n));
+                n
+            };
+            if streak >= config.merge_after {
+                let gone = self.tracks.remove(&younger).expect("both exist");
+                let keeper = self.tracks.get_mut(&older).expect("both exist");
+                keeper.feeds.extend(gone.feeds);
+                keeper.created = keeper.created.min(gone.created);
+                keeper.last_seen = keeper.last_seen.max(gone.last_seen);
+                keeper.merge_streak = None;
+                keeper.refresh(keeper.last_seen, &config);
+                self.merges += 1;
+                merged_into.push(older);
+            }
+        }
+        merged_into
+    }
+
+    fn expire(&mut self, time: f64) {
+        let horizon = time - self.config.lost_seconds;
+        self.tracks.retain(|_, t| t.last_seen >= horizon);
+        if self.tracks.len() > MAX_FLEET_TRACKS {
+            let mut by_age: Vec<(f64, u64)> = self.tracks.values().map(|t| (t.last_seen, t.id)).collect();
+            by_age.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for (_, id) in by_age.into_iter().take(self.tracks.len() - MAX_FLEET_TRACKS) {
+                self.tracks.remove(&id);
+            }
+        }
+    }
+
+    /// A session that closes stops feeding the fleet: its feeds and state go;
+    /// answers the fleet tracks it fed.
+    pub fn close_session(&mut self, session: &str) -> Vec<u64> {
+        self.sessions.remove(session);
+        let mut changed = Vec::new();
+        for t in self.tracks.values_mut() {
+            let before = t.feeds.len();
+            t.feeds.retain(|f| f.session != session);
+            if t.feeds.len() != before {
+                changed.push(t.id);
+            }
+        }
+        changed
+    }
+
+    /// The fleet tracks at `time` (at most `max_lateness` from the
+    /// watermark for exact positions): active ones (a live feed) and lost
+    /// ones still kept.
+    pub fn snapshot(&self, time: f64) -> Vec<FleetView> {
+        self.tracks
+            .values()
+            .map(|t| {
+                let e = t.at(time, &self.config);
+                FleetView {
+                    id: t.id,
+                    active: t.is_active(time, &self.config),
+                    estimate: e,
+                    last_seen: t.last_seen,
+                    feeds: t.feeds.iter().map(|f| (f.session.clone(), f.track)).collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Checks a fuser read back from storage: its constants, finite numbers,
+    /// ids below the next one and one binding per session track.
+    pub fn check_restored(&self) -> Result<()> {
+        self.config.validate()?;
+        let mut seen = BTreeSet::new();
+        for t in self.tracks.values() {
+            if t.id == 0 || t.id >= self.next_id {
+                return Err(Error::invalid(
+                    "fleet.tracks",
+                    format!("id {} is not below next_id {}", t.id, self.next_id),
+                ));
+            }
+            let e = &t.estimate;
+            let numbers = [t.created, t.last_seen, e.time, e.x, e.y, e.vx, e.vy, e.cov.xx, e.cov.xy, e.cov.yy];
+            if !numbers.iter().all(|v| v.is_finite()) {
+                return Err(Error::invalid("fleet.tracks", format!("track {} holds a value that is not finite", t.id)));
+            }
+            for f in &t.feeds {
+                if !seen.insert((f.session.as_str(), f.track)) {
+                    return Err(Error::invalid(
+                        "fleet.tracks",
+                        format!("{}:{} feeds two fleet tracks", f.session, f.track),
+                    ));
+                }
+                let numbers = [f.joined, f.time, f.x, f.y, f.vx, f.vy, f.cov.xx, f.cov.xy, f.cov.yy];
+                if !numbers.iter().all(|v| v.is_finite()) || f.cov.determinant() <= 0.0 {
+                    return Err(Error::invalid("fleet.tracks", format!("a feed of track {} is not finite", t.id)));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A fleet track as the fleet view shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetView {
+    /// The fleet id.
+    pub id: u64,
+    /// Fed by a live session track now.
+    pub active: bool,
+    /// Position, velocity and covariance at the time asked for.
+    pub estimate: Estimate,
+    /// The latest time a feed updated it.
+    pub last_seen: f64,
+    /// The `(session, track id)` pairs bound to it.
+    pub feeds: Vec<(String, u64)>,
+}
+
+#[cfg(test)]
+mod tests;
