@@ -18,7 +18,7 @@ pub use error::{Error, Result};
 
 // The tracker lives in its own crate (crates/cylindtrack-core) so that it can
 // be used without the service; these keep its modules at their old paths.
-pub use cylindtrack_core::{geometry, map, motion, tracker};
+pub use cylindtrack_core::{fleet, geometry, map, motion, tracker};
 // The evaluator and the MOTChallenge files are crates/cylindtrack-eval.
 pub use cylindtrack_eval as eval;
 pub use cylindtrack_eval::io;

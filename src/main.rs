@@ -186,6 +186,24 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Fleet identity on multi-robot scenes: the fuser against no fusion
+    /// and nearest-neighbour merging, with localiser noise and with one
+    /// localiser jump (docs/results/fleet.md).
+    Fleet {
+        #[arg(long, value_delimiter = ',', default_value = "warehouse,corridor")]
+        scenarios: Vec<String>,
+        /// Held-out seeds (the constants were chosen on seeds 1-3).
+        #[arg(long, value_delimiter = ',', default_value = "101,102,103")]
+        seeds: Vec<u64>,
+        #[arg(long, default_value = "gated")]
+        preset: String,
+        /// Length of each scene, seconds (the scenario's own when left out).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Also write the table here (Markdown) and its rows as JSON beside it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
     /// Event subscribers on one 30 fps session against streaming sessions'
     /// throughput and p99, rounds with and without, in one run.
     Events {
@@ -571,6 +589,18 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             };
             let rows = map_accuracy::run(&args)?;
             let table = map_accuracy::markdown(&args, &rows);
+            print!("{table}");
+            if let Some(path) = markdown {
+                cylindtrack::io::write_atomically(&path, &table)?;
+                let json = serde_json::to_string_pretty(&rows).expect("rows serialize");
+                cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
+            }
+        }
+        Command::Bench { command: BenchCommand::Fleet { scenarios, seeds, preset, seconds, markdown } } => {
+            use cylindtrack::commands::bench::fleet;
+            let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds };
+            let rows = fleet::run(&args)?;
+            let table = fleet::markdown(&args, &rows);
             print!("{table}");
             if let Some(path) = markdown {
                 cylindtrack::io::write_atomically(&path, &table)?;

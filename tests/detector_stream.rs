@@ -252,7 +252,7 @@ fn caller() -> Caller {
 }
 
 fn image_frame(frame_index: u64, level: u8) -> FrameInput {
-    FrameInput { frame_index, ego_yaw: None, pose: None, payload: FramePayload::Image(grey(level)) }
+    FrameInput { frame_index, ego_yaw: None, pose: None, timestamp: None, payload: FramePayload::Image(grey(level)) }
 }
 
 /// The observed depth of every tracked track (all matched this frame);

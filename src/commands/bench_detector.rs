@@ -436,7 +436,7 @@ async fn idle_memory(
             let (manager, caller, image) = (manager.clone(), caller.clone(), image.clone());
             tasks.push(tokio::spawn(async move {
                 let frame =
-                    FrameInput { frame_index: 1, ego_yaw: None, pose: None, payload: FramePayload::Image(image) };
+                    FrameInput { frame_index: 1, ego_yaw: None, pose: None, timestamp: None, payload: FramePayload::Image(image) };
                 manager.answer(&session, &caller, Ok(frame), Instant::now()).await.map(|_| ())
             }));
         }

@@ -42,6 +42,8 @@ pub struct ServiceConfig {
     pub events: super::events::EventSettings,
     /// Publishing the same events to NATS JetStream (off without `nats.url`).
     pub nats: super::nats::NatsSettings,
+    /// One identity per person across each tenant's robots (off by default).
+    pub fleet: super::fleet::FleetSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -127,6 +129,7 @@ impl Default for ServiceConfig {
             tls: Default::default(),
             events: Default::default(),
             nats: Default::default(),
+            fleet: Default::default(),
         }
     }
 }
@@ -268,6 +271,7 @@ impl ServiceConfig {
         self.tls.validate()?;
         self.events.validate()?;
         self.nats.validate()?;
+        self.fleet.validate()?;
         Ok(self.detector.validate()?)
     }
 

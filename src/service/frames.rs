@@ -135,11 +135,12 @@ impl SessionManager {
         if let Some(pose) = &frame.pose {
             pose.validate("frame.pose")?;
         }
+        super::fleet::validate_timestamp(frame.timestamp)?;
         let mut state = session.state().lock().expect("session lock");
         check_live(session, &state)?;
         state.last_active = Instant::now();
         if let Some(replay) = replay_or_reject(session, &state, frame.frame_index)? {
-            return Ok(replay);
+            return Ok(self.with_fleet_ids(session, replay));
         }
         self.metrics.detections.observe(detections.len() as f64);
         let fps = session.spec().fps;
@@ -154,6 +155,10 @@ impl SessionManager {
         let elapsed = start.elapsed();
         if let Some(camera) = &camera {
             camera.place_all(&mut step, fps);
+        }
+        if let Some(fleet) = &self.fleet {
+            let key = session.key();
+            fleet.ingest(&key.tenant, &key.id, frame.timestamp, camera.map(|c| (c.x, c.y)), &mut step);
         }
         state.camera = camera;
         if detector_state.is_some() {
@@ -225,7 +230,7 @@ impl SessionManager {
             let state = session.state().lock().expect("session lock");
             check_live(session, &state)?;
             if let Some(replay) = replay_or_reject(session, &state, frame_index)? {
-                return Ok(ImageStep::Replayed(Box::new(replay)));
+                return Ok(ImageStep::Replayed(Box::new(self.with_fleet_ids(session, replay))));
             }
             // A copy of the state, not a loan: a frame that never reaches the
             // tracker (a cancelled stream, a refused step) leaves it as it was.
@@ -277,6 +282,16 @@ impl SessionManager {
         if let Some(bus) = bus {
             bus.offer(super::nats::BusEvent::Frame(event));
         }
+    }
+
+    /// A replayed answer with the fleet ids its tracks have now (the
+    /// tracker's replay carries none).
+    fn with_fleet_ids(&self, session: &Session, mut replay: FrameResult) -> FrameResult {
+        if let Some(fleet) = &self.fleet {
+            let key = session.key();
+            fleet.fill_ids(&key.tenant, &key.id, Arc::make_mut(&mut replay.step));
+        }
+        replay
     }
 
     fn acquire_inflight(&self) -> Result<InflightSlot<'_>> {

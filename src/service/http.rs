@@ -391,6 +391,8 @@ struct ImageQuery {
     pose_x: Option<f64>,
     pose_y: Option<f64>,
     pose_yaw: Option<f64>,
+    /// Seconds, Unix time on the robot's clock (the fleet fuser's time).
+    timestamp: Option<f64>,
 }
 
 impl ImageQuery {
@@ -446,6 +448,7 @@ async fn post_image(
         frame_index: query.frame_index,
         ego_yaw: query.ego_yaw,
         pose: query.pose(),
+        timestamp: query.timestamp,
         payload: FramePayload::Image(ImageInput { format, data: body, width: query.width, height: query.height }),
     });
     track(&state, &caller, id, frame, received).await

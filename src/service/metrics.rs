@@ -64,6 +64,10 @@ pub struct Metrics {
     /// `subscribers`, `decode_memory`) and scope (`identity`, `tenant`,
     /// `service`).
     pub quota_refusals: IntCounterVec,
+    /// Frames and tracks the fleet fuser refused, by reason.
+    pub fleet_rejected: IntCounterVec,
+    /// Fleet tracks held, all tenants together.
+    pub fleet_tracks: IntGauge,
     /// Bytes of decoded images and their preprocessing held now, under
     /// `limits.decode_memory_bytes`.
     pub decode_memory_bytes: IntGauge,
@@ -142,6 +146,20 @@ impl Metrics {
             }
         }
         registry.register(Box::new(quota_refusals.clone())).expect("unique metric");
+        let fleet_rejected = IntCounterVec::new(
+            Opts::new(
+                "cylindtrack_fleet_rejected_total",
+                "What the fleet fuser refused, by reason: late (a frame beyond fleet.fuser.max_lateness), clock \
+                 (a timestamp beyond max_clock_skew from its arrival), pose_jump (frames held after a localiser \
+                 jump), gate (a bound track that disagreed with the other robots'); per session in its info",
+            ),
+            &["reason"],
+        )
+        .expect("valid metric");
+        for reason in crate::fleet::Rejection::ALL {
+            fleet_rejected.with_label_values(&[reason.as_str()]);
+        }
+        registry.register(Box::new(fleet_rejected.clone())).expect("unique metric");
         let request_seconds = HistogramVec::new(
             HistogramOpts::new(
                 "cylindtrack_request_seconds",
@@ -206,6 +224,8 @@ impl Metrics {
                 "1 while the keys in force are not auth.keys_file's (its last reload failed)",
             ),
             quota_refusals,
+            fleet_rejected,
+            fleet_tracks: gauge("cylindtrack_fleet_tracks", "Fleet tracks held, all tenants together"),
             decode_memory_bytes: gauge(
                 "cylindtrack_decode_memory_bytes",
                 "Bytes of decoded images and their preprocessing held now (limits.decode_memory_bytes)",

@@ -7,6 +7,7 @@ pub mod config;
 pub mod decode_budget;
 pub mod doors;
 pub mod events;
+pub mod fleet;
 pub mod frames;
 pub mod grpc;
 pub mod http;

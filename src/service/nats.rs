@@ -191,6 +191,8 @@ fn unix_ms() -> u64 {
 pub enum BusEvent {
     Frame(Arc<FrameEvent>),
     Session(Arc<SessionChange>),
+    /// What one frame changed in a tenant's fleet (`<prefix>.<tenant>.fleet`).
+    Fleet(Arc<super::fleet::FleetUpdate>),
 }
 
 /// A subject token for an id: bytes outside `[A-Za-z0-9_-]` as `%XX`.
@@ -213,6 +215,7 @@ impl BusEvent {
         match self {
             BusEvent::Frame(e) => 512 + 256 * e.step.tracks.len(),
             BusEvent::Session(_) => 256,
+            BusEvent::Fleet(u) => 256 + 256 * u.body.tracks.len(),
         }
     }
 
@@ -222,6 +225,7 @@ impl BusEvent {
                 format!("{prefix}.{}.{}.frames", subject_token(&e.tenant), subject_token(&e.session_id))
             }
             BusEvent::Session(c) => format!("{prefix}.{}.sessions", subject_token(&c.tenant)),
+            BusEvent::Fleet(u) => format!("{prefix}.{}.fleet", subject_token(&u.tenant)),
         }
     }
 
@@ -240,6 +244,7 @@ impl BusEvent {
             BusEvent::Session(c) => {
                 format!("{}/{}/{}/{}", subject_token(&c.tenant), subject_token(&c.session_id), c.kind, c.unix_ms)
             }
+            BusEvent::Fleet(u) => format!("{}/fleet/{}/{}", subject_token(&u.tenant), u.started_ms, u.seq),
         }
     }
 
@@ -250,6 +255,7 @@ impl BusEvent {
             BusEvent::Frame(e) if e.json().len() > max_bytes => e.json_within(max_bytes)?.into(),
             BusEvent::Frame(e) => bytes::Bytes::copy_from_slice(e.json().as_bytes()),
             BusEvent::Session(c) => c.json().into(),
+            BusEvent::Fleet(u) => bytes::Bytes::copy_from_slice(u.json().as_bytes()),
         };
         (bytes.len() <= max_bytes).then_some(bytes)
     }
@@ -264,6 +270,9 @@ impl BusEvent {
                 e.step.tracks.len()
             ),
             BusEvent::Session(c) => format!("{} of session {:?} of tenant {:?}", c.kind, c.session_id, &*c.tenant),
+            BusEvent::Fleet(u) => {
+                format!("fleet update {} of tenant {:?} ({} tracks)", u.seq, &*u.tenant, u.body.tracks.len())
+            }
         }
     }
 }

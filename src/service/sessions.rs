@@ -240,6 +240,7 @@ impl Session {
             pose: state.camera.map(|c| c.pose),
             frame_rate: state.rate.rate(Instant::now()),
             latency_us: self.latency_us.load(Ordering::Relaxed),
+            fleet_rejected: Default::default(),
         }
     }
 
@@ -343,6 +344,7 @@ fn stored_info(s: &StoredSession) -> SessionInfo {
         pose: None,
         frame_rate: 0.0,
         latency_us: 0,
+        fleet_rejected: Default::default(),
     }
 }
 
@@ -371,6 +373,8 @@ pub struct SessionManager {
     attach_lock: tokio::sync::Mutex<()>,
     pub(super) detector: DetectorState,
     pub(super) events: Arc<EventHub>,
+    /// Each tenant's fleet fuser (`[fleet] enabled`).
+    pub(super) fleet: Option<Arc<super::fleet::FleetHub>>,
 }
 
 /// The detector as the sessions see it.
@@ -393,6 +397,9 @@ impl SessionManager {
             attach_lock: tokio::sync::Mutex::new(()),
             detector: DetectorState::Off,
             events: Arc::new(EventHub::new(config.events.clone(), metrics.clone())),
+            fleet: config.fleet.enabled.then(|| {
+                Arc::new(super::fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer))
+            }),
             config,
             metrics,
         }
@@ -405,6 +412,31 @@ impl SessionManager {
 
     pub fn events(&self) -> &Arc<EventHub> {
         &self.events
+    }
+
+    /// The same manager with its fleet hub (the bus set) replaced.
+    pub fn with_fleet(self, fleet: Option<Arc<super::fleet::FleetHub>>) -> Self {
+        Self { fleet, ..self }
+    }
+
+    /// Each tenant's fleet, when `[fleet] enabled`.
+    pub fn fleet(&self) -> Option<&Arc<super::fleet::FleetHub>> {
+        self.fleet.as_ref()
+    }
+
+    /// The fleet hub, or the error the fleet doors answer without one.
+    pub fn fleet_or_refuse(&self) -> Result<&Arc<super::fleet::FleetHub>> {
+        self.fleet.as_ref().ok_or_else(|| {
+            Error::FailedPrecondition("fleet fusion is off on this server ([fleet] enabled = false)".into())
+        })
+    }
+
+    /// A session's description with what the fleet refused of it.
+    fn with_fleet_rejections(&self, mut info: SessionInfo) -> SessionInfo {
+        if let Some(fleet) = &self.fleet {
+            info.fleet_rejected = fleet.rejections(&info.tenant, &info.session_id);
+        }
+        info
     }
 
     /// The same manager with image frames served by `detector`.
@@ -713,7 +745,7 @@ impl SessionManager {
     /// A session in memory here or in the store.
     pub async fn info(&self, key: &SessionKey) -> Result<SessionInfo> {
         if let Ok(live) = self.get(key) {
-            return Ok(live.info());
+            return Ok(self.with_fleet_rejections(live.info()));
         }
         let Some(store) = &self.store else { return Err(not_found(key)) };
         match store.stored_session(key).await? {
@@ -726,7 +758,7 @@ impl SessionManager {
     pub async fn list(&self, tenant: &str) -> Result<Vec<SessionInfo>> {
         let live: Vec<Arc<Session>> =
             self.sessions.read().expect("sessions lock").values().filter(|s| s.key.tenant == tenant).cloned().collect();
-        let mut infos: Vec<SessionInfo> = live.iter().map(|s| s.info()).collect();
+        let mut infos: Vec<SessionInfo> = live.iter().map(|s| self.with_fleet_rejections(s.info())).collect();
         if let Some(store) = &self.store {
             let held: std::collections::HashSet<&str> = live.iter().map(|s| s.key.id.as_str()).collect();
             let stored = store.list_sessions(tenant).await?;
@@ -783,6 +815,9 @@ impl SessionManager {
     /// A session left this replica: its subscribers' streams end, the
     /// tenant stream and the bus hear why.
     fn gone(&self, session: &Session, reason: &'static str) {
+        if let Some(fleet) = &self.fleet {
+            fleet.close_session(&session.key.tenant, &session.key.id);
+        }
         session.events.send(SessionEvent::Closed(reason));
         self.events.session_changed(reason, &session.key.tenant, &session.key.id);
     }

@@ -74,6 +74,10 @@ pub struct SessionJson {
     pub frame_rate: f64,
     /// Server time of the last frame, µs.
     pub latency_us: u64,
+    /// What the fleet fuser refused of this session, by reason (`late`,
+    /// `clock`, `pose_jump`, `gate`); empty when fleet fusion is off.
+    #[serde(default)]
+    pub fleet_rejected: BTreeMap<String, u64>,
 }
 
 impl From<SessionInfo> for SessionJson {
@@ -98,6 +102,7 @@ impl From<SessionInfo> for SessionJson {
             pose: s.pose,
             frame_rate: s.frame_rate,
             latency_us: s.latency_us,
+            fleet_rejected: s.fleet_rejected,
         }
     }
 }
@@ -218,6 +223,9 @@ pub struct TrackJson {
     /// In the fleet's map frame: `{x, y, vx, vy}`, metres and metres per second.
     #[schema(value_type = Option<Object>)]
     pub map: Option<MapMotion>,
+    /// The person's identity across the tenant's fleet; 0 for none.
+    #[serde(default)]
+    pub fleet_id: u64,
 }
 
 impl From<&TrackOutput> for TrackJson {
@@ -245,6 +253,7 @@ impl From<&TrackOutput> for TrackJson {
             ground_x: ground.map(|g| g.0),
             ground_z: ground.map(|g| g.1),
             map: t.map,
+            fleet_id: t.fleet_id,
         }
     }
 }

@@ -81,6 +81,7 @@ pub fn track_to_proto(t: &TrackOutput) -> pb::TrackOut {
         ground_x: ground.map(|g| g.0),
         ground_z: ground.map(|g| g.1),
         map: t.map.map(map_to_proto),
+        fleet_id: t.fleet_id,
     }
 }
 
@@ -112,6 +113,7 @@ pub fn session_to_proto(s: &SessionInfo) -> pb::Session {
         pose: s.pose.map(pose_to_proto),
         frame_rate: s.frame_rate,
         latency_us: s.latency_us,
+        fleet_rejected: s.fleet_rejected.iter().map(|(k, v)| (k.clone(), *v)).collect(),
     }
 }
 

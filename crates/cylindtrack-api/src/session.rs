@@ -226,6 +226,9 @@ pub struct SessionInfo {
     pub frame_rate: f64,
     /// Server time of the last frame, µs.
     pub latency_us: u64,
+    /// What the fleet fuser refused of this session, by reason; empty when
+    /// fleet fusion is off.
+    pub fleet_rejected: std::collections::BTreeMap<String, u64>,
 }
 
 #[cfg(test)]

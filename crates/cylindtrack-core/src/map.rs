@@ -208,6 +208,7 @@ mod tests {
             hits: 1,
             detection: None,
             map: None,
+            fleet_id: 0,
         }
     }
 

@@ -22,6 +22,7 @@ pub mod bcic;
 pub mod clear;
 pub mod data;
 pub mod error;
+pub mod fleet;
 pub mod hota;
 pub mod identity;
 pub mod io;

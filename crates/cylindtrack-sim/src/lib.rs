@@ -15,6 +15,7 @@
 mod bench_scene;
 pub mod camera;
 pub mod detector;
+pub mod fleet;
 pub mod raster;
 pub mod scenario;
 pub mod sequence;

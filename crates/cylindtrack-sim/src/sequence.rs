@@ -85,18 +85,18 @@ pub struct SimSequence {
 }
 
 /// Rounds to `1 / inverse` exactly as the decimal text would read back.
-fn quantize(v: f64, inverse: f64) -> f64 {
+pub(crate) fn quantize(v: f64, inverse: f64) -> f64 {
     let q = (v * inverse).round() / inverse;
     if q == 0.0 { 0.0 } else { q }
 }
 
-fn quantize_box(b: &BBox) -> BBox {
+pub(crate) fn quantize_box(b: &BBox) -> BBox {
     BBox::new(quantize(b.x, 100.0), quantize(b.y, 100.0), quantize(b.w, 100.0), quantize(b.h, 100.0))
 }
 
 /// A seed per purpose, so that changing one part of a scenario (the
 /// detector, say) leaves the others' random draws untouched.
-fn stream(seed: u64, scenario: &str, purpose: u64) -> ChaCha8Rng {
+pub(crate) fn stream(seed: u64, scenario: &str, purpose: u64) -> ChaCha8Rng {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in scenario.bytes() {
         h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);

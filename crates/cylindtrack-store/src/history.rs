@@ -3,11 +3,12 @@
 //! the database twenty inserts per frame at the benchmark's load; one packed
 //! row keeps the write rate at the frame rate.
 //!
-//! Layout: a version byte (2), then per track: id u64, state u8, then f32
+//! Layout: a version byte (3), then per track: id u64, state u8, then f32
 //! box x, y, w, h, theta, theta_velocity, y, a, h, depth (NaN when the track
 //! has none), score, then the map position and velocity x, y, vx, vy (NaN
-//! when the frame had no pose or the track no depth). Version 1 rows (no
-//! map fields) stay readable. Single precision is sub-millipixel for panoramas up to
+//! when the frame had no pose or the track no depth), then the fleet id u64
+//! (0 for none). Version 1 rows (no map fields) and version 2 rows (no
+//! fleet id) stay readable. Single precision is sub-millipixel for panoramas up to
 //! 8K wide, which is all a history reader needs; the live answer and the
 //! checkpoints stay in double precision.
 
@@ -15,9 +16,10 @@ use crate::{Error, Result};
 use cylindtrack_core::tracker::{TrackOutput, TrackState};
 use serde::Serialize;
 
-const VERSION: u8 = 2;
+const VERSION: u8 = 3;
 const RECORD_V1: usize = 8 + 1 + 11 * 4;
-const RECORD: usize = RECORD_V1 + 4 * 4;
+const RECORD_V2: usize = RECORD_V1 + 4 * 4;
+const RECORD: usize = RECORD_V2 + 8;
 
 /// A stored map position (metres) and velocity (metres per second).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
@@ -55,6 +57,8 @@ pub struct HistoryTrack {
     pub depth: Option<f32>,
     pub score: f32,
     pub map: Option<HistoryMap>,
+    /// The fleet identity (0 for none, and in rows stored before it existed).
+    pub fleet_id: u64,
 }
 
 /// One stored frame.
@@ -93,6 +97,7 @@ pub fn encode(tracks: &[TrackOutput]) -> Vec<u8> {
         ] {
             out.extend_from_slice(&(v as f32).to_le_bytes());
         }
+        out.extend_from_slice(&t.fleet_id.to_le_bytes());
     }
     out
 }
@@ -102,8 +107,9 @@ pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
     let (&version, body) = bytes.split_first().ok_or_else(|| corrupt("empty row"))?;
     let record = match version {
         1 => RECORD_V1,
+        2 => RECORD_V2,
         VERSION => RECORD,
-        _ => return Err(corrupt(&format!("format version {version}, this build reads 1 and {VERSION}"))),
+        _ => return Err(corrupt(&format!("format version {version}, this build reads 1 to {VERSION}"))),
     };
     if body.len() % record != 0 {
         return Err(corrupt(&format!("{} bytes is not a whole number of {record}-byte records", body.len())));
@@ -128,12 +134,17 @@ pub fn decode(frame_index: u64, bytes: &[u8]) -> Result<HistoryFrame> {
                 height: f(8),
                 depth: (!depth.is_nan()).then_some(depth),
                 score: f(10),
-                map: (record == RECORD && !f(11).is_nan()).then(|| HistoryMap {
+                map: (record >= RECORD_V2 && !f(11).is_nan()).then(|| HistoryMap {
                     x: f(11),
                     y: f(12),
                     vx: f(13),
                     vy: f(14),
                 }),
+                fleet_id: if record == RECORD {
+                    u64::from_le_bytes(r[RECORD_V2..RECORD].try_into().expect("8 bytes"))
+                } else {
+                    0
+                },
             }
         })
         .collect();
@@ -168,10 +179,17 @@ mod tests {
             hits: 2,
             detection: None,
             map: None,
+            fleet_id: 0,
         };
         let placed = cylindtrack_core::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };
-        let with_depth =
-            TrackOutput { id: 8, depth: Some(3.5), state: TrackState::Tracked, map: Some(placed), ..t.clone() };
+        let with_depth = TrackOutput {
+            id: 8,
+            depth: Some(3.5),
+            state: TrackState::Tracked,
+            map: Some(placed),
+            fleet_id: u64::MAX - 3,
+            ..t.clone()
+        };
         let frame = decode(12, &encode(&[t.clone(), with_depth])).unwrap();
         assert_eq!(frame.tracks[0].map, None);
         assert_eq!(frame.tracks[1].map, Some(HistoryMap { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 }));
@@ -180,14 +198,20 @@ mod tests {
         assert_eq!((frame.tracks[0].id, frame.tracks[0].state, frame.tracks[0].depth), (7, TrackState::Lost, None));
         assert_eq!(frame.tracks[0].bbox.x, 2040.5);
         assert_eq!((frame.tracks[1].depth, frame.tracks[1].state), (Some(3.5), TrackState::Tracked));
+        assert_eq!((frame.tracks[0].fleet_id, frame.tracks[1].fleet_id), (0, u64::MAX - 3));
         assert!(decode(1, &[]).is_err());
         assert!(decode(1, &[9]).unwrap_err().to_string().contains("version 9"));
         assert!(decode(1, &[1, 0, 0]).is_err());
-        // A row written before the map fields: the same record without them.
-        let v2 = encode(std::slice::from_ref(&t));
+        // Rows written before the map fields and before the fleet id: the
+        // same records cut short.
+        let v3 = encode(&[with_depth.clone()]);
         let mut v1 = vec![1u8];
-        v1.extend_from_slice(&v2[1..1 + RECORD_V1]);
+        v1.extend_from_slice(&v3[1..1 + RECORD_V1]);
         let old = decode(3, &v1).unwrap();
-        assert_eq!((old.tracks[0].id, old.tracks[0].bbox.x, old.tracks[0].map), (7, 2040.5, None));
+        assert_eq!((old.tracks[0].id, old.tracks[0].depth, old.tracks[0].map), (8, Some(3.5), None));
+        let mut v2 = vec![2u8];
+        v2.extend_from_slice(&v3[1..1 + RECORD_V2]);
+        let old = decode(3, &v2).unwrap();
+        assert_eq!((old.tracks[0].map, old.tracks[0].fleet_id), (frame.tracks[1].map, 0));
     }
 }

@@ -69,6 +69,7 @@ fn echo_track(
         ground_x: d.depth.map(|r| r * theta.sin()),
         ground_z: d.depth.map(|r| r * theta.cos()),
         map: None,
+        fleet_id: 0,
     }
 }
 

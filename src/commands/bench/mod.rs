@@ -4,6 +4,7 @@
 
 pub mod echo;
 pub mod events;
+pub mod fleet;
 
 use crate::Result;
 use crate::client::loadgen::synthetic_detections;
@@ -325,6 +326,7 @@ pub fn memory(sessions: usize, tracks: usize) -> Result<MemoryReport> {
                 frame_index: f as u64 + 1,
                 ego_yaw: None,
                 pose: None,
+                timestamp: None,
                 payload: FramePayload::Detections(dets.clone()),
             };
             manager.track(&session, input)?;

@@ -14,6 +14,8 @@ pub struct FrameInput {
     pub ego_yaw: Option<f64>,
     /// The robot's pose in the map frame (`crate::map`).
     pub pose: Option<Pose>,
+    /// Seconds on the robot's clock (Unix time), for the fleet fuser.
+    pub timestamp: Option<f64>,
     pub payload: FramePayload,
 }
 

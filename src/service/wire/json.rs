@@ -27,6 +27,10 @@ pub struct FrameJson {
     #[serde(default)]
     #[schema(value_type = Option<PoseJson>)]
     pub pose: Option<Pose>,
+    /// Seconds, Unix time on the robot's clock: the fleet fuser's time for
+    /// this frame (its arrival time when left out).
+    #[serde(default)]
+    pub timestamp: Option<f64>,
 }
 
 impl From<FrameJson> for FrameInput {
@@ -36,6 +40,7 @@ impl From<FrameJson> for FrameInput {
             frame_index: body.frame_index,
             ego_yaw: body.ego_yaw,
             pose: body.pose,
+            timestamp: body.timestamp,
             payload: FramePayload::Detections(detections),
         }
     }

@@ -26,7 +26,7 @@ pub fn frame_from_proto(frame: pb::Frame) -> Result<FrameInput> {
         None => FramePayload::Detections(Vec::new()),
     };
     let pose = frame.pose.map(pose_from_proto);
-    Ok(FrameInput { frame_index: frame.frame_index, ego_yaw: frame.ego_yaw, pose, payload })
+    Ok(FrameInput { frame_index: frame.frame_index, ego_yaw: frame.ego_yaw, pose, timestamp: frame.timestamp, payload })
 }
 
 fn image_from_proto(image: pb::Image) -> Result<ImageInput> {

@@ -290,6 +290,9 @@ pub struct FleetAnswer {
     pub gated: u32,
     /// Fleet tracks this frame changed (created, updated, merged into).
     pub changed: Vec<u64>,
+    /// Fleet tracks gone in this frame (merged into another, or kept past
+    /// `lost_seconds`).
+    pub removed: Vec<u64>,
 }
 
 /// A session track bound to a fleet track, with its latest estimate.
@@ -533,6 +536,14 @@ impl FleetFuser {
         &self.config
     }
 
+    /// Runs on with other constants (a stored fleet under a changed
+    /// configuration).
+    pub fn set_config(&mut self, config: FleetConfig) -> Result<()> {
+        config.validate()?;
+        self.config = config;
+        Ok(())
+    }
+
     /// Every fleet track, by id.
     pub fn tracks(&self) -> impl Iterator<Item = &FleetTrack> {
         self.tracks.values()
@@ -629,6 +640,7 @@ impl FleetFuser {
                 refused: Some(reason),
                 gated: 0,
                 changed: touched,
+                removed: Vec::new(),
             });
         }
         self.watermark = Some(self.watermark.map_or(time, |w| w.max(time)));
@@ -685,8 +697,9 @@ impl FleetFuser {
         touched.extend(self.associate(frame, unbound));
         touched.sort_unstable();
         touched.dedup();
-        touched.extend(self.merge_pass(&touched, time));
-        self.expire(time);
+        let mut removed = Vec::new();
+        touched.extend(self.merge_pass(&touched, time, &mut removed));
+        removed.extend(self.expire(time));
         touched.retain(|id| self.tracks.contains_key(id));
         touched.sort_unstable();
         touched.dedup();
@@ -697,6 +710,7 @@ impl FleetFuser {
             refused: None,
             gated,
             changed: touched,
+            removed,
         })
     }
 
@@ -881,7 +895,7 @@ impl FleetFuser {
 
     /// Merges fleet tracks that different robots have agreed on for
     /// `merge_after` checks in a row; answers the tracks that took others.
-    fn merge_pass(&mut self, touched: &[u64], time: f64) -> Vec<u64> {
+    fn merge_pass(&mut self, touched: &[u64], time: f64, removed: &mut Vec<u64>) -> Vec<u64> {
         let config = self.config.clone();
         let radius2 = config.reacquire_radius * config.reacquire_radius;
         let mut merged_into = Vec::new();
@@ -946,21 +960,29 @@ impl FleetFuser {
                 keeper.refresh(keeper.last_seen, &config);
                 self.merges += 1;
                 merged_into.push(older);
+                removed.push(younger);
             }
         }
         merged_into
     }
 
-    fn expire(&mut self, time: f64) {
+    /// Forgets fleet tracks last seen more than `lost_seconds` ago (and the
+    /// oldest beyond [`MAX_FLEET_TRACKS`]); answers their ids.
+    fn expire(&mut self, time: f64) -> Vec<u64> {
         let horizon = time - self.config.lost_seconds;
-        self.tracks.retain(|_, t| t.last_seen >= horizon);
+        let mut gone: Vec<u64> = self.tracks.values().filter(|t| t.last_seen < horizon).map(|t| t.id).collect();
+        for id in &gone {
+            self.tracks.remove(id);
+        }
         if self.tracks.len() > MAX_FLEET_TRACKS {
             let mut by_age: Vec<(f64, u64)> = self.tracks.values().map(|t| (t.last_seen, t.id)).collect();
             by_age.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             for (_, id) in by_age.into_iter().take(self.tracks.len() - MAX_FLEET_TRACKS) {
                 self.tracks.remove(&id);
+                gone.push(id);
             }
         }
+        gone
     }
 
     /// A session that closes stops feeding the fleet: its feeds and state go;

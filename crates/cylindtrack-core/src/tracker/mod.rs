@@ -112,6 +112,15 @@ pub struct TrackOutput {
     /// when its frames carry the robot's pose, never by the tracker.
     #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
     pub map: Option<MapMotion>,
+    /// The person's identity across the fleet (docs/method.md §13): set by
+    /// the service's fleet fuser, never by the tracker; 0 for none.
+    #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "is_zero"))]
+    pub fleet_id: u64,
+}
+
+#[cfg(feature = "serde")]
+fn is_zero(v: &u64) -> bool {
+    *v == 0
 }
 
 /// A track's position and velocity in the fleet's map frame (metres, metres
@@ -1033,6 +1042,7 @@ impl Tracker {
             hits: t.hits as u64,
             detection: t.detection.get().map(usize::from),
             map: None,
+            fleet_id: 0,
         }
     }
 

@@ -629,6 +629,7 @@ mod tests {
                 hits: 1,
                 detection: None,
                 map: None,
+                fleet_id: 0,
             }
         };
         for frame in 1..2000u64 {

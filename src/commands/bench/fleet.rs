@@ -1,0 +1,316 @@
+//! `cylindtrack bench fleet`: fleet identity on multi-robot scenes, the
+//! fuser against no fusion and nearest-neighbour merging in the same run.
+//!
+//! Each robot's camera is tracked by its own session tracker (the preset
+//! asked for, the odometry's ego yaw, the localiser's noisy pose for the
+//! map), exactly as the service would; the robots' frames are then taken in
+//! the order they arrive. At every evaluation step `t` each method shows
+//! what a fleet view asked at `t` would: its tracks that a robot saw within
+//! the last `feed_live_seconds`, at their positions predicted to `t`.
+
+use crate::eval::fleet::{FleetMetrics, FleetStep, GroundPoint, evaluate_fleet};
+use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput};
+use crate::map::{CameraInMap, Mounting};
+use crate::sim::fleet::{FleetRun, FleetScenario, PoseJump, simulate_fleet};
+use crate::tracker::{TrackState, Tracker, TrackerConfig};
+use crate::{Error, Result};
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// One robot frame after its session's tracker.
+#[derive(Debug, Clone)]
+pub struct TrackedFrame {
+    pub robot: usize,
+    pub session: String,
+    pub time: f64,
+    pub arrival: f64,
+    pub camera: (f64, f64),
+    pub tracks: Vec<FleetInput>,
+}
+
+/// Every robot's frames through its own tracker, in arrival order.
+pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>> {
+    let mut frames = Vec::new();
+    for (k, robot) in run.robots.iter().enumerate() {
+        let seq = &robot.sequence;
+        let mut tracker = Tracker::new(TrackerConfig::named(preset)?, seq.frame, seq.fps)?;
+        let mut previous: Option<CameraInMap> = None;
+        for (j, frame) in seq.frames.iter().enumerate() {
+            let camera =
+                CameraInMap::new(frame.index, robot.reported[j], &Mounting::default(), previous.as_ref(), seq.fps);
+            let detections: Vec<_> = frame.detections.iter().map(|d| d.detection.clone()).collect();
+            let mut step = tracker.step(frame.index, &detections, Some(frame.ego_yaw))?;
+            camera.place_all(&mut step, seq.fps);
+            frames.push(TrackedFrame {
+                robot: k,
+                session: robot.name.clone(),
+                time: robot.times[j],
+                arrival: robot.arrivals[j],
+                camera: (camera.x, camera.y),
+                tracks: step
+                    .tracks
+                    .iter()
+                    .map(|t| FleetInput { track: t.id, observed: t.state == TrackState::Tracked, map: t.map })
+                    .collect(),
+            });
+            previous = Some(camera);
+        }
+    }
+    frames.sort_by(|a, b| a.arrival.total_cmp(&b.arrival).then(a.robot.cmp(&b.robot)));
+    Ok(frames)
+}
+
+/// A way of giving fleet ids.
+pub trait FleetMethod {
+    fn ingest(&mut self, frame: &TrackedFrame) -> Result<()>;
+    /// What a fleet view asked at `time` shows.
+    fn snapshot(&self, time: f64) -> Vec<GroundPoint>;
+}
+
+/// The fuser, as the service runs it.
+pub struct Fusion(pub FleetFuser);
+
+impl FleetMethod for Fusion {
+    fn ingest(&mut self, f: &TrackedFrame) -> Result<()> {
+        let frame =
+            FleetFrame { session: &f.session, time: f.time, arrival: f.arrival, camera: Some(f.camera), tracks: &f.tracks };
+        self.0.ingest(&frame)?;
+        Ok(())
+    }
+
+    fn snapshot(&self, time: f64) -> Vec<GroundPoint> {
+        self.0
+            .snapshot(time)
+            .into_iter()
+            .filter(|v| v.active)
+            .map(|v| GroundPoint { id: v.id, x: v.estimate.x, y: v.estimate.y })
+            .collect()
+    }
+}
+
+/// A session track's latest observation.
+#[derive(Debug, Clone, Copy)]
+struct Sighting {
+    fleet_id: u64,
+    time: f64,
+    x: f64,
+    y: f64,
+    vx: f64,
+    vy: f64,
+}
+
+impl Sighting {
+    fn at(&self, time: f64) -> (f64, f64) {
+        let dt = time - self.time;
+        (self.x + self.vx * dt, self.y + self.vy * dt)
+    }
+}
+
+/// The baselines: every session track its own fleet id (`merge_radius`
+/// `None`), or a new session track taking the fleet id of the nearest other
+/// robot's live track within `merge_radius` metres, bound for good.
+pub struct Baseline {
+    merge_radius: Option<f64>,
+    live_seconds: f64,
+    sightings: BTreeMap<(String, u64), Sighting>,
+    next_id: u64,
+}
+
+impl Baseline {
+    pub fn no_fusion(live_seconds: f64) -> Self {
+        Baseline { merge_radius: None, live_seconds, sightings: BTreeMap::new(), next_id: 1 }
+    }
+
+    pub fn nearest(radius: f64, live_seconds: f64) -> Self {
+        Baseline { merge_radius: Some(radius), ..Self::no_fusion(live_seconds) }
+    }
+}
+
+impl FleetMethod for Baseline {
+    fn ingest(&mut self, f: &TrackedFrame) -> Result<()> {
+        for t in f.tracks.iter().filter(|t| t.observed) {
+            let Some(m) = t.map else { continue };
+            let key = (f.session.clone(), t.track);
+            let fleet_id = match self.sightings.get(&key) {
+                Some(s) => s.fleet_id,
+                None => {
+                    let nearest = self.merge_radius.and_then(|radius| {
+                        self.sightings
+                            .iter()
+                            .filter(|((session, _), s)| *session != f.session && f.time - s.time <= self.live_seconds)
+                            .map(|(_, s)| {
+                                let (x, y) = s.at(f.time);
+                                ((x - m.x).hypot(y - m.y), s.fleet_id)
+                            })
+                            .filter(|(d, _)| *d <= radius)
+                            .min_by(|a, b| a.0.total_cmp(&b.0))
+                            .map(|(_, id)| id)
+                    });
+                    nearest.unwrap_or_else(|| {
+                        self.next_id += 1;
+                        self.next_id - 1
+                    })
+                }
+            };
+            let s = Sighting { fleet_id, time: f.time, x: m.x, y: m.y, vx: m.vx, vy: m.vy };
+            self.sightings.insert(key, s);
+        }
+        Ok(())
+    }
+
+    fn snapshot(&self, time: f64) -> Vec<GroundPoint> {
+        // One point per fleet id: the mean of its live sightings.
+        let mut by_id: BTreeMap<u64, (f64, f64, f64)> = BTreeMap::new();
+        for s in self.sightings.values().filter(|s| time - s.time <= self.live_seconds && s.time <= time + 1.0) {
+            let (x, y) = s.at(time);
+            let e = by_id.entry(s.fleet_id).or_default();
+            *e = (e.0 + x, e.1 + y, e.2 + 1.0);
+        }
+        by_id.into_iter().map(|(id, (x, y, n))| GroundPoint { id, x: x / n, y: y / n }).collect()
+    }
+}
+
+/// The steps each method is scored on.
+pub fn run_method(run: &FleetRun, frames: &[TrackedFrame], method: &mut dyn FleetMethod) -> Result<Vec<FleetStep>> {
+    let mut next = 0;
+    let mut steps = Vec::with_capacity(run.truth.len());
+    for (time, people) in &run.truth {
+        while next < frames.len() && frames[next].arrival <= *time {
+            method.ingest(&frames[next])?;
+            next += 1;
+        }
+        steps.push(FleetStep {
+            time: *time,
+            people: people
+                .iter()
+                .map(|p| (GroundPoint { id: p.id, x: p.x, y: p.y }, p.robots.iter().map(|&r| r as u32 + 1).collect()))
+                .collect(),
+            tracks: method.snapshot(*time),
+        });
+    }
+    Ok(steps)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetBenchRow {
+    pub scenario: String,
+    pub seed: u64,
+    /// `noise` (σ 0.1 m, 1°) or `noise+jump` (one robot's localiser jumps 0.5 m once).
+    pub condition: String,
+    pub method: String,
+    pub idf1_1m: f64,
+    pub idf1_05m: f64,
+    pub mota_1m: f64,
+    pub hota: f64,
+    pub idsw: u64,
+    pub handoffs: u64,
+    pub handoffs_kept_percent: f64,
+    pub duplicates_percent: f64,
+}
+
+pub struct FleetBenchArgs {
+    pub scenarios: Vec<String>,
+    pub seeds: Vec<u64>,
+    pub preset: String,
+    pub seconds: Option<f64>,
+}
+
+pub const METHODS: [&str; 3] = ["fusion", "no fusion", "nearest 1.0 m"];
+
+fn row(scenario: &str, seed: u64, condition: &str, method: &str, at1: &FleetMetrics, at05: &FleetMetrics) -> FleetBenchRow {
+    FleetBenchRow {
+        scenario: scenario.into(),
+        seed,
+        condition: condition.into(),
+        method: method.into(),
+        idf1_1m: at1.idf1,
+        idf1_05m: at05.idf1,
+        mota_1m: at1.mota,
+        hota: at1.hota,
+        idsw: at1.idsw,
+        handoffs: at1.handoffs,
+        handoffs_kept_percent: at1.handoffs_kept_percent,
+        duplicates_percent: at1.duplicates_percent,
+    }
+}
+
+/// Every scenario x seed x condition x method.
+pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
+    if args.scenarios.is_empty() || args.seeds.is_empty() {
+        return Err(Error::invalid("--scenarios", "name a scenario and a seed at least"));
+    }
+    let config = FleetConfig::default();
+    let mut rows = Vec::new();
+    for name in &args.scenarios {
+        for &seed in &args.seeds {
+            for condition in ["noise", "noise+jump"] {
+                let mut scenario = FleetScenario::named(name)?;
+                if let Some(s) = args.seconds {
+                    scenario.seconds = s;
+                }
+                if condition == "noise+jump" {
+                    scenario.jump = Some(PoseJump { robot: 1, time: scenario.seconds / 2.0, dx: 0.5, dy: 0.0 });
+                }
+                let run = simulate_fleet(&scenario, seed)?;
+                let frames = tracked_frames(&run, &args.preset)?;
+                let mut methods: Vec<(&str, Box<dyn FleetMethod>)> = vec![
+                    (METHODS[0], Box::new(Fusion(FleetFuser::new(config.clone())?))),
+                    (METHODS[1], Box::new(Baseline::no_fusion(config.feed_live_seconds))),
+                    (METHODS[2], Box::new(Baseline::nearest(1.0, config.feed_live_seconds))),
+                ];
+                for (method, m) in &mut methods {
+                    let steps = run_method(&run, &frames, m.as_mut())?;
+                    let at1 = evaluate_fleet(&steps, 1.0)?;
+                    let at05 = evaluate_fleet(&steps, 0.5)?;
+                    rows.push(row(name, seed, condition, method, &at1, &at05));
+                }
+            }
+        }
+    }
+    Ok(rows)
+}
+
+fn mean(rows: &[&FleetBenchRow], f: impl Fn(&FleetBenchRow) -> f64) -> f64 {
+    let v: Vec<f64> = rows.iter().map(|r| f(r)).filter(|v| v.is_finite()).collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+pub fn markdown(args: &FleetBenchArgs, rows: &[FleetBenchRow]) -> String {
+    let seeds: Vec<String> = args.seeds.iter().map(u64::to_string).collect();
+    let mut out = format!(
+        "# Fleet identity on multi-robot scenes\n\n`cylindtrack bench fleet --scenarios {} --seeds {} --preset {}{}`\n\n\
+         Means over the seeds. IDF1 and MOTA on the ground plane at 1.0 m (IDF1 also at 0.5 m), HOTA over \
+         distances up to 2 m, hand-offs kept and duplicates (docs/method.md §13).\n\n\
+         | scenario | condition | method | IDF1 1.0 m | IDF1 0.5 m | MOTA 1.0 m | HOTA | ID switches | hand-offs | kept % | duplicates % |\n\
+         |---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        args.scenarios.join(","),
+        seeds.join(","),
+        args.preset,
+        args.seconds.map(|s| format!(" --seconds {s}")).unwrap_or_default()
+    );
+    for scenario in &args.scenarios {
+        for condition in ["noise", "noise+jump"] {
+            for method in METHODS {
+                let group: Vec<&FleetBenchRow> = rows
+                    .iter()
+                    .filter(|r| &r.scenario == scenario && r.condition == condition && r.method == method)
+                    .collect();
+                if group.is_empty() {
+                    continue;
+                }
+                out.push_str(&format!(
+                    "| {scenario} | {condition} | {method} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.0} | {:.1} | {:.2} |\n",
+                    mean(&group, |r| r.idf1_1m),
+                    mean(&group, |r| r.idf1_05m),
+                    mean(&group, |r| r.mota_1m),
+                    mean(&group, |r| r.hota),
+                    mean(&group, |r| r.idsw as f64),
+                    mean(&group, |r| r.handoffs as f64),
+                    mean(&group, |r| r.handoffs_kept_percent),
+                    mean(&group, |r| r.duplicates_percent),
+                ));
+            }
+        }
+    }
+    out
+}

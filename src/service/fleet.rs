@@ -1,0 +1,366 @@
+//! The fleet fuser in the service: one per tenant (docs/method.md §13).
+//!
+//! Every frame of a session whose tracks carry `map` goes through its
+//! tenant's fuser after the tracker's step, on the frame path, so the answer
+//! carries each track's `fleet_id` with no added wait. Tenants never share a
+//! fuser. What changed is published to the tenant's fleet subscribers
+//! (`/v1/fleet/events`, `WatchFleet`) and to NATS (`<prefix>.<tenant>.fleet`);
+//! the state goes to the store every `persist_interval_secs` when it changed,
+//! and comes back at start, so a restart resumes the same fleet ids.
+
+use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput, FleetView, Rejection};
+use crate::service::metrics::Metrics;
+use crate::tracker::{StepOutput, TrackState};
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+use tokio::sync::broadcast;
+use utoipa::ToSchema;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FleetSettings {
+    /// Fuse every tenant's robots into fleet tracks (off: `fleet_id` is 0
+    /// and `/v1/fleet/*` answers 409).
+    pub enabled: bool,
+    /// Seconds between writes of a changed fleet to the store.
+    pub persist_interval_secs: f64,
+    /// The fuser's constants (`[fleet.fuser]`, docs/method.md §13).
+    pub fuser: FleetConfig,
+}
+
+impl Default for FleetSettings {
+    fn default() -> Self {
+        Self { enabled: false, persist_interval_secs: 1.0, fuser: FleetConfig::default() }
+    }
+}
+
+impl FleetSettings {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.persist_interval_secs.is_finite() && (0.01..=3600.0).contains(&self.persist_interval_secs)) {
+            return Err(Error::Config(format!(
+                "fleet.persist_interval_secs must be in [0.01, 3600], got {}",
+                self.persist_interval_secs
+            )));
+        }
+        self.fuser.validate().map_err(|e| Error::Config(e.to_string()))
+    }
+}
+
+/// A session track bound to a fleet track.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetFeedJson {
+    pub session_id: String,
+    pub track_id: u64,
+}
+
+/// A fleet track as `/v1/fleet/tracks`, its events and `WatchFleet` show it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetTrackJson {
+    pub fleet_id: u64,
+    /// Map frame, metres.
+    pub x: f64,
+    pub y: f64,
+    /// Metres per second.
+    pub vx: f64,
+    pub vy: f64,
+    /// The position's covariance `[xx, xy, yy]`, square metres.
+    pub covariance: [f64; 3],
+    /// Fed by a live session track now; a lost one is kept for
+    /// `fleet.fuser.lost_seconds`, at its coasted position.
+    pub active: bool,
+    /// Seconds (Unix time) of the latest frame that fed it.
+    pub last_seen: f64,
+    pub feeds: Vec<FleetFeedJson>,
+}
+
+impl From<&FleetView> for FleetTrackJson {
+    fn from(v: &FleetView) -> Self {
+        let e = &v.estimate;
+        FleetTrackJson {
+            fleet_id: v.id,
+            x: e.x,
+            y: e.y,
+            vx: e.vx,
+            vy: e.vy,
+            covariance: [e.cov.xx, e.cov.xy, e.cov.yy],
+            active: v.active,
+            last_seen: v.last_seen,
+            feeds: v.feeds.iter().map(|(s, t)| FleetFeedJson { session_id: s.clone(), track_id: *t }).collect(),
+        }
+    }
+}
+
+/// The tenant's fleet at one time, or what one frame changed in it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetUpdateJson {
+    /// Seconds (Unix time) the positions are given at.
+    pub time: f64,
+    /// `snapshot`: every fleet track; `update`: those a frame changed.
+    pub kind: String,
+    pub tracks: Vec<FleetTrackJson>,
+    /// Fleet ids gone (merged into another, or forgotten).
+    pub removed: Vec<u64>,
+}
+
+/// An update as subscribers and the bus take it, serialized once.
+pub struct FleetUpdate {
+    pub tenant: Arc<str>,
+    /// Per tenant and replica, from 1: the bus's de-duplication key with
+    /// the replica's start time.
+    pub seq: u64,
+    pub started_ms: u64,
+    pub body: FleetUpdateJson,
+    json: OnceLock<String>,
+}
+
+impl FleetUpdate {
+    pub fn json(&self) -> &str {
+        self.json.get_or_init(|| serde_json::to_string(&self.body).expect("fleet updates serialize"))
+    }
+}
+
+/// One tenant's fleet.
+pub struct TenantFleet {
+    fuser: Mutex<FleetFuser>,
+    updates: broadcast::Sender<Arc<FleetUpdate>>,
+    seq: AtomicU64,
+    /// Fleet tracks held, for the service-wide gauge.
+    held: std::sync::atomic::AtomicI64,
+    /// Changed since it was last written to the store.
+    dirty: AtomicBool,
+}
+
+/// Every tenant's fleet.
+pub struct FleetHub {
+    settings: FleetSettings,
+    metrics: Arc<Metrics>,
+    buffer: usize,
+    started_ms: u64,
+    tenants: Mutex<HashMap<Arc<str>, Arc<TenantFleet>>>,
+    pub bus: Option<super::nats::NatsPublisher>,
+}
+
+pub fn unix_seconds() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// Checks a frame's timestamp (seconds, Unix time on the robot's clock).
+pub fn validate_timestamp(timestamp: Option<f64>) -> Result<()> {
+    match timestamp {
+        Some(t) if !(t.is_finite() && t.abs() <= crate::fleet::MAX_TIME) => Err(Error::invalid(
+            "frame.timestamp",
+            format!("must be a finite number of seconds within ±{}, got {t}", crate::fleet::MAX_TIME),
+        )),
+        _ => Ok(()),
+    }
+}
+
+impl FleetHub {
+    pub fn new(settings: FleetSettings, metrics: Arc<Metrics>, buffer: usize) -> Self {
+        Self {
+            settings,
+            metrics,
+            buffer,
+            started_ms: super::events::unix_ms(std::time::SystemTime::now()),
+            tenants: Mutex::new(HashMap::new()),
+            bus: None,
+        }
+    }
+
+    pub fn settings(&self) -> &FleetSettings {
+        &self.settings
+    }
+
+    fn tenant(&self, tenant: &str) -> Arc<TenantFleet> {
+        let mut tenants = self.tenants.lock().expect("fleet tenants");
+        if let Some(t) = tenants.get(tenant) {
+            return t.clone();
+        }
+        let fleet = Arc::new(TenantFleet {
+            fuser: Mutex::new(FleetFuser::new(self.settings.fuser.clone()).expect("validated at start")),
+            updates: broadcast::channel(self.buffer).0,
+            seq: AtomicU64::new(0),
+            held: std::sync::atomic::AtomicI64::new(0),
+            dirty: AtomicBool::new(false),
+        });
+        tenants.insert(Arc::from(tenant), fleet.clone());
+        fleet
+    }
+
+    fn existing(&self, tenant: &str) -> Option<Arc<TenantFleet>> {
+        self.tenants.lock().expect("fleet tenants").get(tenant).cloned()
+    }
+
+    /// Takes one session's step and sets each track's `fleet_id`.
+    pub fn ingest(
+        &self,
+        tenant: &str,
+        session_id: &str,
+        timestamp: Option<f64>,
+        camera: Option<(f64, f64)>,
+        step: &mut StepOutput,
+    ) {
+        let fleet = self.tenant(tenant);
+        let inputs: Vec<FleetInput> = step
+            .tracks
+            .iter()
+            .map(|t| FleetInput { track: t.id, observed: t.state == TrackState::Tracked, map: t.map })
+            .collect();
+        let arrival = unix_seconds();
+        let time = timestamp.unwrap_or(arrival);
+        let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: &inputs };
+        let (answer, update) = {
+            let mut fuser = fleet.fuser.lock().expect("fleet fuser");
+            let answer = match fuser.ingest(&frame) {
+                Ok(a) => a,
+                Err(e) => {
+                    // Every number was checked before the step; the tracks
+                    // keep no fleet ids rather than fail a stepped frame.
+                    tracing::warn!(session = %session_id, error = %e, "fleet fuser refused a frame");
+                    return;
+                }
+            };
+            let wanted = fleet.updates.receiver_count() > 0 || self.bus.is_some();
+            let changed = !answer.changed.is_empty() || !answer.removed.is_empty();
+            let update = (wanted && changed).then(|| {
+                let views: Vec<FleetTrackJson> = fuser
+                    .snapshot(time)
+                    .iter()
+                    .filter(|v| answer.changed.binary_search(&v.id).is_ok())
+                    .map(FleetTrackJson::from)
+                    .collect();
+                FleetUpdateJson { time, kind: "update".into(), tracks: views, removed: answer.removed.clone() }
+            });
+            self.count(&fleet, &fuser);
+            (answer, update)
+        };
+        if let Some(reason) = answer.refused {
+            self.metrics.fleet_rejected.with_label_values(&[reason.as_str()]).inc();
+        }
+        if answer.gated > 0 {
+            self.metrics.fleet_rejected.with_label_values(&[Rejection::Gate.as_str()]).inc_by(answer.gated as u64);
+        }
+        for (t, id) in step.tracks.iter_mut().zip(&answer.fleet_ids) {
+            t.fleet_id = *id;
+        }
+        fleet.dirty.store(true, Ordering::Release);
+        if let Some(body) = update {
+            self.publish(tenant, &fleet, body);
+        }
+    }
+
+    fn count(&self, fleet: &TenantFleet, fuser: &FleetFuser) {
+        let held = fuser.tracks().count() as i64;
+        self.metrics.fleet_tracks.add(held - fleet.held.swap(held, Ordering::Relaxed));
+    }
+
+    fn publish(&self, tenant: &str, fleet: &TenantFleet, body: FleetUpdateJson) {
+        let update = Arc::new(FleetUpdate {
+            tenant: Arc::from(tenant),
+            seq: fleet.seq.fetch_add(1, Ordering::Relaxed) + 1,
+            started_ms: self.started_ms,
+            body,
+            json: OnceLock::new(),
+        });
+        // An error only says nobody listens.
+        let _ = fleet.updates.send(update.clone());
+        if let Some(bus) = &self.bus {
+            bus.offer(super::nats::BusEvent::Fleet(update));
+        }
+    }
+
+    /// The fleet ids a replayed answer had (the tracker's replay has none).
+    pub fn fill_ids(&self, tenant: &str, session_id: &str, step: &mut StepOutput) {
+        let Some(fleet) = self.existing(tenant) else { return };
+        let fuser = fleet.fuser.lock().expect("fleet fuser");
+        for t in &mut step.tracks {
+            t.fleet_id = fuser.fleet_id_of(session_id, t.id).unwrap_or(0);
+        }
+    }
+
+    /// A session that closes, is evicted or is taken over stops feeding.
+    pub fn close_session(&self, tenant: &str, session_id: &str) {
+        let Some(fleet) = self.existing(tenant) else { return };
+        let changed = {
+            let mut fuser = fleet.fuser.lock().expect("fleet fuser");
+            let changed = fuser.close_session(session_id);
+            let time = fuser.watermark().unwrap_or_else(unix_seconds);
+            let views: Vec<FleetTrackJson> = fuser
+                .snapshot(time)
+                .iter()
+                .filter(|v| changed.contains(&v.id))
+                .map(FleetTrackJson::from)
+                .collect();
+            (!views.is_empty()).then_some(FleetUpdateJson { time, kind: "update".into(), tracks: views, removed: vec![] })
+        };
+        fleet.dirty.store(true, Ordering::Release);
+        if let Some(body) = changed {
+            self.publish(tenant, &fleet, body);
+        }
+    }
+
+    /// Every fleet track of `tenant` now (positions at the newest frame's
+    /// time, or now when nothing came yet).
+    pub fn snapshot(&self, tenant: &str) -> FleetUpdateJson {
+        let Some(fleet) = self.existing(tenant) else {
+            return FleetUpdateJson { time: unix_seconds(), kind: "snapshot".into(), tracks: vec![], removed: vec![] };
+        };
+        let fuser = fleet.fuser.lock().expect("fleet fuser");
+        Self::snapshot_of(&fuser)
+    }
+
+    fn snapshot_of(fuser: &FleetFuser) -> FleetUpdateJson {
+        let time = fuser.watermark().unwrap_or_else(unix_seconds);
+        let tracks = fuser.snapshot(time).iter().map(FleetTrackJson::from).collect();
+        FleetUpdateJson { time, kind: "snapshot".into(), tracks, removed: vec![] }
+    }
+
+    /// The snapshot and a receiver of every later update, taken together so
+    /// that nothing falls between them.
+    pub fn subscribe(&self, tenant: &str) -> (FleetUpdateJson, broadcast::Receiver<Arc<FleetUpdate>>) {
+        let fleet = self.tenant(tenant);
+        let fuser = fleet.fuser.lock().expect("fleet fuser");
+        let rx = fleet.updates.subscribe();
+        (Self::snapshot_of(&fuser), rx)
+    }
+
+    /// A session's refusals by reason (all four reasons, zero or not).
+    pub fn rejections(&self, tenant: &str, session_id: &str) -> BTreeMap<String, u64> {
+        let counts = match self.existing(tenant) {
+            Some(fleet) => fleet.fuser.lock().expect("fleet fuser").rejections(session_id),
+            None => Rejection::ALL.iter().map(|r| (*r, 0)).collect(),
+        };
+        counts.into_iter().map(|(r, n)| (r.as_str().to_owned(), n)).collect()
+    }
+
+    /// The tenants whose fleet changed since the last call, serialized for
+    /// the store.
+    pub fn take_dirty(&self) -> Vec<(String, String)> {
+        let tenants: Vec<(Arc<str>, Arc<TenantFleet>)> =
+            self.tenants.lock().expect("fleet tenants").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        tenants
+            .into_iter()
+            .filter(|(_, f)| f.dirty.swap(false, Ordering::AcqRel))
+            .map(|(tenant, f)| {
+                let json = serde_json::to_string(&*f.fuser.lock().expect("fleet fuser")).expect("fleets serialize");
+                (tenant.to_string(), json)
+            })
+            .collect()
+    }
+
+    /// A tenant's fleet read back from the store, with this service's
+    /// constants (a changed configuration applies from the restart on).
+    pub fn restore(&self, tenant: &str, json: &str) -> Result<()> {
+        let mut fuser: FleetFuser = serde_json::from_str(json)
+            .map_err(|e| Error::Internal(format!("stored fleet of tenant {tenant:?} is unreadable: {e}")))?;
+        fuser.set_config(self.settings.fuser.clone()).map_err(Error::from)?;
+        fuser.check_restored().map_err(Error::from)?;
+        let fleet = self.tenant(tenant);
+        self.count(&fleet, &fuser);
+        *fleet.fuser.lock().expect("fleet fuser") = fuser;
+        Ok(())
+    }
+}
