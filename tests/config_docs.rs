@@ -25,7 +25,17 @@ fn printed_defaults() -> BTreeMap<String, String> {
         match value {
             toml::Value::Table(section) => {
                 for (inner, value) in section {
-                    flat.insert(format!("{key}.{inner}"), render(&value));
+                    match value {
+                        // A sub-section (`[fleet.fuser]`) has a heading of its own.
+                        toml::Value::Table(sub) if !sub.is_empty() => {
+                            for (leaf, value) in sub {
+                                flat.insert(format!("{key}.{inner}.{leaf}"), render(&value));
+                            }
+                        }
+                        value => {
+                            flat.insert(format!("{key}.{inner}"), render(&value));
+                        }
+                    }
                 }
             }
             value => {

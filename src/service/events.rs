@@ -270,6 +270,12 @@ impl EventHub {
         Ok((place, events.subscribe(self.settings.buffer)))
     }
 
+    /// A place for a subscriber to the caller's tenant's fleet (under the
+    /// same caps as every stream).
+    pub fn subscribe_fleet(self: &Arc<Self>, caller: &Caller) -> Result<Subscription> {
+        self.admit(caller, false)
+    }
+
     /// A subscriber to a tenant's session changes, and its frames if asked.
     pub fn subscribe_tenant(
         self: &Arc<Self>,
@@ -438,6 +444,51 @@ pub mod sse {
             };
             Some((Ok(out), s))
         })
+    }
+
+    /// A tenant's fleet: a `snapshot` of every fleet track, then an `update`
+    /// for each frame that changed some; a subscriber that falls behind
+    /// gets `skipped` and a new `snapshot`.
+    pub fn fleet_stream(
+        place: Subscription,
+        fleet: Arc<crate::service::fleet::FleetHub>,
+        tenant: String,
+        snapshot: crate::service::fleet::FleetUpdateJson,
+        rx: broadcast::Receiver<Arc<crate::service::fleet::FleetUpdate>>,
+    ) -> impl Stream<Item = std::result::Result<Bytes, Infallible>> {
+        let record = |kind: &str, json: &str| Bytes::from(format!("event: {kind}\ndata: {json}\n\n"));
+        let first = record("snapshot", &serde_json::to_string(&snapshot).expect("fleet snapshots serialize"));
+        let ticks = keepalive(&place.hub);
+        futures_util::stream::unfold(
+            (place, rx, ticks, Some(first), false),
+            move |(place, mut rx, mut ticks, first, done)| {
+                let fleet = fleet.clone();
+                let tenant = tenant.clone();
+                async move {
+                    if done {
+                        return None;
+                    }
+                    if let Some(first) = first {
+                        return Some((Ok(first), (place, rx, ticks, None, false)));
+                    }
+                    let hub = place.hub.clone();
+                    let (out, done) = match next(&mut rx, &place, &mut ticks).await {
+                        Next::Stop => return None,
+                        Next::Revoked => (revoked_record(), true),
+                        Next::Quiet => (Bytes::from_static(KEEP_ALIVE), false),
+                        Next::Event(Ok(u)) => (record("update", u.json()), false),
+                        Next::Event(Err(RecvError::Lagged(n))) => {
+                            let mut out = skipped_record(&hub, n).to_vec();
+                            let snapshot = serde_json::to_string(&fleet.snapshot(&tenant)).expect("serializes");
+                            out.extend_from_slice(&record("snapshot", &snapshot));
+                            (Bytes::from(out), false)
+                        }
+                        Next::Event(Err(RecvError::Closed)) => return None,
+                    };
+                    Some((Ok(out), (place, rx, ticks, None, done)))
+                }
+            },
+        )
     }
 
     /// A tenant's session changes, and its frames when asked.

@@ -10,7 +10,7 @@
 
 use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput, FleetView, Rejection};
 use crate::service::metrics::Metrics;
-use crate::tracker::{StepOutput, TrackState};
+use crate::tracker::StepOutput;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -207,7 +207,7 @@ impl FleetHub {
         let inputs: Vec<FleetInput> = step
             .tracks
             .iter()
-            .map(|t| FleetInput { track: t.id, observed: t.state == TrackState::Tracked, map: t.map })
+            .map(FleetInput::of)
             .collect();
         let arrival = unix_seconds();
         let time = timestamp.unwrap_or(arrival);
@@ -351,6 +351,12 @@ impl FleetHub {
             .collect()
     }
 
+    fn mark_dirty(&self, tenant: &str) {
+        if let Some(f) = self.existing(tenant) {
+            f.dirty.store(true, Ordering::Release);
+        }
+    }
+
     /// A tenant's fleet read back from the store, with this service's
     /// constants (a changed configuration applies from the restart on).
     pub fn restore(&self, tenant: &str, json: &str) -> Result<()> {
@@ -362,5 +368,27 @@ impl FleetHub {
         self.count(&fleet, &fuser);
         *fleet.fuser.lock().expect("fleet fuser") = fuser;
         Ok(())
+    }
+}
+
+/// Writes every fleet that changed since the last write.
+pub async fn save_dirty(fleet: &FleetHub, store: &crate::store::Store) {
+    for (tenant, state) in fleet.take_dirty() {
+        if let Err(e) = store.save_fleet(&tenant, &state).await {
+            // Kept dirty, so the next round writes it again.
+            fleet.mark_dirty(&tenant);
+            tracing::warn!(tenant = %tenant, error = %e, "fleet not saved; retrying");
+        }
+    }
+}
+
+/// Writes changed fleets every `fleet.persist_interval_secs`.
+pub async fn persist_loop(fleet: Arc<FleetHub>, store: Arc<crate::store::Store>) {
+    let every = std::time::Duration::from_secs_f64(fleet.settings.persist_interval_secs);
+    let mut ticks = tokio::time::interval(every);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        ticks.tick().await;
+        save_dirty(&fleet, &store).await;
     }
 }

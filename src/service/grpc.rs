@@ -60,10 +60,81 @@ impl GrpcService {
 }
 
 type TrackStream = Pin<Box<dyn Stream<Item = Result<pb::TrackResponse, Status>> + Send>>;
+type FleetStream = Pin<Box<dyn Stream<Item = Result<pb::FleetUpdate, Status>> + Send>>;
+
+fn fleet_to_proto(u: &super::fleet::FleetUpdateJson, skipped: u64) -> pb::FleetUpdate {
+    pb::FleetUpdate {
+        kind: u.kind.clone(),
+        time: u.time,
+        tracks: u
+            .tracks
+            .iter()
+            .map(|t| pb::FleetTrack {
+                fleet_id: t.fleet_id,
+                map: Some(pb::MapMotion { x: t.x, y: t.y, vx: t.vx, vy: t.vy }),
+                cov_xx: t.covariance[0],
+                cov_xy: t.covariance[1],
+                cov_yy: t.covariance[2],
+                active: t.active,
+                last_seen: t.last_seen,
+                feeds: t
+                    .feeds
+                    .iter()
+                    .map(|f| pb::FleetFeed { session_id: f.session_id.clone(), track_id: f.track_id })
+                    .collect(),
+            })
+            .collect(),
+        removed: u.removed.clone(),
+        skipped,
+    }
+}
 
 #[tonic::async_trait]
 impl TrackingService for GrpcService {
     type TrackStream = TrackStream;
+    type WatchFleetStream = FleetStream;
+
+    async fn watch_fleet(&self, request: Request<pb::WatchFleetRequest>) -> Result<Response<FleetStream>, Status> {
+        use tokio::sync::broadcast::error::RecvError;
+        let caller = caller(&request)?;
+        let fleet = self.manager.fleet_or_refuse()?.clone();
+        let place = self.manager.events().subscribe_fleet(&caller)?;
+        let tenant = caller.tenant.to_string();
+        let (snapshot, mut rx) = fleet.subscribe(&tenant);
+        let (tx, out) = mpsc::channel(16);
+        let events = self.manager.events().clone();
+        let drain_expired = self.drain_expired.clone();
+        self.streams.spawn(async move {
+            let _place = place;
+            let shutdown = events.shutdown.clone();
+            if tx.send(Ok(fleet_to_proto(&snapshot, 0))).await.is_err() {
+                return;
+            }
+            loop {
+                let message = tokio::select! {
+                    _ = shutdown.cancelled() => return,
+                    _ = drain_expired.cancelled() => return,
+                    _ = caller.identity.revoked() => {
+                        Err(Status::unauthenticated("the credential of this stream was revoked"))
+                    }
+                    _ = tx.closed() => return,
+                    update = rx.recv() => match update {
+                        Ok(u) => Ok(fleet_to_proto(&u.body, 0)),
+                        Err(RecvError::Lagged(n)) => {
+                            events.skipped(n);
+                            Ok(fleet_to_proto(&fleet.snapshot(&tenant), n))
+                        }
+                        Err(RecvError::Closed) => return,
+                    },
+                };
+                let end = message.is_err();
+                if tx.send(message).await.is_err() || end {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out))))
+    }
 
     async fn track(&self, request: Request<Streaming<pb::TrackRequest>>) -> Result<Response<TrackStream>, Status> {
         let caller = caller(&request)?;

@@ -8,6 +8,7 @@ use super::auth::Caller;
 use super::layers::{Door, RequestLayer};
 use super::sessions::{DetectorState, SessionManager};
 use super::wire::errors::{ApiError, ErrorBody};
+use super::fleet::FleetUpdateJson;
 use super::wire::json::{self, CreateSessionJson, FrameJson, ReadyJson, SessionJson, TrackResponseJson, TracksJson};
 use crate::Error;
 use crate::detector::{ImageFormat, ImageInput};
@@ -116,6 +117,8 @@ pub fn router(state: HttpState) -> axum::Router {
         .routes(routes!(get_tracks))
         .routes(routes!(session_events))
         .routes(routes!(tenant_events))
+        .routes(routes!(fleet_tracks))
+        .routes(routes!(fleet_events))
         .routes(routes!(get_image))
         .with_state(state)
         .split_for_parts();
@@ -540,6 +543,35 @@ async fn tenant_events(
 ) -> Result<Response, ApiError> {
     let (place, receivers) = state.manager.events().subscribe_tenant(&caller, q.frames)?;
     Ok(sse_response(super::events::sse::tenant_stream(place, receivers)))
+}
+
+/// The caller's tenant's fleet tracks now: every robot's tracks of one
+/// person as one `fleet_id` (docs/method.md §13), active and lost.
+#[utoipa::path(get, path = "/v1/fleet/tracks",
+    responses((status = 200, description = "the tenant's fleet tracks", body = FleetUpdateJson),
+        (status = 409, description = "fleet fusion is off ([fleet] enabled = false)", body = ErrorBody)))]
+async fn fleet_tracks(
+    State(state): State<HttpState>,
+    Extension(caller): Extension<Caller>,
+) -> Result<Json<FleetUpdateJson>, ApiError> {
+    let fleet = state.manager.fleet_or_refuse()?;
+    Ok(Json(fleet.snapshot(&caller.tenant)))
+}
+
+/// The caller's tenant's fleet as server-sent events: `snapshot` (every
+/// fleet track) first, then `update` (the fleet tracks a frame changed, and
+/// the ids gone); `skipped` and a new `snapshot` for a subscriber that fell
+/// `events.buffer` updates behind.
+#[utoipa::path(get, path = "/v1/fleet/events",
+    responses((status = 200, description = "an event stream (text/event-stream) of fleet updates", content_type = "text/event-stream", body = String),
+        (status = 409, description = "fleet fusion is off ([fleet] enabled = false)", body = ErrorBody),
+        (status = 429, description = "events.max_subscribers reached", body = ErrorBody)))]
+async fn fleet_events(State(state): State<HttpState>, Extension(caller): Extension<Caller>) -> Result<Response, ApiError> {
+    let fleet = state.manager.fleet_or_refuse()?.clone();
+    let place = state.manager.events().subscribe_fleet(&caller)?;
+    let (snapshot, rx) = fleet.subscribe(&caller.tenant);
+    let tenant = caller.tenant.to_string();
+    Ok(sse_response(super::events::sse::fleet_stream(place, fleet, tenant, snapshot, rx)))
 }
 
 /// The latest image of a session fed images while someone watches it (an

@@ -60,6 +60,28 @@ async fn bind(addr: &str, what: &str) -> Result<TcpListener> {
     TcpListener::bind(addr).await.map_err(|e| Error::Unavailable(format!("cannot listen for {what} on {addr}: {e}")))
 }
 
+/// The fleet hub, with every tenant's stored fleet read back and the bus
+/// the event hub has.
+async fn start_fleet(
+    config: &ServiceConfig,
+    metrics: &Arc<Metrics>,
+    hub: &events::EventHub,
+    store: Option<&Arc<crate::store::Store>>,
+) -> Result<fleet::FleetHub> {
+    let mut fleet = fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer);
+    fleet.bus = hub.bus.clone();
+    if let Some(store) = store {
+        for (tenant, state) in store.load_fleets().await? {
+            // A fleet that does not read back starts empty: sessions and
+            // their tracks are unharmed, only the fleet ids begin again.
+            if let Err(e) = fleet.restore(&tenant, &state) {
+                tracing::warn!(tenant = %tenant, error = %e, "stored fleet not restored; it starts empty");
+            }
+        }
+    }
+    Ok(fleet)
+}
+
 /// Binds both listeners and starts serving.
 pub async fn start(config: ServiceConfig) -> Result<Server> {
     config.validate()?;
@@ -81,11 +103,19 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         hub.bus = Some(bus);
         store_tasks.push(task);
     }
+    let fleet = match config.fleet.enabled {
+        true => Some(Arc::new(start_fleet(&config, &metrics, &hub, store.as_ref()).await?)),
+        false => None,
+    };
+    if let (Some(fleet), Some(store)) = (&fleet, &store) {
+        store_tasks.push(tokio::spawn(fleet::persist_loop(fleet.clone(), store.clone())));
+    }
     let hub = Arc::new(hub);
     let manager = Arc::new(
         SessionManager::with_store(config.clone(), metrics.clone(), store)
             .with_detector(detector)
-            .with_events(hub.clone()),
+            .with_events(hub.clone())
+            .with_fleet(fleet),
     );
     let drain_expired = CancellationToken::new();
     let stop_listeners = CancellationToken::new();
@@ -248,6 +278,9 @@ impl Server {
             // Every session's state is written and its lease given up, so
             // that another replica (or this one, restarted) resumes at once.
             self.manager.checkpoint_all();
+            if let Some(fleet) = self.manager.fleet() {
+                fleet::save_dirty(fleet, store).await;
+            }
             store.flush_and_stop(Duration::from_secs(5)).await;
         }
         if let Some(bus) = &self.manager.events().bus {

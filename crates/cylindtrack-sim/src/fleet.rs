@@ -90,9 +90,11 @@ pub struct FleetScenario {
     pub fps: Vec<f64>,
     /// Nobody farther than this is detected, metres.
     pub range_m: f64,
-    /// Chance that a person's next destination lies outside the hall
-    /// (beyond every robot's range), from where they come back.
+    /// Chance that a person's next destination lies outside the hall, out
+    /// of every robot's sight, from where they come back.
     pub away_probability: f64,
+    /// How far outside the hall such a destination is, metres.
+    pub away_margin: f64,
     /// Network delay of a frame, uniform in this range, seconds.
     pub latency: (f64, f64),
     /// The localiser's error: position (metres) and yaw (radians)
@@ -112,9 +114,9 @@ pub struct FleetScenario {
 pub const FLEET_SCENARIOS: [&str; 3] = ["warehouse", "corridor", "load"];
 
 impl FleetScenario {
-    /// `warehouse`: four robots patrolling a 30 x 20 m hall with two rows
+    /// `warehouse`: four robots patrolling a 24 x 16 m hall with two rows
     /// of shelves, 16 people walking between them and now and then out of
-    /// the hall and back. `corridor`: three robots along a 40 x 8 m
+    /// the hall (3 m beyond its walls, out of every robot's sight) and back. `corridor`: three robots along a 40 x 8 m
     /// corridor, people walking its length from one robot to the next.
     /// `load`: fifty robots and a thousand people in a 200 x 100 m hall (the
     /// serving cost, not accuracy).
@@ -123,15 +125,16 @@ impl FleetScenario {
             name: name.to_owned(),
             robots: 4,
             people: 16,
-            area: (30.0, 20.0),
+            area: (24.0, 16.0),
             shelves: vec![
-                Shelf { x0: 6.0, y0: 6.5, x1: 24.0, y1: 7.3 },
-                Shelf { x0: 6.0, y0: 12.7, x1: 24.0, y1: 13.5 },
+                Shelf { x0: 5.0, y0: 5.0, x1: 19.0, y1: 5.8 },
+                Shelf { x0: 5.0, y0: 10.2, x1: 19.0, y1: 11.0 },
             ],
             seconds: 60.0,
             fps: vec![10.0, 15.0, 30.0, 20.0],
-            range_m: 9.0,
+            range_m: 8.0,
             away_probability: 0.15,
+            away_margin: 3.0,
             latency: (0.01, 0.12),
             pose_noise: (0.1, 1f64.to_radians()),
             pose_noise_seconds: 1.0,
@@ -263,8 +266,7 @@ fn random_point(area: (f64, f64), shelves: &[Shelf], rng: &mut ChaCha8Rng) -> (f
 }
 
 /// A destination just outside the hall, beyond where the robots patrol.
-fn away_point(area: (f64, f64), rng: &mut ChaCha8Rng) -> (f64, f64) {
-    let margin = 12.0;
+fn away_point(area: (f64, f64), margin: f64, rng: &mut ChaCha8Rng) -> (f64, f64) {
     match rng.random_range(0..4u8) {
         0 => (-margin, rng.random_range(0.0..area.1)),
         1 => (area.0 + margin, rng.random_range(0.0..area.1)),
@@ -441,8 +443,43 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
     Ok(FleetRun { name: format!("{}-{seed}", s.name), scenario: s.clone(), seed, robots: runs, truth })
 }
 
+/// People keep about this far apart, metres: a walker steps aside from
+/// anyone nearer (people do not walk through each other).
+const PERSONAL_SPACE: f64 = 0.7;
+
 fn step_walkers(walkers: &mut [Walker], s: &FleetScenario, t: f64, rng: &mut ChaCha8Rng) {
-    for w in walkers {
+    // Who is near whom, by 1 m cells, so that a thousand people cost little.
+    let mut cells: std::collections::HashMap<(i64, i64), Vec<usize>> = std::collections::HashMap::new();
+    for (k, w) in walkers.iter().enumerate() {
+        cells.entry((w.x.floor() as i64, w.y.floor() as i64)).or_default().push(k);
+    }
+    let push: Vec<(f64, f64)> = walkers
+        .iter()
+        .enumerate()
+        .map(|(k, w)| {
+            let (cx, cy) = (w.x.floor() as i64, w.y.floor() as i64);
+            let mut push = (0.0, 0.0);
+            for gx in cx - 1..=cx + 1 {
+                for gy in cy - 1..=cy + 1 {
+                    for &j in cells.get(&(gx, gy)).map_or(&[][..], Vec::as_slice) {
+                        let (dx, dy) = (w.x - walkers[j].x, w.y - walkers[j].y);
+                        let d = dx.hypot(dy);
+                        if j != k && d < PERSONAL_SPACE {
+                            // Apart along the line between them (sideways by id when on top of each other).
+                            let (ux, uy) = if d > 1e-6 { (dx / d, dy / d) } else if k < j { (1.0, 0.0) } else { (-1.0, 0.0) };
+                            let strength = (PERSONAL_SPACE - d) / PERSONAL_SPACE;
+                            push.0 += ux * strength;
+                            push.1 += uy * strength;
+                        }
+                    }
+                }
+            }
+            push
+        })
+        .collect();
+    for (w, push) in walkers.iter_mut().zip(push) {
+        w.x += push.0 * 1.0 * TICK;
+        w.y += push.1 * 1.0 * TICK;
         if t < w.pause_until {
             continue;
         }
@@ -454,11 +491,11 @@ fn step_walkers(walkers: &mut [Walker], s: &FleetScenario, t: f64, rng: &mut Cha
             w.y = w.goal.1;
             let outside = w.x < 0.0 || w.y < 0.0 || w.x > s.area.0 || w.y > s.area.1;
             w.goal = if !outside && rng.random_bool(s.away_probability) {
-                away_point(s.area, rng)
+                away_point(s.area, s.away_margin, rng)
             } else {
                 random_point(s.area, &s.shelves, rng)
             };
-            w.pause_until = t + if outside { rng.random_range(1.0..6.0) } else { rng.random_range(0.0..2.0) };
+            w.pause_until = t + if outside { rng.random_range(0.5..3.0) } else { rng.random_range(0.0..2.0) };
         } else {
             w.x += dx / left * stride;
             w.y += dy / left * stride;

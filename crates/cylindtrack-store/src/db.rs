@@ -98,19 +98,21 @@ pub(super) fn frame_i64(frame: u64) -> Option<i64> {
 }
 
 fn migrator(backend: Backend) -> Migrator {
-    let sqls: [&'static str; 3] = match backend {
+    let sqls: [&'static str; 4] = match backend {
         Backend::Sqlite => [
             include_str!("../../../migrations/sqlite/0001_sessions_checkpoints_history.sql"),
             include_str!("../../../migrations/sqlite/0002_history_retention.sql"),
             include_str!("../../../migrations/sqlite/0003_session_frames.sql"),
+            include_str!("../../../migrations/sqlite/0004_fleet_state.sql"),
         ],
         Backend::Postgres => [
             include_str!("../../../migrations/postgres/0001_sessions_checkpoints_history.sql"),
             include_str!("../../../migrations/postgres/0002_history_retention.sql"),
             include_str!("../../../migrations/postgres/0003_session_frames.sql"),
+            include_str!("../../../migrations/postgres/0004_fleet_state.sql"),
         ],
     };
-    let names = ["sessions checkpoints history", "history retention", "session frames"];
+    let names = ["sessions checkpoints history", "history retention", "session frames", "fleet state"];
     Migrator::with_migrations(
         sqls.into_iter()
             .zip(names)

@@ -17,6 +17,7 @@ mod checkpoint;
 mod claims;
 pub mod config;
 mod db;
+mod fleet;
 pub mod error;
 pub mod history;
 mod lease;

@@ -164,6 +164,12 @@ impl TrackingService for EchoService {
     ) -> Result<Response<pb::TrackHistoryResponse>, Status> {
         Ok(Response::new(pb::TrackHistoryResponse::default()))
     }
+
+    type WatchFleetStream = Pin<Box<dyn Stream<Item = Result<pb::FleetUpdate, Status>> + Send>>;
+
+    async fn watch_fleet(&self, _: Request<pb::WatchFleetRequest>) -> Result<Response<Self::WatchFleetStream>, Status> {
+        Err(Status::failed_precondition("the echo server has no fleet"))
+    }
 }
 
 /// Serves the echo on `addr` (port 0 picks one) until the task is dropped.

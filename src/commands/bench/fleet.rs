@@ -12,7 +12,7 @@ use crate::eval::fleet::{FleetMetrics, FleetStep, GroundPoint, evaluate_fleet};
 use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput};
 use crate::map::{CameraInMap, Mounting};
 use crate::sim::fleet::{FleetRun, FleetScenario, PoseJump, simulate_fleet};
-use crate::tracker::{TrackState, Tracker, TrackerConfig};
+use crate::tracker::{Tracker, TrackerConfig};
 use crate::{Error, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -50,7 +50,7 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
                 tracks: step
                     .tracks
                     .iter()
-                    .map(|t| FleetInput { track: t.id, observed: t.state == TrackState::Tracked, map: t.map })
+                    .map(FleetInput::of)
                     .collect(),
             });
             previous = Some(camera);

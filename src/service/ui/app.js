@@ -126,7 +126,7 @@ function sse(path, onEvent, onState = () => {}) {
       if (!stopped) onState('connecting');
     } catch (e) {
       if (stopped || e.name === 'AbortError') return;
-      if (e instanceof HttpError && (e.status === 401 || e.status === 403)) retry = false;
+      if (e instanceof HttpError && [401, 403, 409].includes(e.status)) retry = false;
       onState('error', e);
     }
     if (!stopped && retry) timer = setTimeout(run, 1000);
@@ -628,6 +628,25 @@ function drawTopdown() {
 
 // ---------------------------------------------------------------- fleet map
 
+// The server's fleet tracks (one per person across every robot), from
+// /v1/fleet/events while the map is shown; empty when fleet fusion is off (409).
+const fleetTracks = new Map(); // fleet_id -> {x, y, vx, vy, active, feeds}
+let fleetStream = null;
+function startFleetStream(on) {
+  if (fleetStream) fleetStream.stop();
+  fleetStream = null;
+  fleetTracks.clear();
+  if (!on) return;
+  fleetStream = sse('/v1/fleet/events', (type, data) => {
+    let d;
+    try { d = JSON.parse(data); } catch { return; }
+    if (type === 'snapshot') fleetTracks.clear();
+    for (const t of d.tracks || []) fleetTracks.set(t.fleet_id, t);
+    for (const id of d.removed || []) fleetTracks.delete(id);
+    if (view === 'map') scheduleDraw();
+  });
+}
+
 let mapView = null; // {x0, x1, y0, y1} in metres, eased toward the fit
 function drawMap() {
   const canvas = $('#map');
@@ -641,6 +660,7 @@ function drawMap() {
     if (r.pose && isNum(r.pose.x) && isNum(r.pose.y)) add(r.pose.x, r.pose.y);
     for (const t of r.tracks) add(t.map.x, t.map.y);
   }
+  for (const f of fleetTracks.values()) if (f.active) add(f.x, f.y);
   if (x0 === Infinity) { x0 = -5; x1 = 5; y0 = -5; y1 = 5; }
   const margin = Math.max(2, 0.1 * Math.max(x1 - x0, y1 - y0));
   x0 -= margin; x1 += margin; y0 -= margin; y1 += margin;
@@ -675,23 +695,39 @@ function drawMap() {
     ctx.beginPath(); ctx.moveTo(0, sy(y) + 0.5); ctx.lineTo(w, sy(y) + 0.5); ctx.stroke();
     if (sy(y) < h - 30) ctx.fillText(`${+y.toFixed(2)} m`, 3, sy(y) + 2);
   }
+  // Each robot's tracks, coloured by their fleet id when they have one
+  // (every robot's view of one person alike), by the robot otherwise.
   let nTracks = 0;
   for (const [sid, r] of fleet) {
     for (const t of r.tracks) {
       const x = sx(t.map.x), y = sy(t.map.y);
       const lost = t.state && t.state !== 'tracked';
+      const color = (a) => (t.fleet_id ? idColor(t.fleet_id, a) : sessColor(sid, a));
       if (isNum(t.map.vx) && isNum(t.map.vy)) {
-        ctx.strokeStyle = sessColor(sid, 0.6);
+        ctx.strokeStyle = color(0.6);
         ctx.beginPath(); ctx.moveTo(x, y); ctx.lineTo(x + t.map.vx * k, y - t.map.vy * k); ctx.stroke();
       }
-      ctx.fillStyle = sessColor(sid, lost ? 0.45 : 1);
+      ctx.fillStyle = color(lost ? 0.45 : 1);
       ctx.beginPath(); ctx.arc(x, y, 4.5, 0, Math.PI * 2); ctx.fill();
-      ctx.strokeStyle = '#0b0e12';
+      ctx.strokeStyle = sessColor(sid);
       ctx.stroke();
       label(ctx, `#${t.id}`, x + 6, y - 3, sessColor(sid));
       nTracks++;
     }
   }
+  // The fused fleet tracks: a ring at each person's fused position, one
+  // sigma wide, with the fleet id.
+  for (const f of fleetTracks.values()) {
+    if (!f.active) continue;
+    const x = sx(f.x), y = sy(f.y);
+    const sigma = Math.sqrt(Math.max(0, (f.covariance[0] + f.covariance[2]) / 2));
+    ctx.strokeStyle = idColor(f.fleet_id, 0.9);
+    ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.arc(x, y, Math.max(7, sigma * k), 0, Math.PI * 2); ctx.stroke();
+    ctx.lineWidth = 1;
+    label(ctx, `fleet ${f.fleet_id}`, x + 9, y + 9, idColor(f.fleet_id));
+  }
+  $('#map-fleet-count').textContent = String([...fleetTracks.values()].filter((f) => f.active).length);
   const ul = $('#map-robots');
   const frag = document.createDocumentFragment();
   for (const [sid, r] of robots) {
@@ -736,6 +772,7 @@ function setView(v) {
   $('#show-session').classList.toggle('active', v === 'session');
   $('#show-map').classList.toggle('active', v === 'map');
   if ((v === 'map') !== tenantFrames) startTenantStream();
+  startFleetStream(v === 'map');
   scheduleDraw();
 }
 
@@ -749,6 +786,7 @@ keyInput.addEventListener('change', () => {
   if (apiKey) sessionStorage.setItem(KEY_STORE, apiKey); else sessionStorage.removeItem(KEY_STORE);
   showError('');
   startTenantStream();
+  startFleetStream(view === 'map');
   poll();
   if (sel) select(sel.id);
 });

@@ -123,9 +123,11 @@ pub struct FleetConfig {
     pub pose_sigma_yaw: f64,
     /// Error growth of a feed predicted away from its time, metres per second.
     pub velocity_sigma: f64,
-    /// Random-walk growth of a lost fleet track, metres per root second.
+    /// Growth of a lost fleet track's position error, metres per second of
+    /// being lost: a walker's unknown turns, not a random walk.
     pub walk_sigma: f64,
-    /// A lost or distant fleet track is never joined beyond this, metres.
+    /// A lost fleet track is never joined beyond this, metres (an active
+    /// one, whose gate is tight, is looked at within a quarter of it).
     pub reacquire_radius: f64,
     /// Fastest a robot moves, metres per second: faster is a pose jump.
     pub max_robot_speed: f64,
@@ -143,7 +145,7 @@ impl Default for FleetConfig {
             max_lateness: 0.2,
             max_clock_skew: 2.0,
             feed_live_seconds: 0.5,
-            lost_seconds: 10.0,
+            lost_seconds: 15.0,
             coast_seconds: 2.0,
             gate: 9.21,
             keep_gate: 13.82,
@@ -155,8 +157,8 @@ impl Default for FleetConfig {
             pose_sigma_m: 0.1,
             pose_sigma_yaw: 0.0175,
             velocity_sigma: 0.5,
-            walk_sigma: 0.7,
-            reacquire_radius: 4.0,
+            walk_sigma: 0.6,
+            reacquire_radius: 16.0,
             max_robot_speed: 2.0,
             jump_tolerance: 0.3,
             jump_hold_seconds: 1.0,
@@ -212,11 +214,13 @@ impl FleetConfig {
         Ok(())
     }
 
-    /// The covariance of a track at `(x, y)` seen from a camera at `camera`.
-    pub fn feed_covariance(&self, camera: (f64, f64), x: f64, y: f64) -> Cov2 {
+    /// The covariance of a track at `(x, y)` seen from a camera at
+    /// `camera`, matched in `hits` frames so far.
+    pub fn feed_covariance(&self, camera: (f64, f64), x: f64, y: f64, hits: u64) -> Cov2 {
         let (dx, dy) = (x - camera.0, y - camera.1);
         let range = dx.hypot(dy);
-        let along = self.range_sigma_base + self.range_sigma_relative * range;
+        let young = 1.0 + 2.0 / (hits.max(1) as f64).powi(2);
+        let along = (self.range_sigma_base + self.range_sigma_relative * range) * young;
         let across = range * self.bearing_sigma.hypot(self.pose_sigma_yaw);
         Cov2::oriented(dy.atan2(dx), along, across).plus(Cov2::isotropic(self.pose_sigma_m * self.pose_sigma_m))
     }
@@ -232,6 +236,21 @@ pub struct FleetInput {
     pub observed: bool,
     /// Map position and velocity (`None` without depth or pose).
     pub map: Option<crate::map::MapMotion>,
+    /// Frames the session track was matched in: a young track's depth is
+    /// barely filtered yet, so its feed is trusted less along the ray.
+    pub hits: u64,
+}
+
+impl FleetInput {
+    /// A session tracker's output track, as the fuser takes it.
+    pub fn of(t: &crate::tracker::TrackOutput) -> Self {
+        FleetInput {
+            track: t.id,
+            observed: t.state == crate::tracker::TrackState::Tracked,
+            map: t.map,
+            hits: t.hits,
+        }
+    }
 }
 
 /// One session frame for the fuser.
@@ -442,7 +461,7 @@ impl FleetTrack {
             y: e.y + e.vy * coast,
             vx: if dt > config.coast_seconds { 0.0 } else { e.vx },
             vy: if dt > config.coast_seconds { 0.0 } else { e.vy },
-            cov: e.cov.plus(Cov2::isotropic(config.walk_sigma * config.walk_sigma * dt)),
+            cov: e.cov.plus(Cov2::isotropic((config.walk_sigma * dt).powi(2))),
         }
     }
 
@@ -662,7 +681,7 @@ impl FleetFuser {
                 y: m.y,
                 vx: m.vx * clamp,
                 vy: m.vy * clamp,
-                cov: config.feed_covariance(cam, m.x, m.y),
+                cov: config.feed_covariance(cam, m.x, m.y, input.hits),
                 failures: 0,
             };
             match bindings.get(&input.track) {
@@ -833,6 +852,7 @@ impl FleetFuser {
         let unverified = self.sessions.get(frame.session).is_some_and(|s| s.unverified_at(time));
         let observed: BTreeSet<u64> = frame.tracks.iter().filter(|t| t.observed).map(|t| t.track).collect();
         let radius2 = config.reacquire_radius * config.reacquire_radius;
+        let near2 = radius2 / 16.0;
         let mut pairs = Vec::new();
         for track in self.tracks.values() {
             // One robot seeing two people sees two people.
@@ -846,17 +866,22 @@ impl FleetFuser {
                 continue;
             }
             let e = track.at(time, &config);
+            let reach2 = if track.is_active(time, &config) { near2 } else { radius2 };
             for (k, (feed, cut_from)) in unbound.iter().enumerate() {
                 if *cut_from == Some(track.id) {
                     continue;
                 }
                 let (dx, dy) = (feed.x - e.x, feed.y - e.y);
-                if dx * dx + dy * dy > radius2 {
+                if dx * dx + dy * dy > reach2 {
                     continue;
                 }
-                let d2 = e.cov.plus(feed.cov).mahalanobis(dx, dy);
+                let s = e.cov.plus(feed.cov);
+                let d2 = s.mahalanobis(dx, dy);
                 if d2 <= config.gate {
-                    pairs.push((d2, track.id, k));
+                    // Ranked by the negative log-likelihood, not the
+                    // distance alone: a long-lost track's wide covariance
+                    // would otherwise make it the nearest to everyone.
+                    pairs.push((d2 + s.determinant().max(1e-12).ln(), track.id, k));
                 }
             }
         }
@@ -897,7 +922,7 @@ impl FleetFuser {
     /// `merge_after` checks in a row; answers the tracks that took others.
     fn merge_pass(&mut self, touched: &[u64], time: f64, removed: &mut Vec<u64>) -> Vec<u64> {
         let config = self.config.clone();
-        let radius2 = config.reacquire_radius * config.reacquire_radius;
+        let radius2 = config.reacquire_radius * config.reacquire_radius / 16.0;
         let mut merged_into = Vec::new();
         for &id in touched {
             let Some(track) = self.tracks.get(&id) else { continue };
@@ -932,8 +957,24 @@ impl FleetFuser {
                     best = Some((d2, other.id));
                 }
             }
+            // The survivor is the id the person has carried longest now:
+            // the one whose earliest live feed joined first (the older id
+            // on a tie), so a merge changes as little identity as it can.
             let (younger, older) = match best {
-                Some((_, other)) => (id.max(other), id.min(other)),
+                Some((_, other)) => {
+                    let since = |id: u64| {
+                        let t = &self.tracks[&id];
+                        let earliest = t
+                            .feeds
+                            .iter()
+                            .filter(|f| f.live_at(time, &config))
+                            .map(|f| f.joined)
+                            .fold(f64::INFINITY, f64::min);
+                        (earliest, id)
+                    };
+                    let (a, b) = (since(id), since(other));
+                    if a.0 < b.0 || (a.0 == b.0 && a.1 < b.1) { (other, id) } else { (id, other) }
+                }
                 None => {
                     if let Some(t) = self.tracks.get_mut(&id) {
                         t.merge_streak = None;

@@ -5,15 +5,15 @@ use super::*;
 use crate::map::MapMotion;
 
 fn seen(track: u64, x: f64, y: f64) -> FleetInput {
-    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx: 0.0, vy: 0.0 }) }
+    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx: 0.0, vy: 0.0 }), hits: 10 }
 }
 
 fn walking(track: u64, x: f64, y: f64, vx: f64, vy: f64) -> FleetInput {
-    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx, vy }) }
+    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx, vy }), hits: 10 }
 }
 
 fn lost(track: u64) -> FleetInput {
-    FleetInput { track, observed: false, map: None }
+    FleetInput { track, observed: false, map: None, hits: 10 }
 }
 
 /// A deterministic wobble of a few centimetres, different per robot.
@@ -264,15 +264,15 @@ fn constants_outside_their_ranges_are_named() {
 fn covariances_follow_range_and_bearing() {
     let c = FleetConfig::default();
     // Straight ahead along +x at 5 m: the range error is along x.
-    let cov = c.feed_covariance((0.0, 0.0), 5.0, 0.0);
+    let cov = c.feed_covariance((0.0, 0.0), 5.0, 0.0, 1_000_000);
     let along = c.range_sigma_base + c.range_sigma_relative * 5.0;
-    assert!((cov.xx - (along * along + c.pose_sigma_m.powi(2))).abs() < 1e-12);
+    assert!((cov.xx - (along * along + c.pose_sigma_m.powi(2))).abs() < 1e-9);
     assert!(cov.xy.abs() < 1e-12 && cov.yy < cov.xx);
     // One sigma along the range direction is a squared distance of ~1.
     let d2 = cov.mahalanobis(cov.xx.sqrt(), 0.0);
     assert!((d2 - 1.0).abs() < 1e-9, "{d2}");
     // Rotating the scene rotates the covariance.
-    let turned = c.feed_covariance((0.0, 0.0), 0.0, 5.0);
+    let turned = c.feed_covariance((0.0, 0.0), 0.0, 5.0, 1_000_000);
     assert!((turned.yy - cov.xx).abs() < 1e-12 && (turned.xx - cov.yy).abs() < 1e-12);
 }
 
