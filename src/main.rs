@@ -203,6 +203,10 @@ enum BenchCommand {
         /// Also write the table here (Markdown) and its rows as JSON beside it.
         #[arg(long)]
         markdown: Option<PathBuf>,
+        /// A top-down PNG of the first scene: fleet tracks by fleet id, with
+        /// fusion and without.
+        #[arg(long)]
+        figure: Option<PathBuf>,
     },
     /// Event subscribers on one 30 fps session against streaming sessions'
     /// throughput and p99, rounds with and without, in one run.
@@ -596,9 +600,9 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
             }
         }
-        Command::Bench { command: BenchCommand::Fleet { scenarios, seeds, preset, seconds, markdown } } => {
+        Command::Bench { command: BenchCommand::Fleet { scenarios, seeds, preset, seconds, markdown, figure } } => {
             use cylindtrack::commands::bench::fleet;
-            let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds };
+            let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds, figure };
             let rows = fleet::run(&args)?;
             let table = fleet::markdown(&args, &rows);
             print!("{table}");

@@ -41,6 +41,7 @@ fn config(dir: &std::path::Path) -> ServiceConfig {
     c.fleet.enabled = true;
     c.fleet.persist_interval_secs = 0.05;
     c.auth.keys = vec![key("a", "tenant-a"), key("b", "tenant-b")];
+    c.auth.metrics = cylindtrack::service::auth::Exposure::Authenticated;
     c
 }
 
@@ -105,7 +106,8 @@ async fn run(server: &Server, who: &str, t0: f64, from: u64, to: u64) -> (Value,
 /// The fleet id of the track of an answer placed nearest `person`.
 fn fleet_id_near(answer: &Value, person: (f64, f64)) -> u64 {
     let tracks = answer["tracks"].as_array().unwrap();
-    let distance = |t: &Value| (t["map"]["x"].as_f64().unwrap() - person.0).hypot(t["map"]["y"].as_f64().unwrap() - person.1);
+    let distance =
+        |t: &Value| (t["map"]["x"].as_f64().unwrap() - person.0).hypot(t["map"]["y"].as_f64().unwrap() - person.1);
     let nearest = tracks.iter().min_by(|p, q| distance(p).total_cmp(&distance(q))).unwrap();
     assert!(distance(nearest) < 0.3, "{nearest}");
     nearest["fleet_id"].as_u64().unwrap()
@@ -134,7 +136,8 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
     let mut watch = client.watch_fleet(watch).await.unwrap().into_inner();
     let first = watch.message().await.unwrap().unwrap();
     assert_eq!((first.kind.as_str(), first.tracks.len()), ("snapshot", 0));
-    let mut sse = SseClient::connect(server.http_addr, "/v1/fleet/events", &["authorization: Bearer key-a"], false).await;
+    let mut sse =
+        SseClient::connect(server.http_addr, "/v1/fleet/events", &["authorization: Bearer key-a"], false).await;
     assert_eq!(sse.status, 200);
     assert_eq!(sse.next_within(5).await.unwrap().event, "snapshot");
 
@@ -159,7 +162,8 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
     // The watchers saw the same ids.
     let mut seen = std::collections::BTreeSet::new();
     while seen.len() < 2 {
-        let u = tokio::time::timeout(std::time::Duration::from_secs(5), watch.message()).await.unwrap().unwrap().unwrap();
+        let u =
+            tokio::time::timeout(std::time::Duration::from_secs(5), watch.message()).await.unwrap().unwrap().unwrap();
         assert_eq!(u.kind, "update");
         seen.extend(u.tracks.iter().map(|t| t.fleet_id));
     }
@@ -169,7 +173,8 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
     assert!(update.json()["tracks"][0]["fleet_id"].as_u64().unwrap() > 0);
 
     // History keeps the fleet ids; the session info the refusals (none).
-    let (status, history) = call(&server, "a", "GET", "/v1/sessions/robot-b/tracks?from_frame=20&to_frame=20", "").await;
+    let (status, history) =
+        call(&server, "a", "GET", "/v1/sessions/robot-b/tracks?from_frame=20&to_frame=20", "").await;
     assert_eq!(status, 200, "{history}");
     assert_eq!(history["frames"][0]["tracks"][0]["fleet_id"].as_u64(), Some(p1_a));
     let (_, info) = call(&server, "a", "GET", "/v1/sessions/robot-b", "").await;
@@ -186,7 +191,8 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
     let server = service::start(config(dir.path())).await.unwrap();
     let (status, fleet) = call(&server, "a", "GET", "/v1/fleet/tracks", "").await;
     assert_eq!(status, 200);
-    let mut ids: Vec<u64> = fleet["tracks"].as_array().unwrap().iter().map(|t| t["fleet_id"].as_u64().unwrap()).collect();
+    let mut ids: Vec<u64> =
+        fleet["tracks"].as_array().unwrap().iter().map(|t| t["fleet_id"].as_u64().unwrap()).collect();
     ids.sort_unstable();
     let mut want = vec![p1_a, p2];
     want.sort_unstable();
@@ -196,9 +202,10 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
 
     // A closed session stops feeding: person 1 is fed by robot a alone.
     let (status, _) = call(&server, "a", "DELETE", "/v1/sessions/robot-b", "").await;
-    assert_eq!(status, 200);
+    assert_eq!(status, 204);
     let (_, fleet) = call(&server, "a", "GET", "/v1/fleet/tracks", "").await;
-    let one = fleet["tracks"].as_array().unwrap().iter().find(|t| t["fleet_id"].as_u64() == Some(p1_a)).unwrap().clone();
+    let one =
+        fleet["tracks"].as_array().unwrap().iter().find(|t| t["fleet_id"].as_u64() == Some(p1_a)).unwrap().clone();
     let feeds = one["feeds"].as_array().unwrap();
     assert_eq!(feeds.len(), 1, "{one}");
     assert_eq!(feeds[0]["session_id"], json!("robot-a"));
@@ -225,7 +232,9 @@ async fn tenants_never_share_a_fleet_and_a_late_frame_is_counted_and_still_answe
         let tracks = fleet["tracks"].as_array().unwrap();
         assert_eq!(tracks.len(), 2, "tenant {who} sees its own two people only: {fleet}");
         for t in tracks {
-            assert!(t["feeds"].as_array().unwrap().iter().all(|f| f["session_id"].as_str().unwrap().starts_with("robot-")));
+            assert!(
+                t["feeds"].as_array().unwrap().iter().all(|f| f["session_id"].as_str().unwrap().starts_with("robot-"))
+            );
         }
     }
 
@@ -262,7 +271,9 @@ async fn the_fleet_doors_say_when_fusion_is_off() {
     let server = service::start(c).await.unwrap();
     let (status, v) = call(&server, "a", "GET", "/v1/fleet/tracks", "").await;
     assert_eq!(status, 409, "{v}");
-    assert!(v["message"].as_str().unwrap().contains("fleet.enabled") || v["message"].as_str().unwrap().contains("[fleet]"));
+    assert!(
+        v["message"].as_str().unwrap().contains("fleet.enabled") || v["message"].as_str().unwrap().contains("[fleet]")
+    );
     let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();
     let mut watch = tonic::Request::new(pb::WatchFleetRequest {});
     watch.metadata_mut().insert("authorization", "Bearer key-a".parse().unwrap());
@@ -270,7 +281,9 @@ async fn the_fleet_doors_say_when_fusion_is_off() {
     assert_eq!(status.code(), tonic::Code::FailedPrecondition, "{status:?}");
     // Frames are tracked as before, with no fleet ids.
     open(&server, "a", "robot-a").await;
-    let (_, answer) = call(&server, "a", "POST", "/v1/sessions/robot-a/frames", &frame_body(1, now(), ROBOT_A, &[PERSON_1], 0.0)).await;
+    let (_, answer) =
+        call(&server, "a", "POST", "/v1/sessions/robot-a/frames", &frame_body(1, now(), ROBOT_A, &[PERSON_1], 0.0))
+            .await;
     assert!(fleet_ids(&answer).iter().all(|(_, f)| *f == 0), "{answer}");
     server.shutdown().await.unwrap();
 }

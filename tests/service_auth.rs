@@ -83,6 +83,8 @@ fn config(dir: &Path) -> ServiceConfig {
     c.store.url = format!("sqlite://{}", dir.join("store.db").display());
     c.store.checkpoint_every = 4;
     c.auth.keys_file = Some(dir.join("keys.toml"));
+    // On, so that the fleet routes answer rather than refuse.
+    c.fleet.enabled = true;
     c
 }
 
@@ -178,6 +180,8 @@ fn table() -> Vec<(&'static str, [&'static str; 8])> {
         ("grpc ListSessions", row(UNAUTH, ["OK"; 4])),
         ("grpc GetTrackHistory", row(UNAUTH, ["NOT_FOUND", "OK", "OK", "OK"])),
         ("grpc TrackFrame", row(UNAUTH, ["NOT_FOUND", "PERMISSION_DENIED", "OK", "OK"])),
+        // Each tenant's own fleet: the other tenant's writer reads its own.
+        ("grpc WatchFleet", row(UNAUTH, ["OK"; 4])),
         ("http GET /healthz", ["200"; 8]),
         ("http GET /readyz", ["200"; 8]),
         ("http GET /openapi.json", ["200"; 8]),
@@ -188,6 +192,8 @@ fn table() -> Vec<(&'static str, [&'static str; 8])> {
         ("http GET /v1/sessions/{id}/tracks", row(H401, ["404", "200", "200", "200"])),
         ("http GET /v1/sessions/{id}/events", row(H401, ["404", "200", "200", "200"])),
         ("http GET /v1/events", row(H401, ["200"; 4])),
+        ("http GET /v1/fleet/tracks", row(H401, ["200"; 4])),
+        ("http GET /v1/fleet/events", row(H401, ["200"; 4])),
         // No image is kept for a session fed detections: found, and empty.
         ("http GET /v1/sessions/{id}/image", row(H401, ["404"; 4])),
         ("http POST /v1/sessions/{id}/frames", row(H401, ["404", "403", "200", "200"])),
@@ -244,6 +250,10 @@ async fn call(server: &Server, c: &mut TrackingServiceClient<Channel>, route: &s
             let r = pb::TrackFrameRequest { session_id: "cam".into(), frame: Some(frame_msg(next)) };
             code(c.track_frame(request(r, cred)).await)
         }
+        "grpc WatchFleet" => match c.watch_fleet(request(pb::WatchFleetRequest {}, cred)).await {
+            Ok(s) => code(s.into_inner().message().await),
+            Err(s) => code::<()>(Err(s)),
+        },
         "grpc CreateSession" => {
             code(c.create_session(request(pb::CreateSessionRequest { open: Some(open_msg("cam")) }, cred)).await)
         }
@@ -260,6 +270,8 @@ async fn call(server: &Server, c: &mut TrackingServiceClient<Channel>, route: &s
         "http GET /v1/sessions/{id}/tracks" => status(http(h, "GET", "/v1/sessions/cam/tracks", cred, "").await),
         "http GET /v1/sessions/{id}/events" => stream_status(h, "/v1/sessions/cam/events", cred).await,
         "http GET /v1/events" => stream_status(h, "/v1/events", cred).await,
+        "http GET /v1/fleet/tracks" => status(http(h, "GET", "/v1/fleet/tracks", cred, "").await),
+        "http GET /v1/fleet/events" => stream_status(h, "/v1/fleet/events", cred).await,
         "http GET /v1/sessions/{id}/image" => status(http(h, "GET", "/v1/sessions/cam/image", cred, "").await),
         "http POST /v1/sessions/{id}/frames" => {
             let body = format!(r#"{{"frame_index":{next},"detections":[]}}"#);

@@ -49,7 +49,8 @@ async fn open(dir: &std::path::Path, tune: impl FnOnce(&mut StoreSettings)) -> (
 /// A history row's size (`store::history`: a version byte, then per track
 /// an id, a state and fifteen single-precision values).
 fn row_bytes(tracks: usize) -> usize {
-    1 + tracks * (8 + 1 + 15 * 4)
+    // id, state, 15 single-precision numbers, the fleet id (format 3).
+    1 + tracks * (8 + 1 + 15 * 4 + 8)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -435,8 +435,13 @@ async fn idle_memory(
             let (session, _) = manager.open(SessionKey::new("default", &format!("robot-{i}/cam-0"))?, spec.clone())?;
             let (manager, caller, image) = (manager.clone(), caller.clone(), image.clone());
             tasks.push(tokio::spawn(async move {
-                let frame =
-                    FrameInput { frame_index: 1, ego_yaw: None, pose: None, timestamp: None, payload: FramePayload::Image(image) };
+                let frame = FrameInput {
+                    frame_index: 1,
+                    ego_yaw: None,
+                    pose: None,
+                    timestamp: None,
+                    payload: FramePayload::Image(image),
+                };
                 manager.answer(&session, &caller, Ok(frame), Instant::now()).await.map(|_| ())
             }));
         }

@@ -8,16 +8,16 @@
 //! the state goes to the store every `persist_interval_secs` when it changed,
 //! and comes back at start, so a restart resumes the same fleet ids.
 
-use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput, FleetView, Rejection};
+use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput, Rejection};
 use crate::service::metrics::Metrics;
+pub use crate::service::published::{FleetFeedJson, FleetTrackJson, FleetUpdate, FleetUpdateJson};
 use crate::tracker::StepOutput;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 use tokio::sync::broadcast;
-use utoipa::ToSchema;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -46,79 +46,6 @@ impl FleetSettings {
             )));
         }
         self.fuser.validate().map_err(|e| Error::Config(e.to_string()))
-    }
-}
-
-/// A session track bound to a fleet track.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FleetFeedJson {
-    pub session_id: String,
-    pub track_id: u64,
-}
-
-/// A fleet track as `/v1/fleet/tracks`, its events and `WatchFleet` show it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FleetTrackJson {
-    pub fleet_id: u64,
-    /// Map frame, metres.
-    pub x: f64,
-    pub y: f64,
-    /// Metres per second.
-    pub vx: f64,
-    pub vy: f64,
-    /// The position's covariance `[xx, xy, yy]`, square metres.
-    pub covariance: [f64; 3],
-    /// Fed by a live session track now; a lost one is kept for
-    /// `fleet.fuser.lost_seconds`, at its coasted position.
-    pub active: bool,
-    /// Seconds (Unix time) of the latest frame that fed it.
-    pub last_seen: f64,
-    pub feeds: Vec<FleetFeedJson>,
-}
-
-impl From<&FleetView> for FleetTrackJson {
-    fn from(v: &FleetView) -> Self {
-        let e = &v.estimate;
-        FleetTrackJson {
-            fleet_id: v.id,
-            x: e.x,
-            y: e.y,
-            vx: e.vx,
-            vy: e.vy,
-            covariance: [e.cov.xx, e.cov.xy, e.cov.yy],
-            active: v.active,
-            last_seen: v.last_seen,
-            feeds: v.feeds.iter().map(|(s, t)| FleetFeedJson { session_id: s.clone(), track_id: *t }).collect(),
-        }
-    }
-}
-
-/// The tenant's fleet at one time, or what one frame changed in it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FleetUpdateJson {
-    /// Seconds (Unix time) the positions are given at.
-    pub time: f64,
-    /// `snapshot`: every fleet track; `update`: those a frame changed.
-    pub kind: String,
-    pub tracks: Vec<FleetTrackJson>,
-    /// Fleet ids gone (merged into another, or forgotten).
-    pub removed: Vec<u64>,
-}
-
-/// An update as subscribers and the bus take it, serialized once.
-pub struct FleetUpdate {
-    pub tenant: Arc<str>,
-    /// Per tenant and replica, from 1: the bus's de-duplication key with
-    /// the replica's start time.
-    pub seq: u64,
-    pub started_ms: u64,
-    pub body: FleetUpdateJson,
-    json: OnceLock<String>,
-}
-
-impl FleetUpdate {
-    pub fn json(&self) -> &str {
-        self.json.get_or_init(|| serde_json::to_string(&self.body).expect("fleet updates serialize"))
     }
 }
 
@@ -164,7 +91,7 @@ impl FleetHub {
             settings,
             metrics,
             buffer,
-            started_ms: super::events::unix_ms(std::time::SystemTime::now()),
+            started_ms: (unix_seconds() * 1000.0) as u64,
             tenants: Mutex::new(HashMap::new()),
             bus: None,
         }
@@ -204,11 +131,7 @@ impl FleetHub {
         step: &mut StepOutput,
     ) {
         let fleet = self.tenant(tenant);
-        let inputs: Vec<FleetInput> = step
-            .tracks
-            .iter()
-            .map(FleetInput::of)
-            .collect();
+        let inputs: Vec<FleetInput> = step.tracks.iter().map(FleetInput::of).collect();
         let arrival = unix_seconds();
         let time = timestamp.unwrap_or(arrival);
         let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: &inputs };
@@ -258,13 +181,8 @@ impl FleetHub {
     }
 
     fn publish(&self, tenant: &str, fleet: &TenantFleet, body: FleetUpdateJson) {
-        let update = Arc::new(FleetUpdate {
-            tenant: Arc::from(tenant),
-            seq: fleet.seq.fetch_add(1, Ordering::Relaxed) + 1,
-            started_ms: self.started_ms,
-            body,
-            json: OnceLock::new(),
-        });
+        let seq = fleet.seq.fetch_add(1, Ordering::Relaxed) + 1;
+        let update = Arc::new(FleetUpdate::new(Arc::from(tenant), seq, self.started_ms, body));
         // An error only says nobody listens.
         let _ = fleet.updates.send(update.clone());
         if let Some(bus) = &self.bus {
@@ -288,13 +206,14 @@ impl FleetHub {
             let mut fuser = fleet.fuser.lock().expect("fleet fuser");
             let changed = fuser.close_session(session_id);
             let time = fuser.watermark().unwrap_or_else(unix_seconds);
-            let views: Vec<FleetTrackJson> = fuser
-                .snapshot(time)
-                .iter()
-                .filter(|v| changed.contains(&v.id))
-                .map(FleetTrackJson::from)
-                .collect();
-            (!views.is_empty()).then_some(FleetUpdateJson { time, kind: "update".into(), tracks: views, removed: vec![] })
+            let views: Vec<FleetTrackJson> =
+                fuser.snapshot(time).iter().filter(|v| changed.contains(&v.id)).map(FleetTrackJson::from).collect();
+            (!views.is_empty()).then_some(FleetUpdateJson {
+                time,
+                kind: "update".into(),
+                tracks: views,
+                removed: vec![],
+            })
         };
         fleet.dirty.store(true, Ordering::Release);
         if let Some(body) = changed {

@@ -5,10 +5,10 @@
 //! included, answers an [`ErrorBody`] through the one error table.
 
 use super::auth::Caller;
+use super::fleet::FleetUpdateJson;
 use super::layers::{Door, RequestLayer};
 use super::sessions::{DetectorState, SessionManager};
 use super::wire::errors::{ApiError, ErrorBody};
-use super::fleet::FleetUpdateJson;
 use super::wire::json::{self, CreateSessionJson, FrameJson, ReadyJson, SessionJson, TrackResponseJson, TracksJson};
 use crate::Error;
 use crate::detector::{ImageFormat, ImageInput};
@@ -566,7 +566,10 @@ async fn fleet_tracks(
     responses((status = 200, description = "an event stream (text/event-stream) of fleet updates", content_type = "text/event-stream", body = String),
         (status = 409, description = "fleet fusion is off ([fleet] enabled = false)", body = ErrorBody),
         (status = 429, description = "events.max_subscribers reached", body = ErrorBody)))]
-async fn fleet_events(State(state): State<HttpState>, Extension(caller): Extension<Caller>) -> Result<Response, ApiError> {
+async fn fleet_events(
+    State(state): State<HttpState>,
+    Extension(caller): Extension<Caller>,
+) -> Result<Response, ApiError> {
     let fleet = state.manager.fleet_or_refuse()?.clone();
     let place = state.manager.events().subscribe_fleet(&caller)?;
     let (snapshot, rx) = fleet.subscribe(&caller.tenant);

@@ -1,13 +1,15 @@
 //! What is published of a session: an answered frame, and a session's
-//! open or close. Subscribers (server-sent events) and the bus (NATS) take
+//! open or close; and of a tenant's fleet, what a frame changed in it. Subscribers (server-sent events) and the bus (NATS) take
 //! the same values, serialized once whoever asks first.
 
+use crate::fleet::FleetView;
 use crate::map::Pose;
 use crate::service::wire::frame::Timings;
 use crate::service::wire::json::{FrameEventJson, TrackJson};
 use crate::tracker::StepOutput;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::sync::{Arc, OnceLock};
+use utoipa::ToSchema;
 
 /// One answered frame as subscribers and the bus see it.
 pub struct FrameEvent {
@@ -120,5 +122,82 @@ pub struct SessionChange {
 impl SessionChange {
     pub fn json(&self) -> String {
         serde_json::to_string(self).expect("a session change serializes")
+    }
+}
+
+/// A session track bound to a fleet track.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetFeedJson {
+    pub session_id: String,
+    pub track_id: u64,
+}
+
+/// A fleet track as `/v1/fleet/tracks`, its events and `WatchFleet` show it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetTrackJson {
+    pub fleet_id: u64,
+    /// Map frame, metres.
+    pub x: f64,
+    pub y: f64,
+    /// Metres per second.
+    pub vx: f64,
+    pub vy: f64,
+    /// The position's covariance `[xx, xy, yy]`, square metres.
+    pub covariance: [f64; 3],
+    /// Fed by a live session track now; a lost one is kept for
+    /// `fleet.fuser.lost_seconds`, at its coasted position.
+    pub active: bool,
+    /// Seconds (Unix time) of the latest frame that fed it.
+    pub last_seen: f64,
+    pub feeds: Vec<FleetFeedJson>,
+}
+
+impl From<&FleetView> for FleetTrackJson {
+    fn from(v: &FleetView) -> Self {
+        let e = &v.estimate;
+        FleetTrackJson {
+            fleet_id: v.id,
+            x: e.x,
+            y: e.y,
+            vx: e.vx,
+            vy: e.vy,
+            covariance: [e.cov.xx, e.cov.xy, e.cov.yy],
+            active: v.active,
+            last_seen: v.last_seen,
+            feeds: v.feeds.iter().map(|(s, t)| FleetFeedJson { session_id: s.clone(), track_id: *t }).collect(),
+        }
+    }
+}
+
+/// The tenant's fleet at one time, or what one frame changed in it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetUpdateJson {
+    /// Seconds (Unix time) the positions are given at.
+    pub time: f64,
+    /// `snapshot`: every fleet track; `update`: those a frame changed.
+    pub kind: String,
+    pub tracks: Vec<FleetTrackJson>,
+    /// Fleet ids gone (merged into another, or forgotten).
+    pub removed: Vec<u64>,
+}
+
+/// An update as subscribers and the bus take it, serialized once.
+pub struct FleetUpdate {
+    pub tenant: Arc<str>,
+    /// Per tenant and replica, from 1: the bus's de-duplication key with
+    /// the replica's start time.
+    pub seq: u64,
+    pub started_ms: u64,
+    pub body: FleetUpdateJson,
+    json: OnceLock<String>,
+}
+
+impl FleetUpdate {
+    pub fn new(tenant: Arc<str>, seq: u64, started_ms: u64, body: FleetUpdateJson) -> Self {
+        Self { tenant, seq, started_ms, body, json: OnceLock::new() }
+    }
+
+    pub fn json(&self) -> &str {
+        self.json.get_or_init(|| serde_json::to_string(&self.body).expect("fleet updates serialize"))
     }
 }

@@ -335,10 +335,8 @@ mod tests {
         // Track 8 is the nearer at step 3: the hand-off went to a new id.
         assert_eq!(m.handoffs_kept, 0);
         // A fleet that keeps id 7 throughout keeps the hand-off.
-        let keep: Vec<FleetStep> = steps
-            .iter()
-            .map(|s| FleetStep { tracks: vec![p(7, 0.0, 0.0)], ..s.clone() })
-            .collect();
+        let keep: Vec<FleetStep> =
+            steps.iter().map(|s| FleetStep { tracks: vec![p(7, 0.0, 0.0)], ..s.clone() }).collect();
         let k = evaluate_fleet(&keep, 1.0).unwrap();
         assert_eq!((k.handoffs, k.handoffs_kept, k.duplicated_steps), (1, 1, 0));
         assert_eq!(k.idsw, 0);

@@ -151,7 +151,10 @@ impl FleetScenario {
                 robots: 3,
                 people: 10,
                 area: (40.0, 8.0),
-                shelves: vec![Shelf { x0: 12.0, y0: 3.6, x1: 14.0, y1: 4.4 }, Shelf { x0: 26.0, y0: 3.6, x1: 28.0, y1: 4.4 }],
+                shelves: vec![
+                    Shelf { x0: 12.0, y0: 3.6, x1: 14.0, y1: 4.4 },
+                    Shelf { x0: 26.0, y0: 3.6, x1: 28.0, y1: 4.4 },
+                ],
                 ..base
             }),
             "load" => Ok(FleetScenario {
@@ -343,7 +346,7 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
         }
         let mut seen_now = Vec::new();
         for k in 0..s.robots {
-            if tick < phases[k] || (tick - phases[k]) % ticks_per_frame[k] != 0 {
+            if tick < phases[k] || !(tick - phases[k]).is_multiple_of(ticks_per_frame[k]) {
                 continue;
             }
             let d = &drivers[k];
@@ -422,7 +425,7 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
             run.truth.push(Pose { x: d.x, y: d.y, yaw: d.yaw });
         }
         annotated.push(seen_now);
-        if tick % eval_ticks == 0 && tick >= eval_ticks {
+        if tick.is_multiple_of(eval_ticks) && tick >= eval_ticks {
             let window = &annotated[annotated.len() - eval_ticks as usize..];
             let mut people: Vec<FleetPerson> = Vec::new();
             let ids: BTreeSet<u64> = window.iter().flatten().map(|&(id, _)| id).collect();
@@ -466,7 +469,13 @@ fn step_walkers(walkers: &mut [Walker], s: &FleetScenario, t: f64, rng: &mut Cha
                         let d = dx.hypot(dy);
                         if j != k && d < PERSONAL_SPACE {
                             // Apart along the line between them (sideways by id when on top of each other).
-                            let (ux, uy) = if d > 1e-6 { (dx / d, dy / d) } else if k < j { (1.0, 0.0) } else { (-1.0, 0.0) };
+                            let (ux, uy) = if d > 1e-6 {
+                                (dx / d, dy / d)
+                            } else if k < j {
+                                (1.0, 0.0)
+                            } else {
+                                (-1.0, 0.0)
+                            };
                             let strength = (PERSONAL_SPACE - d) / PERSONAL_SPACE;
                             push.0 += ux * strength;
                             push.1 += uy * strength;
@@ -622,7 +631,9 @@ mod tests {
             let expected = if r.times[k] >= 5.0 { 0.5 } else { 0.0 };
             assert!((off - expected).abs() < 1e-5, "frame {k}: {off}");
         }
-        assert!(simulate_fleet(&FleetScenario { jump: Some(PoseJump { robot: 9, ..s.jump.unwrap() }), ..s }, 1).is_err());
+        assert!(
+            simulate_fleet(&FleetScenario { jump: Some(PoseJump { robot: 9, ..s.jump.unwrap() }), ..s }, 1).is_err()
+        );
     }
 
     #[test]

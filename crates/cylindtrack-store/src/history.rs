@@ -190,7 +190,7 @@ mod tests {
             fleet_id: u64::MAX - 3,
             ..t.clone()
         };
-        let frame = decode(12, &encode(&[t.clone(), with_depth])).unwrap();
+        let frame = decode(12, &encode(&[t.clone(), with_depth.clone()])).unwrap();
         assert_eq!(frame.tracks[0].map, None);
         assert_eq!(frame.tracks[1].map, Some(HistoryMap { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 }));
         assert_eq!(frame.frame_index, 12);
@@ -204,7 +204,7 @@ mod tests {
         assert!(decode(1, &[1, 0, 0]).is_err());
         // Rows written before the map fields and before the fleet id: the
         // same records cut short.
-        let v3 = encode(&[with_depth.clone()]);
+        let v3 = encode(std::slice::from_ref(&with_depth));
         let mut v1 = vec![1u8];
         v1.extend_from_slice(&v3[1..1 + RECORD_V1]);
         let old = decode(3, &v1).unwrap();

@@ -47,11 +47,7 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
                 time: robot.times[j],
                 arrival: robot.arrivals[j],
                 camera: (camera.x, camera.y),
-                tracks: step
-                    .tracks
-                    .iter()
-                    .map(FleetInput::of)
-                    .collect(),
+                tracks: step.tracks.iter().map(FleetInput::of).collect(),
             });
             previous = Some(camera);
         }
@@ -72,8 +68,13 @@ pub struct Fusion(pub FleetFuser);
 
 impl FleetMethod for Fusion {
     fn ingest(&mut self, f: &TrackedFrame) -> Result<()> {
-        let frame =
-            FleetFrame { session: &f.session, time: f.time, arrival: f.arrival, camera: Some(f.camera), tracks: &f.tracks };
+        let frame = FleetFrame {
+            session: &f.session,
+            time: f.time,
+            arrival: f.arrival,
+            camera: Some(f.camera),
+            tracks: &f.tracks,
+        };
         self.0.ingest(&frame)?;
         Ok(())
     }
@@ -213,11 +214,20 @@ pub struct FleetBenchArgs {
     pub seeds: Vec<u64>,
     pub preset: String,
     pub seconds: Option<f64>,
+    /// A top-down picture of the first scene (fusion beside no fusion).
+    pub figure: Option<std::path::PathBuf>,
 }
 
 pub const METHODS: [&str; 3] = ["fusion", "no fusion", "nearest 1.0 m"];
 
-fn row(scenario: &str, seed: u64, condition: &str, method: &str, at1: &FleetMetrics, at05: &FleetMetrics) -> FleetBenchRow {
+fn row(
+    scenario: &str,
+    seed: u64,
+    condition: &str,
+    method: &str,
+    at1: &FleetMetrics,
+    at05: &FleetMetrics,
+) -> FleetBenchRow {
     FleetBenchRow {
         scenario: scenario.into(),
         seed,
@@ -258,11 +268,18 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
                     (METHODS[1], Box::new(Baseline::no_fusion(config.feed_live_seconds))),
                     (METHODS[2], Box::new(Baseline::nearest(1.0, config.feed_live_seconds))),
                 ];
+                let mut drawn = Vec::new();
                 for (method, m) in &mut methods {
                     let steps = run_method(&run, &frames, m.as_mut())?;
+                    if rows.len() < METHODS.len() && *method != METHODS[2] {
+                        drawn.push((*method, steps.clone()));
+                    }
                     let at1 = evaluate_fleet(&steps, 1.0)?;
                     let at05 = evaluate_fleet(&steps, 0.5)?;
                     rows.push(row(name, seed, condition, method, &at1, &at05));
+                }
+                if let (Some(path), [fused, none]) = (&args.figure, drawn.as_slice()) {
+                    figure(&run, &fused.1, &none.1, path)?;
                 }
             }
         }
@@ -313,4 +330,46 @@ pub fn markdown(args: &FleetBenchArgs, rows: &[FleetBenchRow]) -> String {
         }
     }
     out
+}
+
+/// Top-down: the robots' paths (grey) and each method's fleet tracks,
+/// a colour per fleet id, fusion beside no fusion.
+pub fn figure(run: &FleetRun, fused: &[FleetStep], none: &[FleetStep], path: &std::path::Path) -> Result<()> {
+    use crate::commands::figure::{err, save_png};
+    use crate::commands::render::plots::id_colour;
+    use plotters::prelude::*;
+    let (w, h) = run.scenario.area;
+    save_png(path, (1600, (800.0 * h / w).round() as u32 + 120), |root| {
+        let panels = root.split_evenly((1, 2));
+        for (panel, (steps, title)) in panels.iter().zip([(fused, "fusion"), (none, "no fusion")]) {
+            let ids: std::collections::BTreeSet<u64> =
+                steps.iter().flat_map(|s| s.tracks.iter().map(|t| t.id)).collect();
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("{}: {title}, {} fleet ids", run.name, ids.len()), ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(35)
+                .y_label_area_size(40)
+                .build_cartesian_2d(-3.0..w + 3.0, -3.0..h + 3.0)
+                .map_err(err)?;
+            chart.configure_mesh().x_desc("map x (m)").y_desc("map y (m)").draw().map_err(err)?;
+            for shelf in &run.scenario.shelves {
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(shelf.x0, shelf.y0), (shelf.x1, shelf.y1)],
+                        RGBColor(120, 90, 60).filled(),
+                    )))
+                    .map_err(err)?;
+            }
+            for robot in &run.robots {
+                let path: Vec<(f64, f64)> = robot.truth.iter().map(|p| (p.x, p.y)).collect();
+                chart.draw_series(LineSeries::new(path, RGBColor(170, 170, 170).stroke_width(2))).map_err(err)?;
+            }
+            for s in steps {
+                chart
+                    .draw_series(s.tracks.iter().map(|t| Circle::new((t.x, t.y), 2, id_colour(t.id).filled())))
+                    .map_err(err)?;
+            }
+        }
+        Ok(())
+    })
 }

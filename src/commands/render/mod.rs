@@ -17,7 +17,7 @@
 //! `simulate` writes it) or a scenario simulated on the spot (`--scenario`
 //! with `--seed`, the same sequence `simulate` would write).
 
-mod plots;
+pub mod plots;
 
 use crate::eval::mot::{GtRow, read_gt};
 use crate::eval::{self, EvalOptions, Metrics};

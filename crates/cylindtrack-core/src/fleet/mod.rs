@@ -244,12 +244,7 @@ pub struct FleetInput {
 impl FleetInput {
     /// A session tracker's output track, as the fuser takes it.
     pub fn of(t: &crate::tracker::TrackOutput) -> Self {
-        FleetInput {
-            track: t.id,
-            observed: t.state == crate::tracker::TrackState::Tracked,
-            map: t.map,
-            hits: t.hits,
-        }
+        FleetInput { track: t.id, observed: t.state == crate::tracker::TrackState::Tracked, map: t.map, hits: t.hits }
     }
 }
 

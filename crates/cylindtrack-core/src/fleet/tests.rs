@@ -97,11 +97,12 @@ fn a_person_away_from_every_robot_for_a_while_comes_back_with_the_same_id() {
     // Beyond lost_seconds the fleet forgets them: a new id.
     let mut g = fuser();
     let id = step(&mut g, "a", 0.0, a, &[seen(1, 3.0, 0.0)])[0];
-    for k in 1..=120u64 {
+    let lost = g.config().lost_seconds;
+    for k in 1..=((lost + 1.0) * 10.0) as u64 {
         step(&mut g, "a", k as f64 * 0.1, a, &[]);
     }
     assert!(g.track(id).is_none());
-    assert_ne!(step(&mut g, "b", 12.1, b, &[seen(9, 3.0, 0.0)])[0], id);
+    assert_ne!(step(&mut g, "b", lost + 1.1, b, &[seen(9, 3.0, 0.0)])[0], id);
 }
 
 #[test]
