@@ -127,7 +127,7 @@ pub struct FleetConfig {
     /// being lost: a walker's unknown turns, not a random walk.
     pub walk_sigma: f64,
     /// A lost fleet track is never joined beyond this, metres (an active
-    /// one, whose gate is tight, is looked at within a quarter of it).
+    /// one within [`ACTIVE_REACH`]).
     pub reacquire_radius: f64,
     /// Fastest a robot moves, metres per second: faster is a pose jump.
     pub max_robot_speed: f64,
@@ -158,7 +158,7 @@ impl Default for FleetConfig {
             pose_sigma_yaw: 0.0175,
             velocity_sigma: 0.5,
             walk_sigma: 0.6,
-            reacquire_radius: 16.0,
+            reacquire_radius: 8.0,
             max_robot_speed: 2.0,
             jump_tolerance: 0.3,
             jump_hold_seconds: 1.0,
@@ -518,6 +518,10 @@ pub struct FleetFuser {
     splits: u64,
 }
 
+/// An active fleet track is never joined or merged beyond this, metres:
+/// its gate is tight, and the bound keeps the search short.
+pub const ACTIVE_REACH: f64 = 4.0;
+
 /// Largest magnitude of a time taken, seconds (Unix time is about 1.8e9).
 pub const MAX_TIME: f64 = 1e11;
 /// Most fleet tracks one tenant keeps: beyond it the oldest lost ones go first.
@@ -847,7 +851,7 @@ impl FleetFuser {
         let unverified = self.sessions.get(frame.session).is_some_and(|s| s.unverified_at(time));
         let observed: BTreeSet<u64> = frame.tracks.iter().filter(|t| t.observed).map(|t| t.track).collect();
         let radius2 = config.reacquire_radius * config.reacquire_radius;
-        let near2 = radius2 / 16.0;
+        let near2 = ACTIVE_REACH * ACTIVE_REACH;
         let mut pairs = Vec::new();
         for track in self.tracks.values() {
             // One robot seeing two people sees two people.
@@ -917,7 +921,7 @@ impl FleetFuser {
     /// `merge_after` checks in a row; answers the tracks that took others.
     fn merge_pass(&mut self, touched: &[u64], time: f64, removed: &mut Vec<u64>) -> Vec<u64> {
         let config = self.config.clone();
-        let radius2 = config.reacquire_radius * config.reacquire_radius / 16.0;
+        let radius2 = ACTIVE_REACH * ACTIVE_REACH;
         let mut merged_into = Vec::new();
         for &id in touched {
             let Some(track) = self.tracks.get(&id) else { continue };
