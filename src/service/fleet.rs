@@ -76,13 +76,10 @@ pub fn unix_seconds() -> f64 {
 
 /// Checks a frame's timestamp (seconds, Unix time on the robot's clock).
 pub fn validate_timestamp(timestamp: Option<f64>) -> Result<()> {
-    match timestamp {
-        Some(t) if !(t.is_finite() && t.abs() <= crate::fleet::MAX_TIME) => Err(Error::invalid(
-            "frame.timestamp",
-            format!("must be a finite number of seconds within ±{}, got {t}", crate::fleet::MAX_TIME),
-        )),
-        _ => Ok(()),
+    if let Some(t) = timestamp {
+        crate::fleet::validate_time("frame.timestamp", t)?;
     }
+    Ok(())
 }
 
 impl FleetHub {
@@ -95,10 +92,6 @@ impl FleetHub {
             tenants: Mutex::new(HashMap::new()),
             bus: None,
         }
-    }
-
-    pub fn settings(&self) -> &FleetSettings {
-        &self.settings
     }
 
     fn tenant(&self, tenant: &str) -> Arc<TenantFleet> {
@@ -149,12 +142,7 @@ impl FleetHub {
             let wanted = fleet.updates.receiver_count() > 0 || self.bus.is_some();
             let changed = !answer.changed.is_empty() || !answer.removed.is_empty();
             let update = (wanted && changed).then(|| {
-                let views: Vec<FleetTrackJson> = fuser
-                    .snapshot(time)
-                    .iter()
-                    .filter(|v| answer.changed.binary_search(&v.id).is_ok())
-                    .map(FleetTrackJson::from)
-                    .collect();
+                let views = fuser.views(&answer.changed, time).iter().map(FleetTrackJson::from).collect();
                 FleetUpdateJson { time, kind: "update".into(), tracks: views, removed: answer.removed.clone() }
             });
             self.count(&fleet, &fuser);
@@ -194,8 +182,9 @@ impl FleetHub {
     pub fn fill_ids(&self, tenant: &str, session_id: &str, step: &mut StepOutput) {
         let Some(fleet) = self.existing(tenant) else { return };
         let fuser = fleet.fuser.lock().expect("fleet fuser");
+        let ids = fuser.bindings_of(session_id);
         for t in &mut step.tracks {
-            t.fleet_id = fuser.fleet_id_of(session_id, t.id).unwrap_or(0);
+            t.fleet_id = ids.get(&t.id).copied().unwrap_or(0);
         }
     }
 
@@ -206,8 +195,7 @@ impl FleetHub {
             let mut fuser = fleet.fuser.lock().expect("fleet fuser");
             let changed = fuser.close_session(session_id);
             let time = fuser.watermark().unwrap_or_else(unix_seconds);
-            let views: Vec<FleetTrackJson> =
-                fuser.snapshot(time).iter().filter(|v| changed.contains(&v.id)).map(FleetTrackJson::from).collect();
+            let views: Vec<FleetTrackJson> = fuser.views(&changed, time).iter().map(FleetTrackJson::from).collect();
             (!views.is_empty()).then_some(FleetUpdateJson {
                 time,
                 kind: "update".into(),

@@ -62,7 +62,7 @@ pub struct Mounting {
 /// [`TrackOutput`], which carries it.
 pub use crate::tracker::MapMotion;
 
-fn finite_within(field: &str, value: f64, bound: f64) -> Result<()> {
+pub(crate) fn finite_within(field: &str, value: f64, bound: f64) -> Result<()> {
     if !(value.is_finite() && value.abs() <= bound) {
         return Err(Error::invalid(field, format!("must be a finite number within ±{bound}, got {value}")));
     }

@@ -16,10 +16,9 @@
 
 use super::camera::{CameraPose, project};
 use super::detector::{Detector, DetectorConfig, Target};
-use super::sequence::{GtObject, MIN_ANNOTATED_VISIBILITY, SimDetection, SimFrame, SimSequence, quantize, stream};
+use super::sequence::{GtObject, SimFrame, SimSequence, annotated, quantize, rounded_detections, stream};
 use cylindtrack_core::geometry::{ErpFrame, wrap};
 use cylindtrack_core::map::Pose;
-use cylindtrack_core::tracker::Detection;
 use cylindtrack_eval::{Error, Result};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
@@ -334,7 +333,7 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
         .collect();
     let mut last_yaw: Vec<Option<f64>> = vec![None; s.robots];
     // Who each robot annotated, by tick, for the fleet ground truth.
-    let mut annotated: Vec<Vec<(u64, usize)>> = Vec::new();
+    let mut seen_by_tick: Vec<Vec<(u64, usize)>> = Vec::new();
     let mut truth = Vec::new();
     let eval_ticks = (s.eval_step / TICK).round() as u64;
     let total_ticks = (s.seconds / TICK).round() as u64;
@@ -386,35 +385,14 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
                 })
                 .collect();
             let (observations, raw) = detectors[k].observe(&targets, rng);
-            let mut gt = Vec::new();
-            for (j, w) in visible.iter().enumerate() {
-                let Some(bbox) = targets[j].projection.clipped_bbox(&s.frame) else { continue };
-                if observations[j].visibility < MIN_ANNOTATED_VISIBILITY {
-                    continue;
-                }
-                seen_now.push((w.id, k));
-                gt.push(GtObject {
-                    id: w.id,
-                    bbox: super::sequence::quantize_box(&bbox),
-                    visibility: quantize(observations[j].visibility, 1e4),
-                    range: targets[j].projection.range,
-                    theta: targets[j].projection.theta,
-                    world: (w.x, w.y),
-                    depth_observation: quantize(observations[j].depth, 1e3),
-                });
-            }
-            gt.sort_by_key(|g| g.id);
-            let detections = raw
-                .into_iter()
-                .map(|det| SimDetection {
-                    detection: Detection::new(
-                        super::sequence::quantize_box(&det.bbox),
-                        quantize(det.score, 1e4).clamp(1e-4, 1.0),
-                    )
-                    .with_depth(quantize(det.depth, 1e3)),
-                    source: det.source,
-                })
+            let mut gt: Vec<GtObject> = visible
+                .iter()
+                .enumerate()
+                .filter_map(|(j, w)| annotated(&s.frame, w.id, &targets[j].projection, &observations[j], (w.x, w.y)))
                 .collect();
+            seen_now.extend(gt.iter().map(|g| (g.id, k)));
+            gt.sort_by_key(|g| g.id);
+            let detections = rounded_detections(raw);
             let run = &mut runs[k];
             let index = run.sequence.frames.len() as u64 + 1;
             run.sequence.frames.push(SimFrame { index, pose, ego_yaw, gt, detections, figures: Vec::new() });
@@ -424,9 +402,9 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
             run.reported.push(reported);
             run.truth.push(Pose { x: d.x, y: d.y, yaw: d.yaw });
         }
-        annotated.push(seen_now);
+        seen_by_tick.push(seen_now);
         if tick.is_multiple_of(eval_ticks) && tick >= eval_ticks {
-            let window = &annotated[annotated.len() - eval_ticks as usize..];
+            let window = &seen_by_tick[seen_by_tick.len() - eval_ticks as usize..];
             let mut people: Vec<FleetPerson> = Vec::new();
             let ids: BTreeSet<u64> = window.iter().flatten().map(|&(id, _)| id).collect();
             for id in ids {

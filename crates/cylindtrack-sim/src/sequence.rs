@@ -6,7 +6,7 @@
 //! from its files are equal, value for value.
 
 use super::camera::{CameraPose, Projection, project};
-use super::detector::{Detector, Target};
+use super::detector::{Detector, Observation, RawDetection, Target};
 use super::scenario::ScenarioConfig;
 use super::world::{Look, Robot, World};
 use cylindtrack_core::geometry::{BBox, ErpFrame};
@@ -107,6 +107,39 @@ pub(crate) fn stream(seed: u64, scenario: &str, purpose: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(z ^ (z >> 31))
 }
 
+/// A person's annotation in one frame, as the files round it; `None` when
+/// nothing of them is in the frame's rows or they are hidden beyond
+/// [`MIN_ANNOTATED_VISIBILITY`].
+pub(crate) fn annotated(
+    frame: &ErpFrame,
+    id: u64,
+    projection: &Projection,
+    observation: &Observation,
+    world: (f64, f64),
+) -> Option<GtObject> {
+    let bbox = projection.clipped_bbox(frame)?;
+    (observation.visibility >= MIN_ANNOTATED_VISIBILITY).then(|| GtObject {
+        id,
+        bbox: quantize_box(&bbox),
+        visibility: quantize(observation.visibility, 1e4),
+        range: projection.range,
+        theta: projection.theta,
+        world,
+        depth_observation: quantize(observation.depth, 1e3),
+    })
+}
+
+/// The detector's boxes as the tracker takes them, rounded as the files are.
+pub(crate) fn rounded_detections(raw: Vec<RawDetection>) -> Vec<SimDetection> {
+    raw.into_iter()
+        .map(|d| SimDetection {
+            detection: Detection::new(quantize_box(&d.bbox), quantize(d.score, 1e4).clamp(1e-4, 1.0))
+                .with_depth(quantize(d.depth, 1e3)),
+            source: d.source,
+        })
+        .collect()
+}
+
 /// Runs `config` with `seed`. The same inputs give the same sequence.
 pub fn simulate(config: &ScenarioConfig, seed: u64) -> Result<SimSequence> {
     if !(config.fps.is_finite() && config.fps > 0.0) {
@@ -146,31 +179,14 @@ pub fn simulate(config: &ScenarioConfig, seed: u64) -> Result<SimSequence> {
             config.clutter.iter().map(|c| Target::clutter(project(&frame, &pose, c.x, c.z, 0.25, c.height), c.rate)),
         );
         let (observations, raw) = detector.observe(&targets, &mut detector_rng);
-        let mut gt = Vec::with_capacity(people);
-        for (k, p) in world.people.iter().enumerate() {
-            let Some(bbox) = targets[k].projection.clipped_bbox(&frame) else { continue };
-            if observations[k].visibility < MIN_ANNOTATED_VISIBILITY {
-                continue;
-            }
-            gt.push(GtObject {
-                id: p.id,
-                bbox: quantize_box(&bbox),
-                visibility: quantize(observations[k].visibility, 1e4),
-                range: targets[k].projection.range,
-                theta: targets[k].projection.theta,
-                world: (p.x, p.z),
-                depth_observation: quantize(observations[k].depth, 1e3),
-            });
-        }
-        gt.sort_by_key(|g| g.id);
-        let detections = raw
-            .into_iter()
-            .map(|d| SimDetection {
-                detection: Detection::new(quantize_box(&d.bbox), quantize(d.score, 1e4).clamp(1e-4, 1.0))
-                    .with_depth(quantize(d.depth, 1e3)),
-                source: d.source,
-            })
+        let mut gt: Vec<GtObject> = world
+            .people
+            .iter()
+            .enumerate()
+            .filter_map(|(k, p)| annotated(&frame, p.id, &targets[k].projection, &observations[k], (p.x, p.z)))
             .collect();
+        gt.sort_by_key(|g| g.id);
+        let detections = rounded_detections(raw);
         let figures = world
             .people
             .iter()

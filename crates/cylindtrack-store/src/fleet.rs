@@ -35,14 +35,4 @@ impl Store {
             })
             .collect()
     }
-
-    /// Forgets a tenant's fleet.
-    pub async fn delete_fleet(&self, tenant: &str) -> Result<()> {
-        sqlx::query("DELETE FROM fleet_state WHERE tenant = $1")
-            .bind(tenant)
-            .execute(&self.pool)
-            .await
-            .map_err(db_err("fleet delete"))?;
-        Ok(())
-    }
 }

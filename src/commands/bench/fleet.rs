@@ -162,7 +162,7 @@ impl FleetMethod for Baseline {
     fn snapshot(&self, time: f64) -> Vec<GroundPoint> {
         // One point per fleet id: the mean of its live sightings.
         let mut by_id: BTreeMap<u64, (f64, f64, f64)> = BTreeMap::new();
-        for s in self.sightings.values().filter(|s| time - s.time <= self.live_seconds && s.time <= time + 1.0) {
+        for s in self.sightings.values().filter(|s| time - s.time <= self.live_seconds) {
             let (x, y) = s.at(time);
             let e = by_id.entry(s.fleet_id).or_default();
             *e = (e.0 + x, e.1 + y, e.2 + 1.0);

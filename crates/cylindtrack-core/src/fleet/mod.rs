@@ -27,6 +27,7 @@
 //! `max_lateness` behind the newest accepted frame is refused (late), so
 //! the fuser adds no buffering delay to any answer.
 
+use crate::map::finite_within;
 use crate::{Error, Result};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -78,13 +79,6 @@ impl Cov2 {
     pub fn mahalanobis(self, dx: f64, dy: f64) -> f64 {
         let (a, b) = self.inverse().apply(dx, dy);
         dx * a + dy * b
-    }
-
-    /// The largest standard deviation, metres.
-    pub fn major_sigma(self) -> f64 {
-        let mean = 0.5 * (self.xx + self.yy);
-        let spread = (0.25 * (self.xx - self.yy).powi(2) + self.xy * self.xy).sqrt();
-        (mean + spread).max(0.0).sqrt()
     }
 }
 
@@ -319,18 +313,8 @@ pub struct Feed {
     pub track: u64,
     /// When it was bound, seconds.
     pub joined: f64,
-    /// The time of its latest estimate, seconds.
-    pub time: f64,
-    /// Map position, metres.
-    pub x: f64,
-    /// Map `y`, metres.
-    pub y: f64,
-    /// Velocity, metres per second.
-    pub vx: f64,
-    /// Map `y` velocity, metres per second.
-    pub vy: f64,
-    /// Covariance of the position.
-    pub cov: Cov2,
+    /// Its latest estimate (the session track's map position at its frame).
+    pub estimate: Estimate,
     /// Consecutive disagreements with the other feeds.
     pub failures: u32,
 }
@@ -355,20 +339,14 @@ pub struct Estimate {
 
 impl Feed {
     fn live_at(&self, time: f64, config: &FleetConfig) -> bool {
-        time - self.time <= config.feed_live_seconds
+        time - self.estimate.time <= config.feed_live_seconds
     }
 
     fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
-        let dt = time - self.time;
+        let e = &self.estimate;
+        let dt = time - e.time;
         let grow = config.velocity_sigma * dt.abs();
-        Estimate {
-            time,
-            x: self.x + self.vx * dt,
-            y: self.y + self.vy * dt,
-            vx: self.vx,
-            vy: self.vy,
-            cov: self.cov.plus(Cov2::isotropic(grow * grow)),
-        }
+        Estimate { time, x: e.x + e.vx * dt, y: e.y + e.vy * dt, cov: e.cov.plus(Cov2::isotropic(grow * grow)), ..*e }
     }
 }
 
@@ -376,8 +354,17 @@ impl Feed {
 struct Bound {
     agrees: bool,
     with_other_robot: bool,
-    /// Feeds cut off; `usize::MAX` when it was this one.
-    cut: usize,
+    cut: Cut,
+}
+
+/// Which feeds a disagreement cut off its fleet track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Cut {
+    None,
+    /// The feed updated.
+    This,
+    /// That many of the others (those that joined after it).
+    Others(usize),
 }
 
 /// Information-weighted mean of independent estimates.
@@ -429,17 +416,7 @@ impl FleetTrack {
     /// The position estimate at `time` from the live feeds, or coasting
     /// from the last fused one when none is live.
     pub fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
-        self.at_excluding(time, config, None)
-    }
-
-    fn at_excluding(&self, time: f64, config: &FleetConfig, excluded: Option<usize>) -> Estimate {
-        let live: Vec<&Feed> = self
-            .feeds
-            .iter()
-            .enumerate()
-            .filter(|(k, f)| Some(*k) != excluded && f.live_at(time, config))
-            .map(|(_, f)| f)
-            .collect();
+        let live: Vec<&Feed> = self.feeds.iter().filter(|f| f.live_at(time, config)).collect();
         // A feed that disagrees with the others is left out of the fusion
         // until it agrees again or is cut off, unless all of them do.
         let trusted: Vec<Estimate> = live.iter().filter(|f| f.failures == 0).map(|f| f.at(time, config)).collect();
@@ -527,11 +504,10 @@ pub const MAX_TIME: f64 = 1e11;
 /// Most fleet tracks one tenant keeps: beyond it the oldest lost ones go first.
 pub const MAX_FLEET_TRACKS: usize = 100_000;
 
-fn finite_within(field: &str, v: f64, bound: f64) -> Result<()> {
-    if !(v.is_finite() && v.abs() <= bound) {
-        return Err(Error::invalid(field, format!("must be a finite number within ±{bound}, got {v}")));
-    }
-    Ok(())
+/// Checks a frame's time (seconds, Unix time on the robot's clock) within
+/// [`MAX_TIME`]; `field` names it in the message.
+pub fn validate_time(field: &str, time: f64) -> Result<()> {
+    finite_within(field, time, MAX_TIME)
 }
 
 impl FleetFuser {
@@ -593,12 +569,8 @@ impl FleetFuser {
         self.sessions.keys().map(String::as_str)
     }
 
-    /// The fleet id a session's track is bound to.
-    pub fn fleet_id_of(&self, session: &str, track: u64) -> Option<u64> {
-        self.tracks.values().find(|t| t.feeds.iter().any(|f| f.session == session && f.track == track)).map(|t| t.id)
-    }
-
-    fn bindings_of(&self, session: &str) -> BTreeMap<u64, u64> {
+    /// A session's bound tracks: track id to fleet id.
+    pub fn bindings_of(&self, session: &str) -> BTreeMap<u64, u64> {
         let mut out = BTreeMap::new();
         for t in self.tracks.values() {
             for f in t.feeds.iter().filter(|f| f.session == session) {
@@ -609,8 +581,8 @@ impl FleetFuser {
     }
 
     fn validate_frame(frame: &FleetFrame<'_>) -> Result<()> {
-        finite_within("frame.timestamp", frame.time, MAX_TIME)?;
-        finite_within("arrival", frame.arrival, MAX_TIME)?;
+        validate_time("frame.timestamp", frame.time)?;
+        validate_time("arrival", frame.arrival)?;
         if let Some((x, y)) = frame.camera {
             finite_within("camera.x", x, crate::map::MAX_MAP_COORDINATE)?;
             finite_within("camera.y", y, crate::map::MAX_MAP_COORDINATE)?;
@@ -667,6 +639,10 @@ impl FleetFuser {
         let mut gated = 0u32;
         let mut unbound = Vec::new();
         let bindings = self.bindings_of(frame.session);
+        // Feeds of robots whose pose jumped are no evidence against anyone.
+        let suspects: BTreeSet<String> =
+            self.sessions.iter().filter(|(_, s)| s.unverified_at(time)).map(|(name, _)| name.clone()).collect();
+        let blamed = suspects.contains(frame.session);
         for input in frame.tracks.iter().filter(|t| t.observed) {
             let (Some(m), Some(cam)) = (input.map, camera) else { continue };
             let speed = m.vx.hypot(m.vy);
@@ -675,18 +651,19 @@ impl FleetFuser {
                 session: frame.session.to_owned(),
                 track: input.track,
                 joined: time,
-                time,
-                x: m.x,
-                y: m.y,
-                vx: m.vx * clamp,
-                vy: m.vy * clamp,
-                cov: config.feed_covariance(cam, m.x, m.y, input.hits),
+                estimate: Estimate {
+                    time,
+                    x: m.x,
+                    y: m.y,
+                    vx: m.vx * clamp,
+                    vy: m.vy * clamp,
+                    cov: config.feed_covariance(cam, m.x, m.y, input.hits),
+                },
                 failures: 0,
             };
             match bindings.get(&input.track) {
                 Some(&id) => {
-                    let blamed = self.sessions.get(frame.session).is_some_and(|s| s.unverified_at(time));
-                    let bound = self.update_bound(id, feed.clone(), blamed);
+                    let bound = self.update_bound(id, feed.clone(), blamed, &suspects);
                     if !bound.agrees {
                         gated += 1;
                     }
@@ -698,11 +675,13 @@ impl FleetFuser {
                         }
                     }
                     touched.push(id);
-                    if bound.cut == usize::MAX {
-                        self.splits += 1;
-                        unbound.push((feed, Some(id)));
-                    } else {
-                        self.splits += bound.cut as u64;
+                    match bound.cut {
+                        Cut::This => {
+                            self.splits += 1;
+                            unbound.push((feed, Some(id)));
+                        }
+                        Cut::Others(n) => self.splits += n as u64,
+                        Cut::None => {}
                     }
                 }
                 None => unbound.push((feed, None)),
@@ -774,17 +753,13 @@ impl FleetFuser {
     }
 
     /// Updates a bound feed; answers whether it agreed with the other feeds,
-    /// whether those included another robot's, and how many feeds were cut
-    /// off (`usize::MAX`: this one).
+    /// whether those included another robot's, and which feeds were cut off.
     /// A robot whose pose jumped (`blamed`) is the one cut off, whatever
     /// the order its feed joined in.
-    fn update_bound(&mut self, id: u64, mut feed: Feed, blamed: bool) -> Bound {
+    fn update_bound(&mut self, id: u64, mut feed: Feed, blamed: bool, suspects: &BTreeSet<String>) -> Bound {
         let config = self.config.clone();
-        let time = feed.time;
-        // Feeds of robots whose pose jumped are no evidence against anyone.
-        let suspects: BTreeSet<String> =
-            self.sessions.iter().filter(|(_, s)| s.unverified_at(time)).map(|(name, _)| name.clone()).collect();
-        let none = Bound { agrees: true, with_other_robot: false, cut: 0 };
+        let time = feed.estimate.time;
+        let none = Bound { agrees: true, with_other_robot: false, cut: Cut::None };
         let Some(track) = self.tracks.get_mut(&id) else { return none };
         let Some(k) = track.feeds.iter().position(|f| f.session == feed.session && f.track == feed.track) else {
             return none;
@@ -801,7 +776,8 @@ impl FleetFuser {
                 .map(|(_, f)| f.at(time, &config))
                 .collect();
             let others = fuse(&witnesses).expect("one at least");
-            others.cov.plus(feed.cov).mahalanobis(feed.x - others.x, feed.y - others.y) <= config.keep_gate
+            let e = &feed.estimate;
+            others.cov.plus(e.cov).mahalanobis(e.x - others.x, e.y - others.y) <= config.keep_gate
         } else {
             true
         };
@@ -809,13 +785,11 @@ impl FleetFuser {
         feed.joined = old.joined;
         feed.failures = if agrees { 0 } else { old.failures + 1 };
         // Out-of-step frames within the lateness window do not move a feed back.
-        if feed.time < old.time {
-            feed.time = old.time;
-            let failures = feed.failures;
-            feed = Feed { failures, ..old.clone() };
+        if feed.estimate.time < old.estimate.time {
+            feed.estimate = old.estimate;
         }
         track.feeds[k] = feed;
-        let mut cut = 0;
+        let mut cut = Cut::None;
         if track.feeds[k].failures >= config.split_after {
             // The younger side of a disagreement leaves; the fleet id stays
             // with the feeds that fed it first. Those cut off come back
@@ -825,11 +799,11 @@ impl FleetFuser {
                 track.feeds.iter().enumerate().any(|(j, f)| j != k && f.live_at(time, &config) && f.joined <= joined);
             if older_live || blamed {
                 track.feeds.remove(k);
-                cut = usize::MAX;
+                cut = Cut::This;
             } else {
                 let before = track.feeds.len();
                 track.feeds.retain(|f| f.joined <= joined || !f.live_at(time, &config));
-                cut = before - track.feeds.len();
+                cut = Cut::Others(before - track.feeds.len());
                 for f in &mut track.feeds {
                     f.failures = 0;
                 }
@@ -870,11 +844,11 @@ impl FleetFuser {
                 if *cut_from == Some(track.id) {
                     continue;
                 }
-                let (dx, dy) = (feed.x - e.x, feed.y - e.y);
+                let (dx, dy) = (feed.estimate.x - e.x, feed.estimate.y - e.y);
                 if dx * dx + dy * dy > reach2 {
                     continue;
                 }
-                let s = e.cov.plus(feed.cov);
+                let s = e.cov.plus(feed.estimate.cov);
                 let d2 = s.mahalanobis(dx, dy);
                 if d2 <= config.gate {
                     // Ranked by the negative log-likelihood, not the
@@ -907,7 +881,7 @@ impl FleetFuser {
             }
             let id = self.next_id;
             self.next_id += 1;
-            let estimate = Estimate { time, x: feed.x, y: feed.y, vx: feed.vx, vy: feed.vy, cov: feed.cov };
+            let estimate = feed.estimate;
             self.tracks.insert(
                 id,
                 FleetTrack { id, created: time, last_seen: time, estimate, feeds: vec![feed], merge_streak: None },
@@ -1044,19 +1018,22 @@ impl FleetFuser {
     /// watermark for exact positions): active ones (a live feed) and lost
     /// ones still kept.
     pub fn snapshot(&self, time: f64) -> Vec<FleetView> {
-        self.tracks
-            .values()
-            .map(|t| {
-                let e = t.at(time, &self.config);
-                FleetView {
-                    id: t.id,
-                    active: t.is_active(time, &self.config),
-                    estimate: e,
-                    last_seen: t.last_seen,
-                    feeds: t.feeds.iter().map(|f| (f.session.clone(), f.track)).collect(),
-                }
-            })
-            .collect()
+        self.tracks.values().map(|t| self.view_of(t, time)).collect()
+    }
+
+    /// The fleet tracks `ids` at `time`, those that exist, in the order given.
+    pub fn views(&self, ids: &[u64], time: f64) -> Vec<FleetView> {
+        ids.iter().filter_map(|id| self.tracks.get(id)).map(|t| self.view_of(t, time)).collect()
+    }
+
+    fn view_of(&self, t: &FleetTrack, time: f64) -> FleetView {
+        FleetView {
+            id: t.id,
+            active: t.is_active(time, &self.config),
+            estimate: t.at(time, &self.config),
+            last_seen: t.last_seen,
+            feeds: t.feeds.iter().map(|f| (f.session.clone(), f.track)).collect(),
+        }
     }
 
     /// Checks a fuser read back from storage: its constants, finite numbers,
@@ -1083,8 +1060,9 @@ impl FleetFuser {
                         format!("{}:{} feeds two fleet tracks", f.session, f.track),
                     ));
                 }
-                let numbers = [f.joined, f.time, f.x, f.y, f.vx, f.vy, f.cov.xx, f.cov.xy, f.cov.yy];
-                if !numbers.iter().all(|v| v.is_finite()) || f.cov.determinant() <= 0.0 {
+                let e = &f.estimate;
+                let numbers = [f.joined, e.time, e.x, e.y, e.vx, e.vy, e.cov.xx, e.cov.xy, e.cov.yy];
+                if !numbers.iter().all(|v| v.is_finite()) || e.cov.determinant() <= 0.0 {
                     return Err(Error::invalid("fleet.tracks", format!("a feed of track {} is not finite", t.id)));
                 }
             }
