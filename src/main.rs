@@ -146,6 +146,10 @@ enum Command {
         /// Close each session with purge: its stored history is deleted too.
         #[arg(long)]
         purge: bool,
+        /// Each session a robot of one fleet: frames carry its pose (a grid
+        /// 10 m apart) and a timestamp, for a server with `[fleet] enabled`.
+        #[arg(long)]
+        fleet: bool,
         #[command(flatten)]
         client: cylindtrack::client::ClientOptions,
     },
@@ -192,7 +196,7 @@ enum BenchCommand {
     Fleet {
         #[arg(long, value_delimiter = ',', default_value = "warehouse,corridor")]
         scenarios: Vec<String>,
-        /// Held-out seeds (the constants were chosen on seeds 1-3).
+        /// Held-out seeds (the constants were chosen on seeds 1 and 2).
         #[arg(long, value_delimiter = ',', default_value = "101,102,103")]
         seeds: Vec<u64>,
         #[arg(long, default_value = "gated")]
@@ -207,6 +211,31 @@ enum BenchCommand {
         /// fusion and without.
         #[arg(long)]
         figure: Option<PathBuf>,
+        /// Also write each scene's fleet_gt.txt and every method's fleet
+        /// tracks under DIR/<scenario>-<seed>-<condition>/, for `eval --fleet`.
+        #[arg(long)]
+        tracks_dir: Option<PathBuf>,
+        /// Time the fuser instead: each frame's ingest on the scenarios
+        /// (`load`: 50 robots, 1000 people) against the no-fusion
+        /// baseline's, then loadgen's sessions against the service with
+        /// fusion on and off, in one run (docs/results/fleet_cost.md).
+        #[arg(long)]
+        cost: bool,
+        /// With --cost: loadgen's robots (sessions) ...
+        #[arg(long, default_value_t = 50)]
+        robots: usize,
+        /// ... the people each sees ...
+        #[arg(long, default_value_t = 20)]
+        people: usize,
+        /// ... their frames per second (each robot; 0: as fast as answers come) ...
+        #[arg(long, default_value_t = 10.0)]
+        rate: f64,
+        /// ... frames each ...
+        #[arg(long, default_value_t = 300)]
+        frames: u64,
+        /// ... and on-off pairs, run back to back in alternating order (medians reported).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
     },
     /// Event subscribers on one 30 fps session against streaming sessions'
     /// throughput and p99, rounds with and without, in one run.
@@ -431,6 +460,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             json,
             keep_sessions,
             purge,
+            fleet,
             client,
         } => {
             use cylindtrack::client::loadgen::SessionEnd;
@@ -453,6 +483,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                     (false, true) => SessionEnd::Purge,
                     (false, false) => SessionEnd::Close,
                 },
+                fleet,
             };
             let report = runtime()?.block_on(cylindtrack::client::loadgen::run(options))?;
             if json {
@@ -600,9 +631,40 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                 cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
             }
         }
-        Command::Bench { command: BenchCommand::Fleet { scenarios, seeds, preset, seconds, markdown, figure } } => {
+        Command::Bench {
+            command:
+                BenchCommand::Fleet {
+                    scenarios,
+                    seeds,
+                    preset,
+                    seconds,
+                    markdown,
+                    figure,
+                    tracks_dir,
+                    cost,
+                    robots,
+                    people,
+                    rate,
+                    frames,
+                    rounds,
+                },
+        } => {
             use cylindtrack::commands::bench::fleet;
-            let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds, figure };
+            let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds, figure, tracks_dir };
+            if cost {
+                let load = fleet::ServiceCostArgs { robots, people, rate, frames, rounds };
+                let rows = fleet::cost(&args)?;
+                let service = runtime()?.block_on(fleet::service_cost(&load))?;
+                let table = fleet::cost_markdown(&args, &rows, &load, &service);
+                print!("{table}");
+                if let Some(path) = markdown {
+                    cylindtrack::io::write_atomically(&path, &table)?;
+                    let json = serde_json::json!({ "fuser": rows, "service": service });
+                    let json = serde_json::to_string_pretty(&json).expect("rows serialize");
+                    cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
+                }
+                return Ok(());
+            }
             let rows = fleet::run(&args)?;
             let table = fleet::markdown(&args, &rows);
             print!("{table}");

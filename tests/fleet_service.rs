@@ -287,3 +287,57 @@ async fn the_fleet_doors_say_when_fusion_is_off() {
     assert!(fleet_ids(&answer).iter().all(|(_, f)| *f == 0), "{answer}");
     server.shutdown().await.unwrap();
 }
+
+/// `loadgen --fleet` makes its sessions robots of one fleet: every frame
+/// carries a pose and a timestamp, so the fuser binds every person each
+/// robot sees, and nothing is refused (the bench of the fuser's cost
+/// stands on this).
+#[tokio::test]
+async fn loadgen_robots_feed_the_fleet() {
+    use cylindtrack::client::loadgen::{LoadOptions, SessionEnd, run};
+    let mut c =
+        ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    c.fleet.enabled = true;
+    let server = service::start(c).await.unwrap();
+    let (robots, people) = (3, 6);
+    let report = run(LoadOptions {
+        target: server.grpc_addr.to_string(),
+        sessions: robots,
+        frames: 40,
+        detections: people,
+        rate: 0.0,
+        width: 2048,
+        height: 480,
+        preset: "gated".into(),
+        prefix: "robot".into(),
+        images: None,
+        client: Default::default(),
+        end: SessionEnd::Keep,
+        fleet: true,
+    })
+    .await
+    .unwrap();
+    assert!(report.errors.is_empty() && report.frames_unanswered == 0, "{report:?}");
+    let (status, v) = call_open(&server, "/v1/fleet/tracks").await;
+    assert_eq!(status, 200, "{v}");
+    let tracks = v["tracks"].as_array().unwrap();
+    for robot in 0..robots {
+        let session = format!("robot-{robot}");
+        let fed = tracks
+            .iter()
+            .filter(|t| t["feeds"].as_array().unwrap().iter().any(|f| f["session_id"] == session.as_str()))
+            .count();
+        assert_eq!(fed, people, "robot {robot} feeds one fleet track per person it sees: {v}");
+    }
+    for robot in 0..robots {
+        let (_, info) = call_open(&server, &format!("/v1/sessions/robot-{robot}")).await;
+        let refused: u64 = info["fleet_rejected"].as_object().unwrap().values().map(|n| n.as_u64().unwrap()).sum();
+        assert_eq!(refused, 0, "{info}");
+    }
+    server.shutdown().await.unwrap();
+}
+
+async fn call_open(server: &Server, path: &str) -> (u16, Value) {
+    let (status, _, body) = request_with(server.http_addr, "GET", path, &[], "").await;
+    (status, serde_json::from_str(&body).unwrap_or(Value::Null))
+}

@@ -39,6 +39,37 @@ fn fusion_beats_both_baselines_on_the_same_frames() {
     }
 }
 
+/// The search's cheap first test (`FleetTrack::may_reach`) only skips work:
+/// on a crowded hall (fifty robots, a thousand people) every frame's answer
+/// is the one a search of every fleet track gives.
+#[test]
+fn the_search_bound_changes_no_answer_on_a_crowded_hall() {
+    use cylindtrack::fleet::FleetFrame;
+    let scenario = FleetScenario { seconds: 3.0, ..FleetScenario::named("load").unwrap() };
+    let run = simulate_fleet(&scenario, 11).unwrap();
+    let frames = tracked_frames(&run, "gated").unwrap();
+    let mut bounded = FleetFuser::new(FleetConfig::default()).unwrap();
+    let mut exhaustive = bounded.clone();
+    exhaustive.search_exhaustively();
+    let mut joined = 0;
+    for f in &frames {
+        let frame = FleetFrame {
+            session: &f.session,
+            time: f.time,
+            arrival: f.arrival,
+            camera: Some(f.camera),
+            tracks: &f.tracks,
+        };
+        let (a, b) = (bounded.ingest(&frame).unwrap(), exhaustive.ingest(&frame).unwrap());
+        assert_eq!(a, b, "{} at {}", f.session, f.time);
+        joined += a.fleet_ids.iter().filter(|&&id| id != 0).count();
+    }
+    assert!(joined > 1000, "the hall was busy: {joined} fleet ids answered");
+    assert_eq!(bounded.snapshot(frames.last().unwrap().time), exhaustive.snapshot(frames.last().unwrap().time));
+    let (merges, _) = bounded.merges_and_splits();
+    assert!(merges > 0, "robots saw people together and merged them");
+}
+
 #[test]
 fn the_fleet_ground_truth_reads_back_from_its_files() {
     let run = scene("corridor", 3);
@@ -76,4 +107,77 @@ fn the_fleet_ground_truth_reads_back_from_its_files() {
         .collect();
     let m = evaluate_fleet(&perfect, 0.5).unwrap();
     assert_eq!((m.idf1, m.mota, m.duplicated_steps), (100.0, 100.0, 0));
+}
+
+/// `bench fleet --tracks-dir` writes what it scored, and `eval --fleet` on
+/// those files gives the bench's own figures, for every method: the file
+/// format carries every position and time the metrics use.
+#[test]
+fn eval_fleet_scores_the_written_tracks_as_the_bench_did() {
+    use cylindtrack::commands::bench::fleet::{FleetBenchArgs, METHODS, method_file, run};
+    use cylindtrack::commands::eval::{EvalArgs, run as eval};
+    let dir = tempfile::tempdir().unwrap();
+    let args = FleetBenchArgs {
+        scenarios: vec!["corridor".into()],
+        seeds: vec![5],
+        preset: "gated".into(),
+        seconds: Some(12.0),
+        figure: None,
+        tracks_dir: Some(dir.path().to_owned()),
+    };
+    let rows = run(&args).unwrap();
+    assert_eq!(rows.len(), 2 * METHODS.len());
+    for row in &rows {
+        let scene = dir.path().join(format!("corridor-5-{}", row.condition));
+        let mut e = EvalArgs::new(scene.join("fleet_gt.txt"), scene.join(method_file(&row.method)));
+        e.fleet = true;
+        e.json = true;
+        let v: serde_json::Value = serde_json::from_str(&eval(&e).unwrap()).unwrap();
+        let (at1, at05) = (&v["1"], &v["0.5"]);
+        let close = |a: &serde_json::Value, b: f64| {
+            (a.as_f64().unwrap_or(f64::NAN) - b).abs() < 1e-9 || (a.is_null() && b.is_nan())
+        };
+        assert!(close(&at1["idf1"], row.idf1_1m) && close(&at05["idf1"], row.idf1_05m), "{row:?} {v}");
+        assert!(close(&at1["mota"], row.mota_1m) && close(&at1["hota"], row.hota), "{row:?} {v}");
+        assert_eq!(at1["idsw"].as_u64().unwrap(), row.idsw, "{row:?}");
+        assert_eq!(at1["handoffs"].as_u64().unwrap(), row.handoffs, "{row:?}");
+        assert!(close(&at1["duplicates_percent"], row.duplicates_percent), "{row:?} {v}");
+    }
+    // Image-box options are refused in fleet mode, and fleet files are not image tracks.
+    let scene = dir.path().join("corridor-5-noise");
+    let mut e = EvalArgs::new(scene.join("fleet_gt.txt"), scene.join("fusion.txt"));
+    e.fleet = true;
+    e.width = Some(2048.0);
+    assert!(eval(&e).unwrap_err().to_string().contains("--width"));
+    e.width = None;
+    e.distances = vec![-1.0];
+    assert!(eval(&e).unwrap_err().to_string().contains("--distances"));
+    std::fs::write(scene.join("bad.txt"), "0.1,1,2.0\n").unwrap();
+    let mut e = EvalArgs::new(scene.join("fleet_gt.txt"), scene.join("bad.txt"));
+    e.fleet = true;
+    let message = eval(&e).unwrap_err().to_string();
+    assert!(message.contains("bad.txt") && message.contains("columns"), "{message}");
+}
+
+/// `simulate --scenario warehouse` writes the multi-robot tree (a robot
+/// folder each and the fleet ground truth); single-robot options are refused.
+#[test]
+fn simulate_writes_a_fleet_scene() {
+    use cylindtrack::commands::simulate::{SimulateArgs, run};
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = SimulateArgs::new("warehouse", 4);
+    args.seconds = Some(3.0);
+    let root = run(&args, dir.path()).unwrap();
+    assert_eq!(root, dir.path().join("warehouse-4"));
+    for robot in 1..=4 {
+        assert!(root.join(format!("robot-{robot}/pose.txt")).is_file());
+    }
+    let text = std::fs::read_to_string(root.join("fleet_gt.txt")).unwrap();
+    let rows = parse_points(&root.join("fleet_gt.txt"), &text).unwrap();
+    assert!(rows.iter().all(|(t, _, _)| *t <= 3.0 + 1e-9) && rows.len() > 100, "{}", rows.len());
+    args.frames = Some(10);
+    assert!(run(&args, dir.path()).unwrap_err().to_string().contains("--frames"));
+    let mut single = SimulateArgs::new("seam", 1);
+    single.seconds = Some(3.0);
+    assert!(run(&single, dir.path()).unwrap_err().to_string().contains("--seconds"));
 }

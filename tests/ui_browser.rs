@@ -3,7 +3,7 @@
 //! watches a simulated seam sequence streamed over gRPC with the robot's
 //! poses, and checks that the session appears, the track count equals the
 //! stream's last answer, a track that crosses the seam keeps one id on the
-//! strip, and the map shows the robot. Screenshots go to
+//! strip, and the map shows the robot and the fleet fuser's people. Screenshots go to
 //! `CYLINDTRACK_UI_SCREENSHOTS` when set (`make ui-screenshots`: docs/img).
 
 #[macro_use]
@@ -34,8 +34,10 @@ async fn the_page_shows_the_session_its_tracks_one_id_across_the_seam_and_the_ro
         "the browser test needs Chromium ({}) and playwright-core (tests/ui/node_modules): run `make browser-env`",
         chromium()
     );
-    let config =
+    let mut config =
         ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    // The map draws the fused fleet tracks too.
+    config.fleet.enabled = true;
     let server = service::start(config).await.unwrap();
     let id = "robot-5/cam-0";
     let mut client = TrackingServiceClient::connect(format!("http://{}", server.grpc_addr)).await.unwrap();

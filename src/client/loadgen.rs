@@ -37,6 +37,10 @@ pub struct LoadOptions {
     pub client: super::ClientOptions,
     /// What becomes of each session after its last frame.
     pub end: SessionEnd,
+    /// Each session a robot at its own place in the map: every frame
+    /// carries the robot's pose and a timestamp, so that a server with
+    /// `[fleet] enabled` fuses them ([`robot_pose`]).
+    pub fleet: bool,
 }
 
 /// What a load run does with the sessions it opened.
@@ -74,6 +78,7 @@ pub struct LoadReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct ServerTimingsUs {
     pub server_p50: u64,
+    pub server_p99: u64,
     pub server_mean: f64,
     pub tracker_p50: u64,
     pub tracker_mean: f64,
@@ -174,6 +179,15 @@ pub fn synthetic_frame(frame_index: u64, detections: usize, width: u32, height: 
     }
 }
 
+/// Where session `index`'s robot stands with `fleet`: a grid of ten
+/// columns 10 m apart, facing along `x`. The synthetic people stand 1.5 to
+/// 8.5 m from their robot, so neighbours' outer people come within the
+/// fuser's reach of each other, as in a real hall, and it has other robots'
+/// fleet tracks to weigh on every frame.
+pub fn robot_pose(index: usize) -> pb::Pose {
+    pb::Pose { x: 10.0 * (index % 10) as f64, y: 10.0 * (index / 10) as f64, yaw: 0.0 }
+}
+
 struct SessionOutcome {
     latencies: Vec<u64>,
     /// `(server_us, tracker_us)` of each answered frame.
@@ -217,7 +231,11 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
     let start = Instant::now();
     for f in 1..=options.frames {
         if let Some(p) = period {
-            let due = start + p * (f - 1) as u32;
+            // Sessions start spread over one period: a fleet's cameras are
+            // not in phase, and in-phase sessions would measure a burst of
+            // every session's frame at once instead of the steady rate.
+            let phase = p.mul_f64(index as f64 / options.sessions as f64);
+            let due = start + phase + p * (f - 1) as u32;
             tokio::time::sleep_until(due.into()).await;
         }
         let frame = match &options.images {
@@ -227,6 +245,12 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
                 ..Default::default()
             },
             None => synthetic_frame(f, options.detections, options.width, options.height),
+        };
+        let frame = if options.fleet {
+            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+            pb::Frame { timestamp: Some(now.as_secs_f64()), pose: Some(robot_pose(index)), ..frame }
+        } else {
+            frame
         };
         let sent_at = Instant::now();
         if tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Frame(frame)) }).await.is_err() {
@@ -294,6 +318,7 @@ fn summarize_server_timings(timings: &[(u64, u64)]) -> ServerTimingsUs {
     }
     ServerTimingsUs {
         server_p50: server.value_at_quantile(0.5),
+        server_p99: server.value_at_quantile(0.99),
         server_mean: server.mean(),
         tracker_p50: tracker.value_at_quantile(0.5),
         tracker_mean: tracker.mean(),

@@ -15,6 +15,14 @@
 //! values are means over alpha), counts are integers, and BCIC is `null`
 //! where there is no crossing event.
 //!
+//! Fleet mode (`--fleet`): `--gt` is a multi-robot scene's `fleet_gt.txt`
+//! (`time,id,x,y,robots`, as `simulate --scenario warehouse` writes it) and
+//! `--tracks` the fleet tracks at the same times (`time,id,x,y`), both in
+//! map metres; scored on the ground plane at each of `--distances`
+//! (docs/method.md §13): CLEAR, Identity and HOTA with the similarity
+//! max(0, 1 - d/2t), hand-offs kept and duplicates. A fleet track at a time
+//! the ground truth does not hold is a false positive.
+//!
 //! Decisions: in file mode the sequence is named after the tracker file
 //! (`<seq>.txt` in MOTChallenge layout) and `T_seq` is `--length` or the
 //! last frame in either file; in directory mode size and length come from
@@ -75,6 +83,13 @@ pub struct EvalArgs {
     /// report is the same for any number.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Score fleet tracks in the map frame: --gt is a fleet_gt.txt, --tracks
+    /// rows of time,id,x,y (metres).
+    #[arg(long)]
+    pub fleet: bool,
+    /// Fleet mode: the match distances, metres.
+    #[arg(long, value_delimiter = ',', default_value = "1.0,0.5")]
+    pub distances: Vec<f64>,
 }
 
 impl EvalArgs {
@@ -92,6 +107,8 @@ impl EvalArgs {
             json: false,
             timings: false,
             threads: None,
+            fleet: false,
+            distances: vec![1.0, 0.5],
         }
     }
 
@@ -163,6 +180,12 @@ pub fn evaluate(args: &EvalArgs) -> Result<Report> {
 
 /// Runs `eval` and returns what it prints.
 pub fn run(args: &EvalArgs) -> Result<String> {
+    if args.fleet {
+        return fleet(args);
+    }
+    if args.distances != [1.0, 0.5] {
+        return Err(Error::invalid("--distances", "is for --fleet; image tracks match by overlap"));
+    }
     let report = evaluate(args)?;
     if args.json {
         if report.sequences.iter().any(|m| m.name == COMBINED) {
@@ -222,4 +245,66 @@ pub fn table(report: &Report) -> String {
         }
     }
     out
+}
+
+/// Fleet mode: the metrics at each distance, a row each (or a JSON object
+/// whose members are the distances, each [`eval::fleet::FleetMetrics::to_json`]).
+pub fn fleet(args: &EvalArgs) -> Result<String> {
+    for (flag, given) in [
+        ("--width", args.width.is_some()),
+        ("--height", args.height.is_some()),
+        ("--length", args.length.is_some()),
+        ("--wrap-aware", args.wrap_aware),
+        ("--preproc", args.preproc.is_some()),
+        ("--bcic-sweep", args.bcic_sweep),
+    ] {
+        if given {
+            return Err(Error::invalid(flag, "does not apply to --fleet (map points, not image boxes)"));
+        }
+    }
+    if args.distances.is_empty() {
+        return Err(Error::invalid("--distances", "name one distance at least"));
+    }
+    let read = |path: &Path| -> Result<_> {
+        if path.is_dir() {
+            return Err(Error::invalid(
+                "--gt/--tracks",
+                format!("{} is a folder; --fleet reads files", path.display()),
+            ));
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Ok(eval::fleet::parse_points(path, &text)?)
+    };
+    let steps = eval::fleet::steps_from(read(&args.gt)?, read(&args.tracks)?);
+    let mut rows = Vec::new();
+    for &d in &args.distances {
+        rows.push(eval::fleet::evaluate_fleet(&steps, d).map_err(|e| Error::invalid("--distances", e.to_string()))?);
+    }
+    if args.json {
+        let members: serde_json::Map<String, serde_json::Value> =
+            rows.iter().map(|m| (format!("{}", m.threshold_m), m.to_json())).collect();
+        return Ok(format!("{}\n", serde_json::to_string_pretty(&members).expect("metrics serialize")));
+    }
+    let mut out = format!(
+        "{:>10} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6} {:>9} {:>8} {:>8}\n",
+        "distance", "IDF1", "IDP", "IDR", "MOTA", "HOTA", "IDSW", "handoffs", "kept%", "dup%"
+    );
+    let cell = |v: f64| if v.is_finite() { format!("{v:.3}") } else { "-".into() };
+    for m in &rows {
+        let _ = writeln!(
+            out,
+            "{:>10} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6} {:>9} {:>8} {:>8}",
+            format!("{} m", m.threshold_m),
+            cell(m.idf1),
+            cell(m.idp),
+            cell(m.idr),
+            cell(m.mota),
+            cell(m.hota),
+            m.idsw,
+            m.handoffs,
+            cell(m.handoffs_kept_percent),
+            cell(m.duplicates_percent)
+        );
+    }
+    Ok(out)
 }

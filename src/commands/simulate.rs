@@ -1,6 +1,9 @@
 //! `cylindtrack simulate`: a named panoramic scenario as a MOTChallenge
 //! tree (`<seq>/seqinfo.ini`, `gt/gt.txt`, `det/det.txt` with depth as an
 //! 11th column, `ego.txt`, and with `--render` the frames in `img1/`).
+//! The fleet scenarios (warehouse, corridor, load) write one such tree per
+//! robot, with `pose.txt` and `time.txt`, and the fleet's ground truth
+//! `fleet_gt.txt` (`time,id,x,y,robots`) that `eval --fleet` scores against.
 
 use crate::Result;
 use crate::geometry::ErpFrame;
@@ -9,7 +12,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct SimulateArgs {
-    /// seam, crowd, turning or mixed.
+    /// seam, crowd, turning or mixed; or a multi-robot scene: warehouse,
+    /// corridor or load.
     #[arg(long)]
     pub scenario: String,
     #[arg(long, default_value_t = 1)]
@@ -29,6 +33,9 @@ pub struct SimulateArgs {
     /// Also write the frames as JPEG under <seq>/img1/.
     #[arg(long)]
     pub render: bool,
+    /// Length of a multi-robot scene, seconds (default: the scenario's).
+    #[arg(long)]
+    pub seconds: Option<f64>,
 }
 
 impl SimulateArgs {
@@ -42,6 +49,7 @@ impl SimulateArgs {
             fps: 30.0,
             seam_padding: None,
             render: false,
+            seconds: None,
         }
     }
 
@@ -63,8 +71,15 @@ impl SimulateArgs {
     }
 }
 
-/// Simulates and writes the tree under `out`; returns the sequence folder.
+/// Simulates and writes the tree under `out`; returns the sequence folder
+/// (a multi-robot scene's folder of robots).
 pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
+    if sim::fleet::FLEET_SCENARIOS.contains(&args.scenario.as_str()) {
+        return fleet(args, out);
+    }
+    if args.seconds.is_some() {
+        return Err(crate::Error::invalid("--seconds", "is the length of a multi-robot scene; use --frames"));
+    }
     let sequence = args.sequence()?;
     let dir = sequence.write_tree(out)?;
     if args.render {
@@ -73,4 +88,21 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
         bar.finish_and_clear();
     }
     Ok(dir)
+}
+
+fn fleet(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
+    // The robots' cameras, rates and detector are the scene's own.
+    for (flag, given) in [("--frames", args.frames.is_some()), ("--render", args.render)] {
+        if given {
+            return Err(crate::Error::invalid(
+                flag,
+                format!("does not apply to the multi-robot scene {:?}", args.scenario),
+            ));
+        }
+    }
+    let mut scenario = sim::fleet::FleetScenario::named(&args.scenario)?;
+    if let Some(s) = args.seconds {
+        scenario.seconds = s;
+    }
+    Ok(sim::fleet::simulate_fleet(&scenario, args.seed)?.write_tree(out)?)
 }

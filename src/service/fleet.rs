@@ -252,8 +252,10 @@ impl FleetHub {
             .into_iter()
             .filter(|(_, f)| f.dirty.swap(false, Ordering::AcqRel))
             .map(|(tenant, f)| {
-                let json = serde_json::to_string(&*f.fuser.lock().expect("fleet fuser")).expect("fleets serialize");
-                (tenant.to_string(), json)
+                // Copied under the lock and written out after it: a copy
+                // holds the frame path up far less than serializing would.
+                let copy = f.fuser.lock().expect("fleet fuser").clone();
+                (tenant.to_string(), serde_json::to_string(&copy).expect("fleets serialize"))
             })
             .collect()
     }

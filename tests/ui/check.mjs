@@ -141,6 +141,10 @@ async function main() {
     await waitFor(page, '#map-track-count > 0',
       () => Number(document.querySelector('#map-track-count')?.textContent) > 0, null,
       () => document.querySelector('#map-track-count')?.textContent);
+    // The fleet fuser's people, from /v1/fleet/events, on the same map.
+    await waitFor(page, '#map-fleet-count > 0',
+      () => Number(document.querySelector('#map-fleet-count')?.textContent) > 0, null,
+      () => document.querySelector('#map-fleet-count')?.textContent);
     if (shots) await page.screenshot({ path: path.join(shots, 'ui-map.png'), fullPage: true });
     checkPageErrors();
   } finally {

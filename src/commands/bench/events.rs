@@ -93,6 +93,7 @@ fn load(
         images: None,
         client: Default::default(),
         end: SessionEnd::Keep,
+        fleet: false,
     }
 }
 

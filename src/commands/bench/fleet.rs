@@ -216,6 +216,29 @@ pub struct FleetBenchArgs {
     pub seconds: Option<f64>,
     /// A top-down picture of the first scene (fusion beside no fusion).
     pub figure: Option<std::path::PathBuf>,
+    /// Also write each scene's `fleet_gt.txt` and every method's fleet
+    /// tracks (`<method>.txt`, `time,id,x,y`) under
+    /// `<dir>/<scenario>-<seed>-<condition>/`, for `eval --fleet`.
+    pub tracks_dir: Option<std::path::PathBuf>,
+}
+
+/// The file name a method's fleet tracks go to: `fusion.txt`,
+/// `no-fusion.txt`, `nearest-1.0m.txt`.
+pub fn method_file(method: &str) -> String {
+    format!("{}.txt", method.replace(" m", "m").replace(' ', "-"))
+}
+
+/// The fleet tracks of every step as `eval --fleet` reads them (positions
+/// in full precision, so the file scores exactly as the steps do).
+pub fn tracks_text(steps: &[FleetStep]) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    for step in steps {
+        for t in &step.tracks {
+            let _ = writeln!(out, "{:.6},{},{},{}", step.time, t.id, t.x, t.y);
+        }
+    }
+    out
 }
 
 pub const METHODS: [&str; 3] = ["fusion", "no fusion", "nearest 1.0 m"];
@@ -263,6 +286,14 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
                 }
                 let run = simulate_fleet(&scenario, seed)?;
                 let frames = tracked_frames(&run, &args.preset)?;
+                let written = match &args.tracks_dir {
+                    Some(dir) => {
+                        let scene = dir.join(format!("{name}-{seed}-{condition}"));
+                        crate::io::write_atomically(&scene.join("fleet_gt.txt"), run.truth_text())?;
+                        Some(scene)
+                    }
+                    None => None,
+                };
                 let mut methods: Vec<(&str, Box<dyn FleetMethod>)> = vec![
                     (METHODS[0], Box::new(Fusion(FleetFuser::new(config.clone())?))),
                     (METHODS[1], Box::new(Baseline::no_fusion(config.feed_live_seconds))),
@@ -271,6 +302,9 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
                 let mut drawn = Vec::new();
                 for (method, m) in &mut methods {
                     let steps = run_method(&run, &frames, m.as_mut())?;
+                    if let Some(scene) = &written {
+                        crate::io::write_atomically(&scene.join(method_file(method)), tracks_text(&steps))?;
+                    }
                     if rows.len() < METHODS.len() && *method != METHODS[2] {
                         drawn.push((*method, steps.clone()));
                     }
@@ -372,4 +406,231 @@ pub fn figure(run: &FleetRun, fused: &[FleetStep], none: &[FleetStep], path: &st
         }
         Ok(())
     })
+}
+
+/// What one method's ingest cost on one scene.
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetCostRow {
+    pub scenario: String,
+    pub seed: u64,
+    pub robots: usize,
+    pub people: usize,
+    pub frames: usize,
+    pub method: String,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    pub mean_us: f64,
+    /// Fleet ids the method held at the end.
+    pub fleet_tracks: usize,
+}
+
+/// Times every frame's ingest, the fuser's and the no-fusion baseline's,
+/// frame by frame in turn so that a machine whose speed drifts affects both
+/// alike. The fuser's figure includes what the service does with its
+/// answer on the frame path: the views of the fleet tracks it changed.
+pub fn cost(args: &FleetBenchArgs) -> Result<Vec<FleetCostRow>> {
+    let config = FleetConfig::default();
+    let mut rows = Vec::new();
+    for name in &args.scenarios {
+        let seed = *args.seeds.first().ok_or_else(|| Error::invalid("--seeds", "name a seed"))?;
+        let mut scenario = FleetScenario::named(name)?;
+        if let Some(s) = args.seconds {
+            scenario.seconds = s;
+        }
+        let run = simulate_fleet(&scenario, seed)?;
+        let frames = tracked_frames(&run, &args.preset)?;
+        let mut fuser = FleetFuser::new(config.clone())?;
+        let mut baseline = Baseline::no_fusion(config.feed_live_seconds);
+        let (mut fused_ns, mut baseline_ns) = (Vec::new(), Vec::new());
+        for f in &frames {
+            let frame = FleetFrame {
+                session: &f.session,
+                time: f.time,
+                arrival: f.arrival,
+                camera: Some(f.camera),
+                tracks: &f.tracks,
+            };
+            let start = std::time::Instant::now();
+            let answer = fuser.ingest(&frame)?;
+            std::hint::black_box(fuser.views(&answer.changed, f.time));
+            fused_ns.push(start.elapsed().as_nanos() as f64);
+            let start = std::time::Instant::now();
+            baseline.ingest(f)?;
+            baseline_ns.push(start.elapsed().as_nanos() as f64);
+        }
+        let held = [fuser.tracks().count(), baseline.next_id as usize - 1];
+        for ((method, mut ns), fleet_tracks) in [("fusion", fused_ns), ("no fusion", baseline_ns)].into_iter().zip(held)
+        {
+            ns.sort_by(f64::total_cmp);
+            let at = |q: f64| ns[((ns.len() - 1) as f64 * q).round() as usize] / 1e3;
+            rows.push(FleetCostRow {
+                scenario: name.clone(),
+                seed,
+                robots: scenario.robots,
+                people: scenario.people,
+                frames: ns.len(),
+                method: method.into(),
+                p50_us: at(0.5),
+                p99_us: at(0.99),
+                max_us: at(1.0),
+                mean_us: ns.iter().sum::<f64>() / ns.len().max(1) as f64 / 1e3,
+                fleet_tracks,
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// loadgen's sessions as robots of one fleet, for [`service_cost`].
+#[derive(Debug, Clone, Serialize)]
+pub struct ServiceCostArgs {
+    pub robots: usize,
+    pub people: usize,
+    /// Frames per second per robot; 0: closed loop, as fast as answers come.
+    pub rate: f64,
+    pub frames: u64,
+    pub rounds: usize,
+}
+
+/// One round: the same load against the service with fusion on and off.
+#[derive(Debug, Clone, Serialize)]
+pub struct ServiceCostRound {
+    pub fusion_on: crate::client::loadgen::LoadReport,
+    pub fusion_off: crate::client::loadgen::LoadReport,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ServiceCost {
+    pub rounds: Vec<ServiceCostRound>,
+    /// Medians over rounds of on minus off, microseconds: the round trip's
+    /// p50 and p99, and the server's own time per frame (p99).
+    pub p50_added_us: i64,
+    pub p99_added_us: i64,
+    pub server_p99_added_us: i64,
+    /// Median over rounds of frames/s with fusion over frames/s without.
+    pub throughput_ratio: f64,
+    /// Fleet tracks the fused service held at the end.
+    pub fleet_tracks: usize,
+}
+
+/// Starts the service twice in this process, with `[fleet] enabled` and
+/// without, and runs loadgen's robots (poses and timestamps on every frame)
+/// against each, back to back in alternating order, `rounds` times; both
+/// services compute the tracks' map positions, so the difference is the
+/// fuser's (and its publishing and storing) alone.
+pub async fn service_cost(args: &ServiceCostArgs) -> Result<ServiceCost> {
+    use crate::client::loadgen::{LoadOptions, SessionEnd, run};
+    use crate::service::config::ServiceConfig;
+    if args.robots == 0 || args.frames == 0 || args.rounds == 0 {
+        return Err(Error::invalid("--robots/--frames/--rounds", "must be at least 1"));
+    }
+    let off = ServiceConfig { grpc_addr: "127.0.0.1:0".into(), http_addr: "127.0.0.1:0".into(), ..Default::default() };
+    let mut on = off.clone();
+    on.fleet.enabled = true;
+    let (on, off) = (crate::service::start(on).await?, crate::service::start(off).await?);
+    let options = |target: std::net::SocketAddr, prefix: String| LoadOptions {
+        target: target.to_string(),
+        sessions: args.robots,
+        frames: args.frames,
+        detections: args.people,
+        rate: args.rate,
+        width: 2048,
+        height: 480,
+        preset: "gated".into(),
+        prefix,
+        images: None,
+        client: Default::default(),
+        // Closed after the round, so each round's robots are the fleet's
+        // only live ones (the earlier rounds' people stay as lost tracks).
+        end: SessionEnd::Close,
+        fleet: true,
+    };
+    let mut rounds = Vec::new();
+    for round in 0..args.rounds {
+        let prefix = format!("robot-r{round}");
+        let (fusion_on, fusion_off) = if round % 2 == 0 {
+            let a = run(options(on.grpc_addr, prefix.clone())).await?;
+            (a, run(options(off.grpc_addr, prefix)).await?)
+        } else {
+            let b = run(options(off.grpc_addr, prefix.clone())).await?;
+            (run(options(on.grpc_addr, prefix)).await?, b)
+        };
+        rounds.push(ServiceCostRound { fusion_on, fusion_off });
+    }
+    let fleet_tracks = on.manager.fleet().map_or(0, |f| f.snapshot("default").tracks.len());
+    on.shutdown().await?;
+    off.shutdown().await?;
+    let median = |f: &dyn Fn(&ServiceCostRound) -> f64| {
+        let mut v: Vec<f64> = rounds.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    Ok(ServiceCost {
+        p50_added_us: median(&|r| r.fusion_on.latency_us.p50 as f64 - r.fusion_off.latency_us.p50 as f64) as i64,
+        p99_added_us: median(&|r| r.fusion_on.latency_us.p99 as f64 - r.fusion_off.latency_us.p99 as f64) as i64,
+        server_p99_added_us: median(&|r| {
+            r.fusion_on.server_us.server_p99 as f64 - r.fusion_off.server_us.server_p99 as f64
+        }) as i64,
+        throughput_ratio: median(&|r| r.fusion_on.frames_per_second / r.fusion_off.frames_per_second),
+        fleet_tracks,
+        rounds,
+    })
+}
+
+pub fn cost_markdown(
+    args: &FleetBenchArgs,
+    rows: &[FleetCostRow],
+    load: &ServiceCostArgs,
+    service: &ServiceCost,
+) -> String {
+    let mut out = format!(
+        "# The fleet fuser's cost per frame\n\n`cylindtrack bench fleet --cost --scenarios {} --seeds {}{}`\n\n\
+         Time of one robot frame's ingest (and, for the fuser, the views of the fleet tracks it changed, \
+         as the service's frame path builds them), the two methods timed frame by frame in turn.\n\n\
+         | scenario | robots | people | frames | method | p50 us | p99 us | max us | mean us | fleet ids held |\n\
+         |---|---:|---:|---:|---|---:|---:|---:|---:|---:|\n",
+        args.scenarios.join(","),
+        args.seeds.first().map(u64::to_string).unwrap_or_default(),
+        args.seconds.map(|s| format!(" --seconds {s}")).unwrap_or_default()
+    );
+    for r in rows {
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+            r.scenario, r.robots, r.people, r.frames, r.method, r.p50_us, r.p99_us, r.max_us, r.mean_us, r.fleet_tracks
+        ));
+    }
+    out.push_str(&format!(
+        "\n## Through the service\n\n`--robots {} --people {} --rate {} --frames {} --rounds {}`: loadgen's sessions \
+         as robots 10 m apart, every frame with a pose and a timestamp, against the service with `[fleet] enabled` \
+         and without, in one process, back to back in alternating order. Round trips (client to answer) and the \
+         server's own time per frame, microseconds.\n\n\
+         | round | fusion | frames/s | p50 | p99 | max | server p50 | server p99 |\n\
+         |---:|---|---:|---:|---:|---:|---:|---:|\n",
+        load.robots, load.people, load.rate, load.frames, load.rounds
+    ));
+    for (k, r) in service.rounds.iter().enumerate() {
+        for (name, l) in [("on", &r.fusion_on), ("off", &r.fusion_off)] {
+            out.push_str(&format!(
+                "| {} | {name} | {:.0} | {} | {} | {} | {} | {} |\n",
+                k + 1,
+                l.frames_per_second,
+                l.latency_us.p50,
+                l.latency_us.p99,
+                l.latency_us.max,
+                l.server_us.server_p50,
+                l.server_us.server_p99
+            ));
+        }
+    }
+    out.push_str(&format!(
+        "\nMedians over rounds, on minus off: p50 {:+} us, p99 {:+} us, server p99 {:+} us; throughput ratio {:.3}; \
+         {} fleet tracks held at the end.\n",
+        service.p50_added_us,
+        service.p99_added_us,
+        service.server_p99_added_us,
+        service.throughput_ratio,
+        service.fleet_tracks
+    ));
+    out
 }

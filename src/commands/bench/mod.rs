@@ -191,6 +191,7 @@ pub async fn service(
                     client: client.clone(),
                     // The server is this run's own; closing would only add calls.
                     end: SessionEnd::Keep,
+                    fleet: false,
                 }
             };
             let (echo, service) = if round % 2 == 0 {

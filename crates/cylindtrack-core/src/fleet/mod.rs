@@ -367,16 +367,16 @@ enum Cut {
     Others(usize),
 }
 
-/// Information-weighted mean of independent estimates.
-fn fuse(estimates: &[Estimate]) -> Option<Estimate> {
-    let first = estimates.first()?;
-    if estimates.len() == 1 {
-        return Some(*first);
-    }
+/// Information-weighted mean of independent estimates (an iterator: the
+/// search fuses on every candidate, and a list each time would cost more
+/// than the sums).
+fn fuse(mut estimates: impl Iterator<Item = Estimate>) -> Option<Estimate> {
+    let first = estimates.next()?;
+    let Some(second) = estimates.next() else { return Some(first) };
     let mut info = Cov2::default();
     let (mut px, mut py, mut wsum) = (0.0, 0.0, 0.0);
     let (mut vx, mut vy) = (0.0, 0.0);
-    for e in estimates {
+    for e in [first, second].into_iter().chain(estimates) {
         let inv = e.cov.inverse();
         info = info.plus(inv);
         let (a, b) = inv.apply(e.x, e.y);
@@ -416,12 +416,11 @@ impl FleetTrack {
     /// The position estimate at `time` from the live feeds, or coasting
     /// from the last fused one when none is live.
     pub fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
-        let live: Vec<&Feed> = self.feeds.iter().filter(|f| f.live_at(time, config)).collect();
+        let live = || self.feeds.iter().filter(|f| f.live_at(time, config));
         // A feed that disagrees with the others is left out of the fusion
         // until it agrees again or is cut off, unless all of them do.
-        let trusted: Vec<Estimate> = live.iter().filter(|f| f.failures == 0).map(|f| f.at(time, config)).collect();
-        let chosen = if trusted.is_empty() { live.iter().map(|f| f.at(time, config)).collect() } else { trusted };
-        if let Some(e) = fuse(&chosen) {
+        let any_trusted = live().any(|f| f.failures == 0);
+        if let Some(e) = fuse(live().filter(|f| !any_trusted || f.failures == 0).map(|f| f.at(time, config))) {
             return e;
         }
         let e = &self.estimate;
@@ -435,6 +434,35 @@ impl FleetTrack {
             vy: if dt > config.coast_seconds { 0.0 } else { e.vy },
             cov: e.cov.plus(Cov2::isotropic((config.walk_sigma * dt).powi(2))),
         }
+    }
+
+    /// A cheap first test before the exact one: false only when the track
+    /// cannot lie within `reach` of the box `(x0, y0, x1, y1)` at `time`.
+    /// A lost track's coasted position is exact; an active one's fusion is
+    /// taken to lie within [`FUSION_SLACK`] of one of its live feeds (they
+    /// agree within the keep gate, metres apart at most). It keeps the
+    /// search from fusing every fleet track of a tenant on every frame.
+    fn may_reach(&self, time: f64, area: (f64, f64, f64, f64), reach: f64, config: &FleetConfig) -> bool {
+        let (x0, y0, x1, y1) = area;
+        let near = |x: f64, y: f64, r: f64| {
+            let dx = (x0 - x).max(x - x1).max(0.0);
+            let dy = (y0 - y).max(y - y1).max(0.0);
+            dx * dx + dy * dy <= r * r
+        };
+        let mut active = false;
+        for f in self.feeds.iter().filter(|f| f.live_at(time, config)) {
+            active = true;
+            let e = &f.estimate;
+            let dt = time - e.time;
+            if near(e.x + e.vx * dt, e.y + e.vy * dt, reach + FUSION_SLACK) {
+                return true;
+            }
+        }
+        if active {
+            return false;
+        }
+        let e = self.at(time, config);
+        near(e.x, e.y, reach)
     }
 
     /// Whether a feed is live at `time`.
@@ -493,11 +521,21 @@ pub struct FleetFuser {
     watermark: Option<f64>,
     merges: u64,
     splits: u64,
+    /// Searches every fleet track, without the cheap first test (for the
+    /// test that the first test never changes an answer).
+    #[cfg_attr(feature = "serde", serde(skip))]
+    exhaustive: bool,
 }
 
 /// An active fleet track is never joined or merged beyond this, metres:
 /// its gate is tight, and the bound keeps the search short.
 pub const ACTIVE_REACH: f64 = 4.0;
+
+/// How far an active fleet track's fused position is taken to lie, at most,
+/// from the nearest of its live feeds, metres: the bound of the cheap first
+/// test of the search (`FleetTrack::may_reach`). Feeds that disagree by more
+/// are cut off long before.
+const FUSION_SLACK: f64 = ACTIVE_REACH;
 
 /// Largest magnitude of a time taken, seconds (Unix time is about 1.8e9).
 pub const MAX_TIME: f64 = 1e11;
@@ -522,7 +560,15 @@ impl FleetFuser {
             watermark: None,
             merges: 0,
             splits: 0,
+            exhaustive: false,
         })
+    }
+
+    /// Searches every fleet track on every frame, without the cheap first
+    /// test: slower, and the same answers (what a test checks).
+    #[doc(hidden)]
+    pub fn search_exhaustively(&mut self) {
+        self.exhaustive = true;
     }
 
     /// The constants it runs with.
@@ -768,14 +814,9 @@ impl FleetFuser {
         let others_live = track.feeds.iter().enumerate().any(|(j, f)| witness(j, f));
         let other_robot_live = track.feeds.iter().enumerate().any(|(j, f)| witness(j, f) && f.session != feed.session);
         let agrees = if others_live {
-            let witnesses: Vec<Estimate> = track
-                .feeds
-                .iter()
-                .enumerate()
-                .filter(|(j, f)| witness(*j, f))
-                .map(|(_, f)| f.at(time, &config))
-                .collect();
-            let others = fuse(&witnesses).expect("one at least");
+            let witnesses =
+                track.feeds.iter().enumerate().filter(|(j, f)| witness(*j, f)).map(|(_, f)| f.at(time, &config));
+            let others = fuse(witnesses).expect("one at least");
             let e = &feed.estimate;
             others.cov.plus(e.cov).mahalanobis(e.x - others.x, e.y - others.y) <= config.keep_gate
         } else {
@@ -826,8 +867,17 @@ impl FleetFuser {
         let observed: BTreeSet<u64> = frame.tracks.iter().filter(|t| t.observed).map(|t| t.track).collect();
         let radius2 = config.reacquire_radius * config.reacquire_radius;
         let near2 = ACTIVE_REACH * ACTIVE_REACH;
+        let area =
+            unbound.iter().fold((f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY), |a, (f, _)| {
+                let (x, y) = (f.estimate.x, f.estimate.y);
+                (a.0.min(x), a.1.min(y), a.2.max(x), a.3.max(y))
+            });
+        let widest = config.reacquire_radius.max(ACTIVE_REACH);
         let mut pairs = Vec::new();
         for track in self.tracks.values() {
+            if !self.exhaustive && !track.may_reach(time, area, widest, &config) {
+                continue;
+            }
             // One robot seeing two people sees two people.
             if track.feeds.iter().any(|f| f.session == frame.session && observed.contains(&f.track)) {
                 continue;
@@ -904,25 +954,23 @@ impl FleetFuser {
             }
             let e = track.at(time, &config);
             let sessions = track.live_sessions(time, &config);
-            let unverified = |names: &BTreeSet<&str>| {
-                names.iter().any(|s| self.sessions.get(*s).is_some_and(|st| st.unverified_at(time)))
-            };
-            if unverified(&sessions) {
+            let unverified = |name: &str| self.sessions.get(name).is_some_and(|st| st.unverified_at(time));
+            if sessions.iter().any(|s| unverified(s)) {
                 continue;
             }
             let mut best: Option<(f64, u64)> = None;
             for other in self.tracks.values() {
-                if other.id == id || !other.is_active(time, &config) {
+                if other.id == id
+                    || !other.is_active(time, &config)
+                    || !(self.exhaustive || other.may_reach(time, (e.x, e.y, e.x, e.y), ACTIVE_REACH, &config))
+                    || other.feeds.iter().any(|f| sessions.contains(f.session.as_str()))
+                    || other.feeds.iter().any(|f| f.live_at(time, &config) && unverified(&f.session))
+                {
                     continue;
                 }
                 let o = other.at(time, &config);
                 let (dx, dy) = (e.x - o.x, e.y - o.y);
                 if dx * dx + dy * dy > radius2 {
-                    continue;
-                }
-                if other.feeds.iter().any(|f| sessions.contains(f.session.as_str()))
-                    || unverified(&other.live_sessions(time, &config))
-                {
                     continue;
                 }
                 let d2 = e.cov.plus(o.cov).mahalanobis(dx, dy);
