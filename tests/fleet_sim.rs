@@ -114,7 +114,7 @@ fn the_fleet_ground_truth_reads_back_from_its_files() {
 /// format carries every position and time the metrics use.
 #[test]
 fn eval_fleet_scores_the_written_tracks_as_the_bench_did() {
-    use cylindtrack::commands::bench::fleet::{FleetBenchArgs, METHODS, method_file, run};
+    use cylindtrack::commands::bench::fleet::{CONDITIONS, FleetBenchArgs, METHODS, method_file, run};
     use cylindtrack::commands::eval::{EvalArgs, run as eval};
     let dir = tempfile::tempdir().unwrap();
     let args = FleetBenchArgs {
@@ -126,7 +126,7 @@ fn eval_fleet_scores_the_written_tracks_as_the_bench_did() {
         tracks_dir: Some(dir.path().to_owned()),
     };
     let rows = run(&args).unwrap();
-    assert_eq!(rows.len(), 2 * METHODS.len());
+    assert_eq!(rows.len(), CONDITIONS.len() * METHODS.len());
     for row in &rows {
         let scene = dir.path().join(format!("corridor-5-{}", row.condition));
         let mut e = EvalArgs::new(scene.join("fleet_gt.txt"), scene.join(method_file(&row.method)));
@@ -180,4 +180,27 @@ fn simulate_writes_a_fleet_scene() {
     let mut single = SimulateArgs::new("seam", 1);
     single.seconds = Some(3.0);
     assert!(run(&single, dir.path()).unwrap_err().to_string().contains("--seconds"));
+}
+
+/// With the detector's appearance embeddings (the simulator's stand-in for
+/// a re-identification network) the fuser keeps people's ids over gaps in
+/// sight that position alone loses, on the same walks; the baselines,
+/// which ignore appearance, are unchanged by it.
+#[test]
+fn appearance_lifts_fleet_identity_on_the_same_walks() {
+    use cylindtrack::commands::bench::fleet::APPEARANCE_NOISE;
+    let base = FleetScenario { seconds: 30.0, ..FleetScenario::named("warehouse").unwrap() };
+    let looks = FleetScenario { appearance_noise: Some(APPEARANCE_NOISE), ..base.clone() };
+    let config = FleetConfig::default();
+    let score = |scenario: &FleetScenario| {
+        let run = simulate_fleet(scenario, 7).unwrap();
+        let frames = tracked_frames(&run, "gated").unwrap();
+        let fused = run_method(&run, &frames, &mut Fusion(FleetFuser::new(config.clone()).unwrap())).unwrap();
+        let none = run_method(&run, &frames, &mut Baseline::no_fusion(config.feed_live_seconds)).unwrap();
+        (evaluate_fleet(&fused, 1.0).unwrap(), evaluate_fleet(&none, 1.0).unwrap())
+    };
+    let ((plain, plain_none), (seen, seen_none)) = (score(&base), score(&looks));
+    assert_eq!(plain_none, seen_none, "the walks and the session tracks are the same");
+    assert!(seen.idf1 > plain.idf1 + 5.0, "IDF1 {} with appearance, {} without", seen.idf1, plain.idf1);
+    assert!(seen.duplicates_percent < 3.0 && seen.handoffs_kept_percent > 90.0, "{seen:?}");
 }

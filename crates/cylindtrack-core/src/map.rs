@@ -209,6 +209,7 @@ mod tests {
             detection: None,
             map: None,
             fleet_id: 0,
+            embedding: None,
         }
     }
 

@@ -107,6 +107,22 @@ pub struct FleetScenario {
     pub detector: DetectorConfig,
     /// How often the fleet ground truth is written, seconds.
     pub eval_step: f64,
+    /// Detections carry an appearance embedding of [`APPEARANCE_DIM`]
+    /// values, a re-identification network's stand-in: the person's own
+    /// unit vector plus Gaussian noise of this length relative to it, drawn
+    /// afresh for every detection (a false positive's is random). `None`:
+    /// no embeddings.
+    pub appearance_noise: Option<f64>,
+}
+
+/// Length of the simulated appearance embeddings.
+pub const APPEARANCE_DIM: usize = 32;
+
+/// A random unit vector of [`APPEARANCE_DIM`] values.
+fn random_look(rng: &mut ChaCha8Rng, normal: &Normal<f64>) -> Vec<f64> {
+    let v: Vec<f64> = (0..APPEARANCE_DIM).map(|_| normal.sample(rng)).collect();
+    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    v.into_iter().map(|x| x / norm).collect()
 }
 
 /// The fleet scenarios `simulate --fleet` and `bench fleet` know.
@@ -143,6 +159,7 @@ impl FleetScenario {
             camera_height: 1.0,
             detector: DetectorConfig::default(),
             eval_step: 0.1,
+            appearance_noise: None,
         };
         match name {
             "warehouse" => Ok(base),
@@ -177,6 +194,11 @@ impl FleetScenario {
         }
         if self.fps.is_empty() {
             return Err(Error::invalid("fps", "needs one rate at least"));
+        }
+        if let Some(noise) = self.appearance_noise
+            && !(noise.is_finite() && (0.0..=100.0).contains(&noise))
+        {
+            return Err(Error::invalid("appearance_noise", format!("must be in [0, 100], got {noise}")));
         }
         for &fps in &self.fps {
             let per_tick = 1.0 / (fps * TICK);
@@ -331,6 +353,12 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
             truth: Vec::new(),
         })
         .collect();
+    // Their own streams, so that scenes without appearance stay as they were.
+    let mut look_rngs: Vec<ChaCha8Rng> = (0..s.robots).map(|k| stream(seed, &s.name, 200 + k as u64)).collect();
+    let looks: Vec<Vec<f64>> = {
+        let mut rng = stream(seed, &s.name, 300);
+        walkers.iter().map(|_| random_look(&mut rng, &normal)).collect()
+    };
     let mut last_yaw: Vec<Option<f64>> = vec![None; s.robots];
     // Who each robot annotated, by tick, for the fleet ground truth.
     let mut seen_by_tick: Vec<Vec<(u64, usize)>> = Vec::new();
@@ -392,7 +420,20 @@ pub fn simulate_fleet(scenario: &FleetScenario, seed: u64) -> Result<FleetRun> {
                 .collect();
             seen_now.extend(gt.iter().map(|g| (g.id, k)));
             gt.sort_by_key(|g| g.id);
-            let detections = rounded_detections(raw);
+            let mut detections = rounded_detections(raw);
+            if let Some(noise) = s.appearance_noise {
+                let rng = &mut look_rngs[k];
+                for d in &mut detections {
+                    let own = match d.source {
+                        Some(id) => looks[(id - 1) as usize].clone(),
+                        None => random_look(rng, &normal),
+                    };
+                    let spread = noise / (APPEARANCE_DIM as f64).sqrt();
+                    let seen: Vec<f64> = own.iter().map(|v| v + spread * normal.sample(rng)).collect();
+                    let norm = seen.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+                    d.detection.embedding = Some(seen.iter().map(|v| (v / norm) as f32).collect());
+                }
+            }
             let run = &mut runs[k];
             let index = run.sequence.frames.len() as u64 + 1;
             run.sequence.frames.push(SimFrame { index, pose, ego_yaw, gt, detections, figures: Vec::new() });

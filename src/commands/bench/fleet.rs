@@ -196,7 +196,8 @@ pub fn run_method(run: &FleetRun, frames: &[TrackedFrame], method: &mut dyn Flee
 pub struct FleetBenchRow {
     pub scenario: String,
     pub seed: u64,
-    /// `noise` (σ 0.1 m, 1°) or `noise+jump` (one robot's localiser jumps 0.5 m once).
+    /// `noise` (σ 0.1 m, 1°), `noise+jump` (one robot's localiser jumps
+    /// 0.5 m once), and either `+appearance` (detections carry embeddings).
     pub condition: String,
     pub method: String,
     pub idf1_1m: f64,
@@ -243,6 +244,16 @@ pub fn tracks_text(steps: &[FleetStep]) -> String {
 
 pub const METHODS: [&str; 3] = ["fusion", "no fusion", "nearest 1.0 m"];
 
+/// The scenes' conditions: localiser noise, one localiser jump, and each
+/// with the detector's appearance embeddings.
+pub const CONDITIONS: [&str; 4] = ["noise", "noise+jump", "noise+appearance", "noise+jump+appearance"];
+
+/// How rough a single detection's simulated embedding is (the noise's
+/// length relative to the person's own unit vector; docs/method.md §13):
+/// one detection's embedding is about 0.55 alike (cosine) to the person's
+/// own, two people's about 0 ± 0.18.
+pub const APPEARANCE_NOISE: f64 = 1.5;
+
 fn row(
     scenario: &str,
     seed: u64,
@@ -276,12 +287,15 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
     let mut rows = Vec::new();
     for name in &args.scenarios {
         for &seed in &args.seeds {
-            for condition in ["noise", "noise+jump"] {
+            for condition in CONDITIONS {
                 let mut scenario = FleetScenario::named(name)?;
                 if let Some(s) = args.seconds {
                     scenario.seconds = s;
                 }
-                if condition == "noise+jump" {
+                if condition.contains("appearance") {
+                    scenario.appearance_noise = Some(APPEARANCE_NOISE);
+                }
+                if condition.contains("jump") {
                     scenario.jump = Some(PoseJump { robot: 1, time: scenario.seconds / 2.0, dx: 0.5, dy: 0.0 });
                 }
                 let run = simulate_fleet(&scenario, seed)?;
@@ -340,7 +354,7 @@ pub fn markdown(args: &FleetBenchArgs, rows: &[FleetBenchRow]) -> String {
         args.seconds.map(|s| format!(" --seconds {s}")).unwrap_or_default()
     );
     for scenario in &args.scenarios {
-        for condition in ["noise", "noise+jump"] {
+        for condition in CONDITIONS {
             for method in METHODS {
                 let group: Vec<&FleetBenchRow> = rows
                     .iter()

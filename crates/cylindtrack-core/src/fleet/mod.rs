@@ -131,6 +131,28 @@ pub struct FleetConfig {
     pub jump_hold_seconds: f64,
     /// Fastest a person moves, metres per second (velocities are clamped to it).
     pub max_person_speed: f64,
+    /// Where feeds carry appearance (the detector's embeddings): the cost,
+    /// in units of the chi-square distance, of a join between appearances
+    /// that are orthogonal rather than the same.
+    pub appearance_weight: f64,
+    /// A lost fleet track is not joined by a feed whose appearance is less
+    /// similar than this (cosine), nor are two fleet tracks merged.
+    pub appearance_min_similarity: f64,
+    /// How far a lost fleet track is looked for when both sides carry
+    /// appearance, metres (instead of `reacquire_radius`).
+    pub appearance_reach: f64,
+    /// How much of a fleet track's appearance each agreeing feed's replaces.
+    pub appearance_rate: f64,
+    /// A fleet track younger than this, seconds, fed by one robot, is
+    /// taken back into a lost one whose appearance is at least
+    /// `appearance_reid_similarity` alike (and within `gate` and
+    /// `appearance_reach`) after `merge_after` checks: a person seen again
+    /// keeps the id they had even when the first frames' appearance was too
+    /// rough to join on.
+    pub appearance_reid_seconds: f64,
+    /// How alike (cosine) a young fleet track and a lost one must look to
+    /// be taken for one person (`appearance_reid_seconds`).
+    pub appearance_reid_similarity: f64,
 }
 
 impl Default for FleetConfig {
@@ -157,6 +179,12 @@ impl Default for FleetConfig {
             jump_tolerance: 0.3,
             jump_hold_seconds: 1.0,
             max_person_speed: 3.0,
+            appearance_weight: 4.0,
+            appearance_min_similarity: 0.5,
+            appearance_reach: 16.0,
+            appearance_rate: 0.1,
+            appearance_reid_seconds: 6.0,
+            appearance_reid_similarity: 0.7,
         }
     }
 }
@@ -178,6 +206,7 @@ impl FleetConfig {
             ("reacquire_radius", self.reacquire_radius),
             ("max_robot_speed", self.max_robot_speed),
             ("max_person_speed", self.max_person_speed),
+            ("appearance_reach", self.appearance_reach),
         ];
         let non_negative = [
             ("coast_seconds", self.coast_seconds),
@@ -186,6 +215,8 @@ impl FleetConfig {
             ("pose_sigma_yaw", self.pose_sigma_yaw),
             ("jump_tolerance", self.jump_tolerance),
             ("jump_hold_seconds", self.jump_hold_seconds),
+            ("appearance_weight", self.appearance_weight),
+            ("appearance_reid_seconds", self.appearance_reid_seconds),
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0 && v < 1e6) {
@@ -195,6 +226,18 @@ impl FleetConfig {
         for (field, v) in non_negative {
             if !(v.is_finite() && (0.0..1e6).contains(&v)) {
                 return Err(Error::invalid(format!("fleet.{field}"), format!("must be in [0, 1e6), got {v}")));
+            }
+        }
+        for (field, v, range) in [
+            ("appearance_min_similarity", self.appearance_min_similarity, -1.0..=1.0),
+            ("appearance_rate", self.appearance_rate, 0.0..=1.0),
+            ("appearance_reid_similarity", self.appearance_reid_similarity, -1.0..=1.0),
+        ] {
+            if !(v.is_finite() && range.contains(&v)) {
+                return Err(Error::invalid(
+                    format!("fleet.{field}"),
+                    format!("must be in [{}, {}], got {v}", range.start(), range.end()),
+                ));
             }
         }
         if self.keep_gate < self.gate {
@@ -221,7 +264,7 @@ impl FleetConfig {
 }
 
 /// One track of a session's step, as the fuser takes it.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct FleetInput {
     /// The session's track id.
     pub track: u64,
@@ -233,13 +276,52 @@ pub struct FleetInput {
     /// Frames the session track was matched in: a young track's depth is
     /// barely filtered yet, so its feed is trusted less along the ray.
     pub hits: u64,
+    /// The session track's appearance (a unit vector), when its detections
+    /// carry embeddings.
+    pub appearance: Option<std::sync::Arc<[f32]>>,
 }
 
 impl FleetInput {
     /// A session tracker's output track, as the fuser takes it.
     pub fn of(t: &crate::tracker::TrackOutput) -> Self {
-        FleetInput { track: t.id, observed: t.state == crate::tracker::TrackState::Tracked, map: t.map, hits: t.hits }
+        FleetInput {
+            track: t.id,
+            observed: t.state == crate::tracker::TrackState::Tracked,
+            map: t.map,
+            hits: t.hits,
+            appearance: t.embedding.clone(),
+        }
     }
+}
+
+/// Cosine similarity of two appearances; `None` unless both are there,
+/// of one length and not zero.
+fn similarity(a: Option<&[f32]>, b: Option<&[f32]>) -> Option<f64> {
+    let (a, b) = (a?, b?);
+    if a.len() != b.len() || a.is_empty() {
+        return None;
+    }
+    let (mut dot, mut na, mut nb) = (0.0f64, 0.0f64, 0.0f64);
+    for (x, y) in a.iter().zip(b) {
+        let (x, y) = (*x as f64, *y as f64);
+        dot += x * y;
+        na += x * x;
+        nb += y * y;
+    }
+    (na > 0.0 && nb > 0.0).then(|| dot / (na * nb).sqrt())
+}
+
+/// `old` moved towards `new` by `rate`, kept a unit vector; `new` alone when
+/// there is no `old` of its length.
+fn blend(old: Option<Vec<f32>>, new: &[f32], rate: f64) -> Option<Vec<f32>> {
+    let mixed: Vec<f32> = match old {
+        Some(old) if old.len() == new.len() => {
+            old.iter().zip(new).map(|(o, n)| ((1.0 - rate) * *o as f64 + rate * *n as f64) as f32).collect()
+        }
+        _ => new.to_vec(),
+    };
+    let norm = mixed.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+    (norm.is_finite() && norm > 0.0).then(|| mixed.iter().map(|v| (*v as f64 / norm) as f32).collect())
 }
 
 /// One session frame for the fuser.
@@ -317,6 +399,9 @@ pub struct Feed {
     pub estimate: Estimate,
     /// Consecutive disagreements with the other feeds.
     pub failures: u32,
+    /// The session track's latest appearance, when it carries one.
+    #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
+    pub appearance: Option<Vec<f32>>,
 }
 
 /// A position estimate at one time.
@@ -410,6 +495,10 @@ pub struct FleetTrack {
     /// A fleet track this one has agreed with, and how many times in a row.
     #[cfg_attr(feature = "serde", serde(default))]
     pub merge_streak: Option<(u64, u32)>,
+    /// The person's appearance as the agreeing feeds showed it (a unit
+    /// running mean), kept while they are lost.
+    #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
+    pub appearance: Option<Vec<f32>>,
 }
 
 impl FleetTrack {
@@ -706,6 +795,7 @@ impl FleetFuser {
                     cov: config.feed_covariance(cam, m.x, m.y, input.hits),
                 },
                 failures: 0,
+                appearance: input.appearance.as_deref().map(<[f32]>::to_vec),
             };
             match bindings.get(&input.track) {
                 Some(&id) => {
@@ -829,6 +919,13 @@ impl FleetFuser {
         if feed.estimate.time < old.estimate.time {
             feed.estimate = old.estimate;
         }
+        if feed.appearance.is_none() {
+            feed.appearance = old.appearance.clone();
+        }
+        // Only feeds that agree with the others shape the person's look.
+        if agrees && let Some(a) = &feed.appearance {
+            track.appearance = blend(track.appearance.take(), a, config.appearance_rate);
+        }
         track.feeds[k] = feed;
         let mut cut = Cut::None;
         if track.feeds[k].failures >= config.split_after {
@@ -872,7 +969,7 @@ impl FleetFuser {
                 let (x, y) = (f.estimate.x, f.estimate.y);
                 (a.0.min(x), a.1.min(y), a.2.max(x), a.3.max(y))
             });
-        let widest = config.reacquire_radius.max(ACTIVE_REACH);
+        let widest = config.reacquire_radius.max(ACTIVE_REACH).max(config.appearance_reach);
         let mut pairs = Vec::new();
         for track in self.tracks.values() {
             if !self.exhaustive && !track.may_reach(time, area, widest, &config) {
@@ -889,11 +986,20 @@ impl FleetFuser {
                 continue;
             }
             let e = track.at(time, &config);
-            let reach2 = if track.is_active(time, &config) { near2 } else { radius2 };
+            let active = track.is_active(time, &config);
             for (k, (feed, cut_from)) in unbound.iter().enumerate() {
                 if *cut_from == Some(track.id) {
                     continue;
                 }
+                let alike = similarity(track.appearance.as_deref(), feed.appearance.as_deref());
+                if !active && alike.is_some_and(|a| a < config.appearance_min_similarity) {
+                    continue;
+                }
+                let reach2 = match (active, alike) {
+                    (true, _) => near2,
+                    (false, Some(_)) => config.appearance_reach * config.appearance_reach,
+                    (false, None) => radius2,
+                };
                 let (dx, dy) = (feed.estimate.x - e.x, feed.estimate.y - e.y);
                 if dx * dx + dy * dy > reach2 {
                     continue;
@@ -904,7 +1010,8 @@ impl FleetFuser {
                     // Ranked by the negative log-likelihood, not the
                     // distance alone: a long-lost track's wide covariance
                     // would otherwise make it the nearest to everyone.
-                    pairs.push((d2 + s.determinant().max(1e-12).ln(), track.id, k));
+                    let look = alike.map_or(0.0, |a| config.appearance_weight * (1.0 - a));
+                    pairs.push((d2 + s.determinant().max(1e-12).ln() + look, track.id, k));
                 }
             }
         }
@@ -920,6 +1027,9 @@ impl FleetFuser {
             taken_tracks.insert(id);
             let track = self.tracks.get_mut(&id).expect("listed above");
             track.feeds.push(unbound[k].0.clone());
+            if let Some(a) = &unbound[k].0.appearance {
+                track.appearance = blend(track.appearance.take(), a, config.appearance_rate);
+            }
             track.last_seen = track.last_seen.max(time);
             track.merge_streak = None;
             track.refresh(track.last_seen, &config);
@@ -934,7 +1044,15 @@ impl FleetFuser {
             let estimate = feed.estimate;
             self.tracks.insert(
                 id,
-                FleetTrack { id, created: time, last_seen: time, estimate, feeds: vec![feed], merge_streak: None },
+                FleetTrack {
+                    id,
+                    created: time,
+                    last_seen: time,
+                    estimate,
+                    appearance: feed.appearance.clone(),
+                    feeds: vec![feed],
+                    merge_streak: None,
+                },
             );
             changed.push(id);
         }
@@ -996,12 +1114,16 @@ impl FleetFuser {
                     let (a, b) = (since(id), since(other));
                     if a.0 < b.0 || (a.0 == b.0 && a.1 < b.1) { (other, id) } else { (id, other) }
                 }
-                None => {
-                    if let Some(t) = self.tracks.get_mut(&id) {
-                        t.merge_streak = None;
+                None => match self.reidentified(id, time) {
+                    // A young track that is a lost one seen again gives way to it.
+                    Some(lost) => (id, lost),
+                    None => {
+                        if let Some(t) = self.tracks.get_mut(&id) {
+                            t.merge_streak = None;
+                        }
+                        continue;
                     }
-                    continue;
-                }
+                },
             };
             let streak = {
                 let t = self.tracks.get_mut(&younger).expect("both exist");
@@ -1019,6 +1141,9 @@ impl FleetFuser {
                 keeper.created = keeper.created.min(gone.created);
                 keeper.last_seen = keeper.last_seen.max(gone.last_seen);
                 keeper.merge_streak = None;
+                if keeper.appearance.is_none() {
+                    keeper.appearance = gone.appearance;
+                }
                 keeper.refresh(keeper.last_seen, &config);
                 self.merges += 1;
                 merged_into.push(older);
@@ -1026,6 +1151,39 @@ impl FleetFuser {
             }
         }
         merged_into
+    }
+
+    /// The lost fleet track that young fleet track `id` is, by appearance:
+    /// the most alike at `appearance_reid_similarity` or more, within
+    /// `appearance_reach` and `gate`.
+    fn reidentified(&self, id: u64, time: f64) -> Option<u64> {
+        let config = &self.config;
+        let young = self.tracks.get(&id)?;
+        let look = young.appearance.as_deref()?;
+        if time - young.created > config.appearance_reid_seconds || young.live_sessions(time, config).len() != 1 {
+            return None;
+        }
+        let e = young.at(time, config);
+        let reach = config.appearance_reach;
+        let mut best: Option<(f64, u64)> = None;
+        for lost in self.tracks.values() {
+            if lost.id == id || lost.created >= young.created || lost.is_active(time, config) {
+                continue;
+            }
+            let Some(alike) = similarity(lost.appearance.as_deref(), Some(look)) else { continue };
+            if alike < config.appearance_reid_similarity || best.is_some_and(|(b, _)| alike <= b) {
+                continue;
+            }
+            if !(self.exhaustive || lost.may_reach(time, (e.x, e.y, e.x, e.y), reach, config)) {
+                continue;
+            }
+            let o = lost.at(time, config);
+            let (dx, dy) = (e.x - o.x, e.y - o.y);
+            if dx * dx + dy * dy <= reach * reach && e.cov.plus(o.cov).mahalanobis(dx, dy) <= config.gate {
+                best = Some((alike, lost.id));
+            }
+        }
+        best.map(|(_, lost)| lost)
     }
 
     /// Forgets fleet tracks last seen more than `lost_seconds` ago (and the

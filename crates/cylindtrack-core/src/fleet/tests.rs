@@ -5,15 +5,27 @@ use super::*;
 use crate::map::MapMotion;
 
 fn seen(track: u64, x: f64, y: f64) -> FleetInput {
-    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx: 0.0, vy: 0.0 }), hits: 10 }
+    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx: 0.0, vy: 0.0 }), hits: 10, appearance: None }
 }
 
 fn walking(track: u64, x: f64, y: f64, vx: f64, vy: f64) -> FleetInput {
-    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx, vy }), hits: 10 }
+    FleetInput { track, observed: true, map: Some(MapMotion { x, y, vx, vy }), hits: 10, appearance: None }
+}
+
+/// A person's look: a unit vector along one axis of four, blurred towards
+/// the others by `blur`.
+fn look(axis: usize, blur: f32) -> Option<std::sync::Arc<[f32]>> {
+    let mut v = [blur; 4];
+    v[axis] = 1.0;
+    Some(v.into())
+}
+
+fn looking(input: FleetInput, appearance: Option<std::sync::Arc<[f32]>>) -> FleetInput {
+    FleetInput { appearance, ..input }
 }
 
 fn lost(track: u64) -> FleetInput {
-    FleetInput { track, observed: false, map: None, hits: 10 }
+    FleetInput { track, observed: false, map: None, hits: 10, appearance: None }
 }
 
 /// A deterministic wobble of a few centimetres, different per robot.
@@ -302,4 +314,72 @@ fn a_fuser_read_back_from_json_continues_exactly() {
     resumed.extend(run(&mut back, 25, 60));
     assert_eq!(resumed, whole);
     assert_eq!(back, straight);
+}
+
+/// Two people stand 2 m apart and both go out of sight; one comes back
+/// between their spots, nearer the other's. By position alone they take the
+/// other's id; with the detector's appearance they get their own back, and
+/// a look unlike anyone's starts a new id.
+#[test]
+fn appearance_gives_a_returning_person_their_own_id_where_position_cannot() {
+    let a = (0.0, 0.0);
+    let returning = |f: &mut FleetFuser, appearance| {
+        for k in 0..20u64 {
+            let t = k as f64 * 0.1;
+            step(f, "a", t, a, &[looking(seen(1, 3.0, 0.0), look(0, 0.1)), looking(seen(2, 3.0, 2.0), look(1, 0.1))]);
+        }
+        for k in 20..40u64 {
+            step(f, "a", k as f64 * 0.1, a, &[]);
+        }
+        // Person 1 is back, 1.2 m from their own spot and 0.8 m from the other's.
+        step(f, "a", 4.0, a, &[looking(seen(9, 3.0, 1.2), appearance)])[0]
+    };
+    let mut plain = fuser();
+    let got = returning(&mut plain, None);
+    let mut with_looks = fuser();
+    let got_looks = returning(&mut with_looks, look(0, 0.3));
+    let mut stranger = fuser();
+    let got_stranger = returning(&mut stranger, look(3, 0.0));
+    // Fleet ids are given in order: person 1 got 1, person 2 got 2.
+    assert_eq!(got, 2, "position alone: the nearer lost track");
+    assert_eq!(got_looks, 1, "appearance: their own");
+    assert!(got_stranger > 2, "nobody's look: a new id, got {got_stranger}");
+}
+
+/// A person seen again whose first frames look too rough to join on gets a
+/// new id at first, and takes back the lost one once their look is clear
+/// (`appearance_reid_*`); without appearance the new id stays.
+#[test]
+fn a_young_fleet_track_that_looks_like_a_lost_one_is_taken_back_into_it() {
+    let (a, b) = ((0.0, 0.0), (20.0, 0.0));
+    let run = |appearance: bool| {
+        let mut f = fuser();
+        let mut first = 0;
+        for k in 0..20u64 {
+            let t = k as f64 * 0.1;
+            first =
+                step(&mut f, "a", t, a, &[looking(seen(1, 5.0, 0.0), appearance.then(|| look(0, 0.0)).flatten())])[0];
+        }
+        for k in 20..100u64 {
+            step(&mut f, "a", k as f64 * 0.1, a, &[]);
+        }
+        // Robot b sees them again 8 s and 10 m on: beyond reacquire_radius,
+        // position alone's reach, within appearance_reach and the lost
+        // track's grown gate; the first frame's look is rough (cosine 0.28
+        // to their own), the later ones clear.
+        let mut ids = Vec::new();
+        for k in 100..130u64 {
+            let t = k as f64 * 0.1;
+            let blur = if k == 100 { 2.0 } else { 0.1 };
+            let seen_again = looking(seen(4, 15.0, 0.0), appearance.then(|| look(0, blur)).flatten());
+            step(&mut f, "a", t, a, &[]);
+            ids.push(step(&mut f, "b", t + 0.01, b, &[seen_again])[0]);
+        }
+        (first, ids)
+    };
+    let (first, ids) = run(true);
+    assert_ne!(ids[0], first, "the rough first look does not join");
+    assert_eq!(*ids.last().unwrap(), first, "{ids:?}");
+    let (first, ids) = run(false);
+    assert!(ids.iter().all(|&id| id != first), "{ids:?}");
 }

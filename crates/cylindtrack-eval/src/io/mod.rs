@@ -630,6 +630,7 @@ mod tests {
                 detection: None,
                 map: None,
                 fleet_id: 0,
+                embedding: None,
             }
         };
         for frame in 1..2000u64 {
