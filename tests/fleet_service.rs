@@ -173,10 +173,18 @@ async fn two_robots_seeing_one_person_share_a_fleet_id_on_every_door_and_across_
     assert!(update.json()["tracks"][0]["fleet_id"].as_u64().unwrap() > 0);
 
     // History keeps the fleet ids; the session info the refusals (none).
-    let (status, history) =
-        call(&server, "a", "GET", "/v1/sessions/robot-b/tracks?from_frame=20&to_frame=20", "").await;
-    assert_eq!(status, 200, "{history}");
-    assert_eq!(history["frames"][0]["tracks"][0]["fleet_id"].as_u64(), Some(p1_a));
+    // History rows are written behind the answers: wait for frame 20's.
+    let mut history = Value::Null;
+    for _ in 0..100 {
+        let (status, h) = call(&server, "a", "GET", "/v1/sessions/robot-b/tracks?from_frame=20&to_frame=20", "").await;
+        assert_eq!(status, 200, "{h}");
+        history = h;
+        if !history["frames"].as_array().unwrap().is_empty() {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_eq!(history["frames"][0]["tracks"][0]["fleet_id"].as_u64(), Some(p1_a), "{history}");
     let (_, info) = call(&server, "a", "GET", "/v1/sessions/robot-b", "").await;
     assert_eq!(info["fleet_rejected"], json!({"clock": 0, "gate": 0, "late": 0, "pose_jump": 0}));
     // A replayed frame answers the fleet ids it had.

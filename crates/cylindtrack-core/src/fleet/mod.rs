@@ -153,6 +153,10 @@ pub struct FleetConfig {
     /// How alike (cosine) a young fleet track and a lost one must look to
     /// be taken for one person (`appearance_reid_seconds`).
     pub appearance_reid_similarity: f64,
+    /// A bound session track whose settled look is less alike (cosine) than
+    /// this to its fleet track's disagrees, and after `split_after` such
+    /// frames is cut off: its tracker swapped it to someone else.
+    pub appearance_swap_similarity: f64,
 }
 
 impl Default for FleetConfig {
@@ -185,6 +189,7 @@ impl Default for FleetConfig {
             appearance_rate: 0.1,
             appearance_reid_seconds: 6.0,
             appearance_reid_similarity: 0.7,
+            appearance_swap_similarity: 0.3,
         }
     }
 }
@@ -232,6 +237,7 @@ impl FleetConfig {
             ("appearance_min_similarity", self.appearance_min_similarity, -1.0..=1.0),
             ("appearance_rate", self.appearance_rate, 0.0..=1.0),
             ("appearance_reid_similarity", self.appearance_reid_similarity, -1.0..=1.0),
+            ("appearance_swap_similarity", self.appearance_swap_similarity, -1.0..=1.0),
         ] {
             if !(v.is_finite() && range.contains(&v)) {
                 return Err(Error::invalid(
@@ -626,6 +632,12 @@ pub const ACTIVE_REACH: f64 = 4.0;
 /// are cut off long before.
 const FUSION_SLACK: f64 = ACTIVE_REACH;
 
+/// Detections a session track's look must have averaged over before it can
+/// disagree with its fleet track's: its first ones are rough (at the
+/// tracker's momentum of 0.9 the first detection still weighs a third
+/// after ten).
+const LOOK_SETTLED_HITS: u64 = 10;
+
 /// Largest magnitude of a time taken, seconds (Unix time is about 1.8e9).
 pub const MAX_TIME: f64 = 1e11;
 /// Most fleet tracks one tenant keeps: beyond it the oldest lost ones go first.
@@ -799,7 +811,8 @@ impl FleetFuser {
             };
             match bindings.get(&input.track) {
                 Some(&id) => {
-                    let bound = self.update_bound(id, feed.clone(), blamed, &suspects);
+                    let settled = input.hits >= LOOK_SETTLED_HITS;
+                    let bound = self.update_bound(id, feed.clone(), settled, blamed, &suspects);
                     if !bound.agrees {
                         gated += 1;
                     }
@@ -892,7 +905,14 @@ impl FleetFuser {
     /// whether those included another robot's, and which feeds were cut off.
     /// A robot whose pose jumped (`blamed`) is the one cut off, whatever
     /// the order its feed joined in.
-    fn update_bound(&mut self, id: u64, mut feed: Feed, blamed: bool, suspects: &BTreeSet<String>) -> Bound {
+    fn update_bound(
+        &mut self,
+        id: u64,
+        mut feed: Feed,
+        look_settled: bool,
+        blamed: bool,
+        suspects: &BTreeSet<String>,
+    ) -> Bound {
         let config = self.config.clone();
         let time = feed.estimate.time;
         let none = Bound { agrees: true, with_other_robot: false, cut: Cut::None };
@@ -912,6 +932,13 @@ impl FleetFuser {
         } else {
             true
         };
+        // A session track that has come to look unlike the person it was
+        // bound to has most likely swapped to someone else (its tracker's
+        // ids switched where people crossed): it disagrees, alone or not.
+        let unlike = look_settled
+            && similarity(track.appearance.as_deref(), feed.appearance.as_deref())
+                .is_some_and(|a| a < config.appearance_swap_similarity);
+        let agrees = agrees && !unlike;
         let old = &track.feeds[k];
         feed.joined = old.joined;
         feed.failures = if agrees { 0 } else { old.failures + 1 };
@@ -935,7 +962,7 @@ impl FleetFuser {
             let joined = track.feeds[k].joined;
             let older_live =
                 track.feeds.iter().enumerate().any(|(j, f)| j != k && f.live_at(time, &config) && f.joined <= joined);
-            if older_live || blamed {
+            if older_live || blamed || unlike {
                 track.feeds.remove(k);
                 cut = Cut::This;
             } else {
@@ -1256,6 +1283,10 @@ impl FleetFuser {
             }
             let e = &t.estimate;
             let numbers = [t.created, t.last_seen, e.time, e.x, e.y, e.vx, e.vy, e.cov.xx, e.cov.xy, e.cov.yy];
+            let looks = t.appearance.iter().chain(t.feeds.iter().filter_map(|f| f.appearance.as_ref()));
+            if !looks.flatten().all(|v| v.is_finite()) {
+                return Err(Error::invalid("fleet.tracks", format!("track {} holds a look that is not finite", t.id)));
+            }
             if !numbers.iter().all(|v| v.is_finite()) {
                 return Err(Error::invalid("fleet.tracks", format!("track {} holds a value that is not finite", t.id)));
             }

@@ -383,3 +383,33 @@ fn a_young_fleet_track_that_looks_like_a_lost_one_is_taken_back_into_it() {
     let (first, ids) = run(false);
     assert!(ids.iter().all(|&id| id != first), "{ids:?}");
 }
+
+/// A session track that its tracker swapped to someone else (its look
+/// turns to another person's) is cut off its fleet track after
+/// `split_after` frames, even as its only feed: the fleet id stays with the
+/// person it was, not with the track.
+#[test]
+fn a_session_track_swapped_to_someone_else_leaves_the_fleet_id_behind() {
+    let mut f = fuser();
+    let a = (0.0, 0.0);
+    let mut first = 0;
+    for k in 0..20u64 {
+        first = step(&mut f, "a", k as f64 * 0.1, a, &[looking(seen(1, 3.0, 0.0), look(0, 0.1))])[0];
+    }
+    let mut ids = Vec::new();
+    for k in 20..30u64 {
+        ids.push(step(&mut f, "a", k as f64 * 0.1, a, &[looking(seen(1, 3.0, 0.0), look(2, 0.1))])[0]);
+    }
+    let split_after = f.config().split_after as usize;
+    assert!(ids[..split_after - 1].iter().all(|&id| id == first), "{ids:?}");
+    assert!(ids[split_after..].iter().all(|&id| id != first && id != 0), "{ids:?}");
+    // A look that is only a little off (cosine above the swap threshold) stays.
+    let mut g = fuser();
+    let mut ids = Vec::new();
+    for k in 0..30u64 {
+        let blur = if k < 20 { 0.1 } else { 0.6 };
+        ids.push(step(&mut g, "a", k as f64 * 0.1, a, &[looking(seen(1, 3.0, 0.0), look(0, blur))])[0]);
+    }
+    ids.dedup();
+    assert_eq!(ids.len(), 1, "{ids:?}");
+}
