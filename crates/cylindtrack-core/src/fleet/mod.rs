@@ -505,9 +505,20 @@ pub struct FleetTrack {
     /// running mean), kept while they are lost.
     #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "Option::is_none"))]
     pub appearance: Option<Vec<f32>>,
+    /// Looks averaged into `appearance` so far: the first ones are a plain
+    /// mean (a new fleet track's first look is rough), later ones a running
+    /// mean at `appearance_rate`.
+    #[cfg_attr(feature = "serde", serde(default))]
+    pub looks: u32,
 }
 
 impl FleetTrack {
+    fn take_look(&mut self, look: &[f32], config: &FleetConfig) {
+        let rate = config.appearance_rate.max(1.0 / (self.looks as f64 + 1.0));
+        self.appearance = blend(self.appearance.take(), look, rate);
+        self.looks = self.looks.saturating_add(1);
+    }
+
     /// The position estimate at `time` from the live feeds, or coasting
     /// from the last fused one when none is live.
     pub fn at(&self, time: f64, config: &FleetConfig) -> Estimate {
@@ -951,7 +962,7 @@ impl FleetFuser {
         }
         // Only feeds that agree with the others shape the person's look.
         if agrees && let Some(a) = &feed.appearance {
-            track.appearance = blend(track.appearance.take(), a, config.appearance_rate);
+            track.take_look(a, &config);
         }
         track.feeds[k] = feed;
         let mut cut = Cut::None;
@@ -1055,7 +1066,7 @@ impl FleetFuser {
             let track = self.tracks.get_mut(&id).expect("listed above");
             track.feeds.push(unbound[k].0.clone());
             if let Some(a) = &unbound[k].0.appearance {
-                track.appearance = blend(track.appearance.take(), a, config.appearance_rate);
+                track.take_look(a, &config);
             }
             track.last_seen = track.last_seen.max(time);
             track.merge_streak = None;
@@ -1076,6 +1087,7 @@ impl FleetFuser {
                     created: time,
                     last_seen: time,
                     estimate,
+                    looks: feed.appearance.is_some() as u32,
                     appearance: feed.appearance.clone(),
                     feeds: vec![feed],
                     merge_streak: None,
