@@ -143,7 +143,7 @@ pub struct FleetConfig {
     pub appearance_reach: f64,
     /// How much of a fleet track's appearance each agreeing feed's replaces.
     pub appearance_rate: f64,
-    /// A fleet track younger than this, seconds, fed by one robot, is
+    /// A fleet track younger than this, seconds, is
     /// taken back into a lost one whose appearance is at least
     /// `appearance_reid_similarity` alike (and within `gate` and
     /// `appearance_reach`) after `merge_after` checks: a person seen again
@@ -1199,7 +1199,7 @@ impl FleetFuser {
         let config = &self.config;
         let young = self.tracks.get(&id)?;
         let look = young.appearance.as_deref()?;
-        if time - young.created > config.appearance_reid_seconds || young.live_sessions(time, config).len() != 1 {
+        if time - young.created > config.appearance_reid_seconds {
             return None;
         }
         let e = young.at(time, config);
