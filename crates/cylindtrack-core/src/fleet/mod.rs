@@ -136,7 +136,7 @@ pub struct FleetConfig {
     /// that are orthogonal rather than the same.
     pub appearance_weight: f64,
     /// A lost fleet track is not joined by a feed whose appearance is less
-    /// similar than this (cosine), nor are two fleet tracks merged.
+    /// similar than this (cosine).
     pub appearance_min_similarity: f64,
     /// How far a lost fleet track is looked for when both sides carry
     /// appearance, metres (instead of `reacquire_radius`).
@@ -1007,7 +1007,11 @@ impl FleetFuser {
                 let (x, y) = (f.estimate.x, f.estimate.y);
                 (a.0.min(x), a.1.min(y), a.2.max(x), a.3.max(y))
             });
-        let widest = config.reacquire_radius.max(ACTIVE_REACH).max(config.appearance_reach);
+        // Looked for farther only when some feed carries a look to check.
+        let mut widest = config.reacquire_radius.max(ACTIVE_REACH);
+        if unbound.iter().any(|(f, _)| f.appearance.is_some()) {
+            widest = widest.max(config.appearance_reach);
+        }
         let mut pairs = Vec::new();
         for track in self.tracks.values() {
             if !self.exhaustive && !track.may_reach(time, area, widest, &config) {
