@@ -150,6 +150,10 @@ enum Command {
         /// 10 m apart) and a timestamp, for a server with `[fleet] enabled`.
         #[arg(long)]
         fleet: bool,
+        /// Appearance embeddings of this many values on every synthetic
+        /// detection, one look per person (0: none).
+        #[arg(long, default_value_t = 0)]
+        embeddings: usize,
         #[command(flatten)]
         client: cylindtrack::client::ClientOptions,
     },
@@ -233,9 +237,12 @@ enum BenchCommand {
         /// ... frames each ...
         #[arg(long, default_value_t = 300)]
         frames: u64,
-        /// ... and on-off pairs, run back to back in alternating order (medians reported).
+        /// ... on-off pairs, run back to back in alternating order (medians reported) ...
         #[arg(long, default_value_t = 3)]
         rounds: usize,
+        /// ... and appearance embeddings of this many values on every detection (0: none).
+        #[arg(long, default_value_t = 0)]
+        embeddings: usize,
     },
     /// Event subscribers on one 30 fps session against streaming sessions'
     /// throughput and p99, rounds with and without, in one run.
@@ -461,6 +468,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             keep_sessions,
             purge,
             fleet,
+            embeddings,
             client,
         } => {
             use cylindtrack::client::loadgen::SessionEnd;
@@ -484,6 +492,7 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                     (false, false) => SessionEnd::Close,
                 },
                 fleet,
+                embeddings,
             };
             let report = runtime()?.block_on(cylindtrack::client::loadgen::run(options))?;
             if json {
@@ -647,13 +656,14 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
                     rate,
                     frames,
                     rounds,
+                    embeddings,
                 },
         } => {
             use cylindtrack::commands::bench::fleet;
             let args = fleet::FleetBenchArgs { scenarios, seeds, preset, seconds, figure, tracks_dir };
             if cost {
-                let load = fleet::ServiceCostArgs { robots, people, rate, frames, rounds };
-                let rows = fleet::cost(&args)?;
+                let load = fleet::ServiceCostArgs { robots, people, rate, frames, rounds, embeddings };
+                let rows = fleet::cost(&args, embeddings > 0)?;
                 let service = runtime()?.block_on(fleet::service_cost(&load))?;
                 let table = fleet::cost_markdown(&args, &rows, &load, &service);
                 print!("{table}");

@@ -296,10 +296,10 @@ async fn the_fleet_doors_say_when_fusion_is_off() {
     server.shutdown().await.unwrap();
 }
 
-/// `loadgen --fleet` makes its sessions robots of one fleet: every frame
-/// carries a pose and a timestamp, so the fuser binds every person each
-/// robot sees, and nothing is refused (the bench of the fuser's cost
-/// stands on this).
+/// `loadgen --fleet --embeddings 8` makes its sessions robots of one fleet:
+/// every frame carries a pose and a timestamp (and every detection a look),
+/// so the fuser binds every person each robot sees, and nothing is refused
+/// (the bench of the fuser's cost stands on this).
 #[tokio::test]
 async fn loadgen_robots_feed_the_fleet() {
     use cylindtrack::client::loadgen::{LoadOptions, SessionEnd, run};
@@ -322,6 +322,8 @@ async fn loadgen_robots_feed_the_fleet() {
         client: Default::default(),
         end: SessionEnd::Keep,
         fleet: true,
+        // With looks, as a fleet with a re-identification head sends them.
+        embeddings: 8,
     })
     .await
     .unwrap();

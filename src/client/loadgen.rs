@@ -41,6 +41,9 @@ pub struct LoadOptions {
     /// carries the robot's pose and a timestamp, so that a server with
     /// `[fleet] enabled` fuses them ([`robot_pose`]).
     pub fleet: bool,
+    /// Appearance embeddings of this many values on every synthetic
+    /// detection (0: none), one look per person ([`synthetic_look`]).
+    pub embeddings: usize,
 }
 
 /// What a load run does with the sessions it opened.
@@ -188,6 +191,14 @@ pub fn robot_pose(index: usize) -> pb::Pose {
     pb::Pose { x: 10.0 * (index % 10) as f64, y: 10.0 * (index / 10) as f64, yaw: 0.0 }
 }
 
+/// Person `lane`'s look: a unit vector of `dim` values, the same on every
+/// frame and session, and different for every lane.
+pub fn synthetic_look(lane: usize, dim: usize) -> Vec<f32> {
+    let v: Vec<f64> = (0..dim).map(|j| ((lane as f64 + 1.0) * (j as f64 + 1.0) * 0.7).cos()).collect();
+    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    v.into_iter().map(|x| (x / norm) as f32).collect()
+}
+
 struct SessionOutcome {
     latencies: Vec<u64>,
     /// `(server_us, tracker_us)` of each answered frame.
@@ -246,6 +257,12 @@ async fn run_session(channel: Channel, options: LoadOptions, index: usize) -> Se
             },
             None => synthetic_frame(f, options.detections, options.width, options.height),
         };
+        let mut frame = frame;
+        if let (Some(pb::frame::Input::Detections(d)), true) = (&mut frame.input, options.embeddings > 0) {
+            for (lane, item) in d.items.iter_mut().enumerate() {
+                item.embedding = synthetic_look(lane, options.embeddings);
+            }
+        }
         let frame = if options.fleet {
             let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
             pb::Frame { timestamp: Some(now.as_secs_f64()), pose: Some(robot_pose(index)), ..frame }
@@ -382,6 +399,20 @@ pub async fn run(options: LoadOptions) -> Result<LoadReport> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn synthetic_looks_are_unit_vectors_one_per_person() {
+        let looks: Vec<Vec<f32>> = (0..20).map(|lane| synthetic_look(lane, 32)).collect();
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (*x as f64) * (*y as f64)).sum::<f64>();
+        for (i, a) in looks.iter().enumerate() {
+            assert_eq!(a.len(), 32);
+            assert!((dot(a, a) - 1.0).abs() < 1e-5);
+            assert_eq!(a, &synthetic_look(i, 32), "the same on every frame");
+            for b in &looks[i + 1..] {
+                assert!(dot(a, b) < 0.99, "lane {i} looks like another");
+            }
+        }
+    }
 
     #[test]
     fn server_timings_keep_slow_frames_and_clamp_absurd_ones() {

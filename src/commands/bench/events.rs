@@ -94,6 +94,7 @@ fn load(
         client: Default::default(),
         end: SessionEnd::Keep,
         fleet: false,
+        embeddings: 0,
     }
 }
 

@@ -443,7 +443,10 @@ pub struct FleetCostRow {
 /// frame by frame in turn so that a machine whose speed drifts affects both
 /// alike. The fuser's figure includes what the service does with its
 /// answer on the frame path: the views of the fleet tracks it changed.
-pub fn cost(args: &FleetBenchArgs) -> Result<Vec<FleetCostRow>> {
+///
+/// With `appearance`, the scenes' detections carry the simulator's
+/// embeddings ([`APPEARANCE_NOISE`]).
+pub fn cost(args: &FleetBenchArgs, appearance: bool) -> Result<Vec<FleetCostRow>> {
     let config = FleetConfig::default();
     let mut rows = Vec::new();
     for name in &args.scenarios {
@@ -451,6 +454,9 @@ pub fn cost(args: &FleetBenchArgs) -> Result<Vec<FleetCostRow>> {
         let mut scenario = FleetScenario::named(name)?;
         if let Some(s) = args.seconds {
             scenario.seconds = s;
+        }
+        if appearance {
+            scenario.appearance_noise = Some(APPEARANCE_NOISE);
         }
         let run = simulate_fleet(&scenario, seed)?;
         let frames = tracked_frames(&run, &args.preset)?;
@@ -505,6 +511,8 @@ pub struct ServiceCostArgs {
     pub rate: f64,
     pub frames: u64,
     pub rounds: usize,
+    /// Appearance embeddings of this many values on every detection (0: none).
+    pub embeddings: usize,
 }
 
 /// One round: the same load against the service with fusion on and off.
@@ -559,6 +567,7 @@ pub async fn service_cost(args: &ServiceCostArgs) -> Result<ServiceCost> {
         // only live ones (the earlier rounds' people stay as lost tracks).
         end: SessionEnd::Close,
         fleet: true,
+        embeddings: args.embeddings,
     };
     let mut rounds = Vec::new();
     for round in 0..args.rounds {
@@ -599,14 +608,16 @@ pub fn cost_markdown(
     service: &ServiceCost,
 ) -> String {
     let mut out = format!(
-        "# The fleet fuser's cost per frame\n\n`cylindtrack bench fleet --cost --scenarios {} --seeds {}{}`\n\n\
+        "# The fleet fuser's cost per frame\n\n`cylindtrack bench fleet --cost --scenarios {} --seeds {}{}{}`\n\n\
          Time of one robot frame's ingest (and, for the fuser, the views of the fleet tracks it changed, \
-         as the service's frame path builds them), the two methods timed frame by frame in turn.\n\n\
+         as the service's frame path builds them), the two methods timed frame by frame in turn{}.\n\n\
          | scenario | robots | people | frames | method | p50 us | p99 us | max us | mean us | fleet ids held |\n\
          |---|---:|---:|---:|---|---:|---:|---:|---:|---:|\n",
         args.scenarios.join(","),
         args.seeds.first().map(u64::to_string).unwrap_or_default(),
-        args.seconds.map(|s| format!(" --seconds {s}")).unwrap_or_default()
+        args.seconds.map(|s| format!(" --seconds {s}")).unwrap_or_default(),
+        if load.embeddings > 0 { format!(" --embeddings {}", load.embeddings) } else { String::new() },
+        if load.embeddings > 0 { "; the scene's detections carry the simulator's embeddings" } else { "" },
     );
     for r in rows {
         out.push_str(&format!(
@@ -615,13 +626,13 @@ pub fn cost_markdown(
         ));
     }
     out.push_str(&format!(
-        "\n## Through the service\n\n`--robots {} --people {} --rate {} --frames {} --rounds {}`: loadgen's sessions \
+        "\n## Through the service\n\n`--robots {} --people {} --rate {} --frames {} --rounds {} --embeddings {}`: loadgen's sessions \
          as robots 10 m apart, every frame with a pose and a timestamp, against the service with `[fleet] enabled` \
          and without, in one process, back to back in alternating order. Round trips (client to answer) and the \
          server's own time per frame, microseconds.\n\n\
          | round | fusion | frames/s | p50 | p99 | max | server p50 | server p99 |\n\
          |---:|---|---:|---:|---:|---:|---:|---:|\n",
-        load.robots, load.people, load.rate, load.frames, load.rounds
+        load.robots, load.people, load.rate, load.frames, load.rounds, load.embeddings
     ));
     for (k, r) in service.rounds.iter().enumerate() {
         for (name, l) in [("on", &r.fusion_on), ("off", &r.fusion_off)] {

@@ -192,6 +192,7 @@ pub async fn service(
                     // The server is this run's own; closing would only add calls.
                     end: SessionEnd::Keep,
                     fleet: false,
+                    embeddings: 0,
                 }
             };
             let (echo, service) = if round % 2 == 0 {
