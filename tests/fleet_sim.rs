@@ -40,34 +40,31 @@ fn fusion_beats_both_baselines_on_the_same_frames() {
 }
 
 /// The search's cheap first test (`FleetTrack::may_reach`) only skips work:
-/// on a crowded hall (fifty robots, a thousand people) every frame's answer
-/// is the one a search of every fleet track gives.
+/// on a crowded hall (fifty robots, a thousand people), with and without
+/// the detector's looks, every frame's answer is the one a search of every
+/// fleet track gives.
 #[test]
 fn the_search_bound_changes_no_answer_on_a_crowded_hall() {
-    use cylindtrack::fleet::FleetFrame;
-    let scenario = FleetScenario { seconds: 3.0, ..FleetScenario::named("load").unwrap() };
-    let run = simulate_fleet(&scenario, 11).unwrap();
-    let frames = tracked_frames(&run, "gated").unwrap();
-    let mut bounded = FleetFuser::new(FleetConfig::default()).unwrap();
-    let mut exhaustive = bounded.clone();
-    exhaustive.search_exhaustively();
-    let mut joined = 0;
-    for f in &frames {
-        let frame = FleetFrame {
-            session: &f.session,
-            time: f.time,
-            arrival: f.arrival,
-            camera: Some(f.camera),
-            tracks: &f.tracks,
-        };
-        let (a, b) = (bounded.ingest(&frame).unwrap(), exhaustive.ingest(&frame).unwrap());
-        assert_eq!(a, b, "{} at {}", f.session, f.time);
-        joined += a.fleet_ids.iter().filter(|&&id| id != 0).count();
+    use cylindtrack::commands::bench::fleet::APPEARANCE_NOISE;
+    for appearance_noise in [None, Some(APPEARANCE_NOISE)] {
+        let scenario = FleetScenario { seconds: 3.0, appearance_noise, ..FleetScenario::named("load").unwrap() };
+        let run = simulate_fleet(&scenario, 11).unwrap();
+        let frames = tracked_frames(&run, "gated").unwrap();
+        let mut bounded = FleetFuser::new(FleetConfig::default()).unwrap();
+        let mut exhaustive = bounded.clone();
+        exhaustive.search_exhaustively();
+        let mut joined = 0;
+        for f in &frames {
+            let (a, b) = (bounded.ingest(&f.fleet_frame()).unwrap(), exhaustive.ingest(&f.fleet_frame()).unwrap());
+            assert_eq!(a, b, "{} at {} ({appearance_noise:?})", f.session, f.time);
+            joined += a.fleet_ids.iter().filter(|&&id| id != 0).count();
+        }
+        assert!(joined > 1000, "the hall was busy: {joined} fleet ids answered");
+        let end = frames.last().unwrap().time;
+        assert_eq!(bounded.snapshot(end), exhaustive.snapshot(end));
+        let (merges, _) = bounded.merges_and_splits();
+        assert!(merges > 0, "robots saw people together and merged them");
     }
-    assert!(joined > 1000, "the hall was busy: {joined} fleet ids answered");
-    assert_eq!(bounded.snapshot(frames.last().unwrap().time), exhaustive.snapshot(frames.last().unwrap().time));
-    let (merges, _) = bounded.merges_and_splits();
-    assert!(merges > 0, "robots saw people together and merged them");
 }
 
 #[test]

@@ -114,17 +114,19 @@ impl FleetHub {
         self.tenants.lock().expect("fleet tenants").get(tenant).cloned()
     }
 
-    /// Takes one session's step and sets each track's `fleet_id`.
+    /// Takes one session's step (and the looks of the tracker that made
+    /// it) and sets each track's `fleet_id`.
     pub fn ingest(
         &self,
         tenant: &str,
         session_id: &str,
         timestamp: Option<f64>,
         camera: Option<(f64, f64)>,
+        tracker: &crate::tracker::Tracker,
         step: &mut StepOutput,
     ) {
         let fleet = self.tenant(tenant);
-        let inputs: Vec<FleetInput> = step.tracks.iter().map(FleetInput::of).collect();
+        let inputs = FleetInput::all_of(step, tracker);
         let arrival = unix_seconds();
         let time = timestamp.unwrap_or(arrival);
         let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: &inputs };

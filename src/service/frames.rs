@@ -158,7 +158,8 @@ impl SessionManager {
         }
         if let Some(fleet) = &self.fleet {
             let key = session.key();
-            fleet.ingest(&key.tenant, &key.id, frame.timestamp, camera.map(|c| (c.x, c.y)), &mut step);
+            let camera = camera.map(|c| (c.x, c.y));
+            fleet.ingest(&key.tenant, &key.id, frame.timestamp, camera, &state.tracker, &mut step);
         }
         state.camera = camera;
         if detector_state.is_some() {

@@ -209,7 +209,6 @@ mod tests {
             detection: None,
             map: None,
             fleet_id: 0,
-            embedding: None,
         }
     }
 

@@ -180,7 +180,6 @@ mod tests {
             detection: None,
             map: None,
             fleet_id: 0,
-            embedding: None,
         };
         let placed = cylindtrack_core::map::MapMotion { x: 1.5e4, y: -2.25, vx: 0.5, vy: -1.0 };
         let with_depth = TrackOutput {

@@ -28,6 +28,19 @@ pub struct TrackedFrame {
     pub tracks: Vec<FleetInput>,
 }
 
+impl TrackedFrame {
+    /// The frame as the fuser takes it.
+    pub fn fleet_frame(&self) -> FleetFrame<'_> {
+        FleetFrame {
+            session: &self.session,
+            time: self.time,
+            arrival: self.arrival,
+            camera: Some(self.camera),
+            tracks: &self.tracks,
+        }
+    }
+}
+
 /// Every robot's frames through its own tracker, in arrival order.
 pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>> {
     let mut frames = Vec::new();
@@ -47,7 +60,7 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
                 time: robot.times[j],
                 arrival: robot.arrivals[j],
                 camera: (camera.x, camera.y),
-                tracks: step.tracks.iter().map(FleetInput::of).collect(),
+                tracks: FleetInput::all_of(&step, &tracker),
             });
             previous = Some(camera);
         }
@@ -68,14 +81,7 @@ pub struct Fusion(pub FleetFuser);
 
 impl FleetMethod for Fusion {
     fn ingest(&mut self, f: &TrackedFrame) -> Result<()> {
-        let frame = FleetFrame {
-            session: &f.session,
-            time: f.time,
-            arrival: f.arrival,
-            camera: Some(f.camera),
-            tracks: &f.tracks,
-        };
-        self.0.ingest(&frame)?;
+        self.0.ingest(&f.fleet_frame())?;
         Ok(())
     }
 
@@ -278,6 +284,23 @@ fn row(
     }
 }
 
+/// The scene `bench fleet` runs: `name` at the length asked for, with the
+/// detector's looks when `condition` says `appearance` and one robot's
+/// localiser jumping 0.5 m halfway when it says `jump`.
+fn scene(name: &str, seconds: Option<f64>, condition: &str) -> Result<FleetScenario> {
+    let mut scenario = FleetScenario::named(name)?;
+    if let Some(s) = seconds {
+        scenario.seconds = s;
+    }
+    if condition.contains("appearance") {
+        scenario.appearance_noise = Some(APPEARANCE_NOISE);
+    }
+    if condition.contains("jump") {
+        scenario.jump = Some(PoseJump { robot: 1, time: scenario.seconds / 2.0, dx: 0.5, dy: 0.0 });
+    }
+    Ok(scenario)
+}
+
 /// Every scenario x seed x condition x method.
 pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
     if args.scenarios.is_empty() || args.seeds.is_empty() {
@@ -288,17 +311,7 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
     for name in &args.scenarios {
         for &seed in &args.seeds {
             for condition in CONDITIONS {
-                let mut scenario = FleetScenario::named(name)?;
-                if let Some(s) = args.seconds {
-                    scenario.seconds = s;
-                }
-                if condition.contains("appearance") {
-                    scenario.appearance_noise = Some(APPEARANCE_NOISE);
-                }
-                if condition.contains("jump") {
-                    scenario.jump = Some(PoseJump { robot: 1, time: scenario.seconds / 2.0, dx: 0.5, dy: 0.0 });
-                }
-                let run = simulate_fleet(&scenario, seed)?;
+                let run = simulate_fleet(&scene(name, args.seconds, condition)?, seed)?;
                 let frames = tracked_frames(&run, &args.preset)?;
                 let written = match &args.tracks_dir {
                     Some(dir) => {
@@ -451,28 +464,15 @@ pub fn cost(args: &FleetBenchArgs, appearance: bool) -> Result<Vec<FleetCostRow>
     let mut rows = Vec::new();
     for name in &args.scenarios {
         let seed = *args.seeds.first().ok_or_else(|| Error::invalid("--seeds", "name a seed"))?;
-        let mut scenario = FleetScenario::named(name)?;
-        if let Some(s) = args.seconds {
-            scenario.seconds = s;
-        }
-        if appearance {
-            scenario.appearance_noise = Some(APPEARANCE_NOISE);
-        }
+        let scenario = scene(name, args.seconds, if appearance { "noise+appearance" } else { "noise" })?;
         let run = simulate_fleet(&scenario, seed)?;
         let frames = tracked_frames(&run, &args.preset)?;
         let mut fuser = FleetFuser::new(config.clone())?;
         let mut baseline = Baseline::no_fusion(config.feed_live_seconds);
         let (mut fused_ns, mut baseline_ns) = (Vec::new(), Vec::new());
         for f in &frames {
-            let frame = FleetFrame {
-                session: &f.session,
-                time: f.time,
-                arrival: f.arrival,
-                camera: Some(f.camera),
-                tracks: &f.tracks,
-            };
             let start = std::time::Instant::now();
-            let answer = fuser.ingest(&frame)?;
+            let answer = fuser.ingest(&f.fleet_frame())?;
             std::hint::black_box(fuser.views(&answer.changed, f.time));
             fused_ns.push(start.elapsed().as_nanos() as f64);
             let start = std::time::Instant::now();

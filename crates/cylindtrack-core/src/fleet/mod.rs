@@ -288,15 +288,32 @@ pub struct FleetInput {
 }
 
 impl FleetInput {
-    /// A session tracker's output track, as the fuser takes it.
+    /// A session tracker's output track, as the fuser takes it (with no look).
     pub fn of(t: &crate::tracker::TrackOutput) -> Self {
         FleetInput {
             track: t.id,
             observed: t.state == crate::tracker::TrackState::Tracked,
             map: t.map,
             hits: t.hits,
-            appearance: t.embedding.clone(),
+            appearance: None,
         }
+    }
+
+    /// Every track of `step`, with the look (the running mean of its
+    /// detections' embeddings) that `tracker`, which made the step, keeps
+    /// for each observed one. Looks are read here, for the fleet only, so
+    /// that the tracker's step copies none.
+    pub fn all_of(step: &crate::tracker::StepOutput, tracker: &crate::tracker::Tracker) -> Vec<Self> {
+        let looks: BTreeMap<u64, &[f32]> =
+            tracker.tracks().filter_map(|t| Some((t.id, t.embedding.as_deref()?))).collect();
+        step.tracks
+            .iter()
+            .map(|t| {
+                let input = Self::of(t);
+                let appearance = looks.get(&t.id).filter(|_| input.observed).map(|look| std::sync::Arc::from(*look));
+                FleetInput { appearance, ..input }
+            })
+            .collect()
     }
 }
 

@@ -116,11 +116,6 @@ pub struct TrackOutput {
     /// the service's fleet fuser, never by the tracker; 0 for none.
     #[cfg_attr(feature = "serde", serde(default, skip_serializing_if = "is_zero"))]
     pub fleet_id: u64,
-    /// The track's appearance (the unit running mean of its detections'
-    /// embeddings) when they carry one: what the fleet fuser tells people
-    /// apart by after a gap in sight. Not on the service's wire.
-    #[cfg_attr(feature = "serde", serde(skip))]
-    pub embedding: Option<std::sync::Arc<[f32]>>,
 }
 
 #[cfg(feature = "serde")]
@@ -1048,7 +1043,6 @@ impl Tracker {
             detection: t.detection.get().map(usize::from),
             map: None,
             fleet_id: 0,
-            embedding: t.embedding.as_deref().map(std::sync::Arc::from),
         }
     }
 

@@ -630,7 +630,6 @@ mod tests {
                 detection: None,
                 map: None,
                 fleet_id: 0,
-                embedding: None,
             }
         };
         for frame in 1..2000u64 {
