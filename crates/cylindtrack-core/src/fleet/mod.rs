@@ -1202,7 +1202,9 @@ impl FleetFuser {
                 keeper.last_seen = keeper.last_seen.max(gone.last_seen);
                 keeper.merge_streak = None;
                 if keeper.appearance.is_none() {
+                    // With its weight, or the next look would replace it whole.
                     keeper.appearance = gone.appearance;
+                    keeper.looks = gone.looks;
                 }
                 keeper.refresh(keeper.last_seen, &config);
                 self.merges += 1;
