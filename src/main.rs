@@ -76,6 +76,30 @@ enum Command {
         #[arg(long)]
         print_config: bool,
     },
+    /// Fuse the fleets of every replica's robots, read from NATS JetStream
+    /// (docs/fleet-scale.md): a fuser process beside the replicas.
+    Fuse {
+        /// The NATS server (overrides nats.url).
+        #[arg(long)]
+        nats: Option<String>,
+        /// Fuse only these tenants (comma-separated; default: every tenant
+        /// found on the stream, shared out with the other fuser processes).
+        #[arg(long, value_delimiter = ',')]
+        tenants: Vec<String>,
+        /// A TOML configuration file (`serve`'s; `[fuse]`, `[fleet.fuser]`,
+        /// `[nats]`, `[auth]` are read); CYLINDTRACK__SECTION__KEY variables override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// HTTP listen address of the fleet routes, metrics and health (default 127.0.0.1:8081).
+        #[arg(long)]
+        http_addr: Option<String>,
+        /// gRPC listen address of WatchFleet and health (default 127.0.0.1:50053).
+        #[arg(long)]
+        grpc_addr: Option<String>,
+        /// Log JSON lines.
+        #[arg(long)]
+        log_json: bool,
+    },
     /// Stream a MOTChallenge detection file through a running service and
     /// print the tracks (the offline `track` format).
     Stream {
@@ -412,6 +436,26 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             }
             service::init_logging(&config.log);
             runtime()?.block_on(service::run(config))?;
+        }
+        Command::Fuse { nats, tenants, config, http_addr, grpc_addr, log_json } => {
+            let mut config = ServiceConfig::load(config.as_deref())?;
+            config.nats.url = nats.unwrap_or(config.nats.url);
+            if !tenants.is_empty() {
+                config.fuse.tenants = tenants;
+            }
+            // Beside a replica on the same machine, the doors move up one.
+            if config.http_addr == ServiceConfig::default().http_addr {
+                config.http_addr = "127.0.0.1:8081".into();
+            }
+            if config.grpc_addr == ServiceConfig::default().grpc_addr {
+                config.grpc_addr = "127.0.0.1:50053".into();
+            }
+            config.grpc_addr = grpc_addr.unwrap_or(config.grpc_addr);
+            config.http_addr = http_addr.unwrap_or(config.http_addr);
+            config.log.json |= log_json;
+            config.validate()?;
+            service::init_logging(&config.log);
+            runtime()?.block_on(service::fuse::run(config))?;
         }
         Command::Stream {
             target,

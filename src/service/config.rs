@@ -44,6 +44,8 @@ pub struct ServiceConfig {
     pub nats: super::nats::NatsSettings,
     /// One identity per person across each tenant's robots (off by default).
     pub fleet: super::fleet::FleetSettings,
+    /// `cylindtrack fuse`: the fleet fuser beyond one replica, on NATS.
+    pub fuse: super::fuse::FuseSettings,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -130,6 +132,7 @@ impl Default for ServiceConfig {
             events: Default::default(),
             nats: Default::default(),
             fleet: Default::default(),
+            fuse: Default::default(),
         }
     }
 }
@@ -272,6 +275,7 @@ impl ServiceConfig {
         self.events.validate()?;
         self.nats.validate()?;
         self.fleet.validate()?;
+        self.fuse.validate(&self.nats)?;
         Ok(self.detector.validate()?)
     }
 

@@ -479,7 +479,9 @@ pub mod sse {
                         Next::Event(Ok(u)) => (record("update", u.json()), false),
                         Next::Event(Err(RecvError::Lagged(n))) => {
                             let mut out = skipped_record(&hub, n).to_vec();
-                            let snapshot = serde_json::to_string(&fleet.snapshot(&tenant)).expect("serializes");
+                            // A fuser that gave the tenant up ends its streams.
+                            let Ok(snapshot) = fleet.snapshot(&tenant) else { return None };
+                            let snapshot = serde_json::to_string(&snapshot).expect("serializes");
                             out.extend_from_slice(&record("snapshot", &snapshot));
                             (Bytes::from(out), false)
                         }

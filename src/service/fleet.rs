@@ -68,6 +68,15 @@ pub struct FleetHub {
     started_ms: u64,
     tenants: Mutex<HashMap<Arc<str>, Arc<TenantFleet>>>,
     pub bus: Option<super::nats::NatsPublisher>,
+    /// A fuser process's hub (`cylindtrack fuse`): it holds only the
+    /// tenants whose shard it leases, and answers for no other.
+    held_only: bool,
+}
+
+fn not_held(tenant: &str) -> Error {
+    Error::Unavailable(format!(
+        "tenant {tenant:?} is not fused by this process now: another fuser holds its shard, or it is being taken over"
+    ))
 }
 
 pub fn unix_seconds() -> f64 {
@@ -91,7 +100,39 @@ impl FleetHub {
             started_ms: (unix_seconds() * 1000.0) as u64,
             tenants: Mutex::new(HashMap::new()),
             bus: None,
+            held_only: false,
         }
+    }
+
+    /// A fuser process's hub: tenants are taken up with [`Self::hold`] and
+    /// given up with [`Self::release`].
+    pub fn held_only(self) -> Self {
+        Self { held_only: true, ..self }
+    }
+
+    /// Takes up a tenant (a fuser that won its shard), from its checkpointed
+    /// fleet (`None`: an empty one).
+    pub fn hold(&self, tenant: &str, fuser: Option<FleetFuser>) -> Result<()> {
+        let fleet = self.tenant(tenant);
+        if let Some(mut fuser) = fuser {
+            fuser.set_config(self.settings.fuser.clone()).map_err(Error::from)?;
+            fuser.check_restored().map_err(Error::from)?;
+            self.count(&fleet, &fuser);
+            *fleet.fuser.lock().expect("fleet fuser") = fuser;
+        }
+        Ok(())
+    }
+
+    /// Gives a tenant up: its subscribers' streams end.
+    pub fn release(&self, tenant: &str) {
+        if let Some(fleet) = self.tenants.lock().expect("fleet tenants").remove(tenant) {
+            self.metrics.fleet_tracks.sub(fleet.held.swap(0, Ordering::Relaxed));
+        }
+    }
+
+    /// A copy of the tenant's fuser, for a checkpoint.
+    pub fn copy_of(&self, tenant: &str) -> Option<FleetFuser> {
+        Some(self.existing(tenant)?.fuser.lock().expect("fleet fuser").clone())
     }
 
     fn tenant(&self, tenant: &str) -> Arc<TenantFleet> {
@@ -110,44 +151,88 @@ impl FleetHub {
         fleet
     }
 
+    /// The tenant's fleet, made on first use; `None` for a tenant a fuser
+    /// process does not hold now.
+    fn fleet_of(&self, tenant: &str) -> Option<Arc<TenantFleet>> {
+        if self.held_only { self.existing(tenant) } else { Some(self.tenant(tenant)) }
+    }
+
     fn existing(&self, tenant: &str) -> Option<Arc<TenantFleet>> {
         self.tenants.lock().expect("fleet tenants").get(tenant).cloned()
     }
 
     /// Takes one session's step (and the looks of the tracker that made
-    /// it) and sets each track's `fleet_id`.
+    /// it) at its fleet time (the frame's timestamp or its arrival) and
+    /// arrival, and sets each track's `fleet_id`.
     pub fn ingest(
         &self,
         tenant: &str,
         session_id: &str,
-        timestamp: Option<f64>,
+        (time, arrival): (f64, f64),
         camera: Option<(f64, f64)>,
         tracker: &crate::tracker::Tracker,
         step: &mut StepOutput,
     ) {
-        let fleet = self.tenant(tenant);
+        let Some(fleet) = self.fleet_of(tenant) else { return };
         let inputs = FleetInput::all_of(step, tracker);
-        let arrival = unix_seconds();
-        let time = timestamp.unwrap_or(arrival);
         let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: &inputs };
+        let wanted = fleet.updates.receiver_count() > 0 || self.bus.is_some();
+        match self.apply(tenant, &fleet, &frame, wanted) {
+            Ok(answer) => {
+                for (t, id) in step.tracks.iter_mut().zip(&answer.fleet_ids) {
+                    t.fleet_id = *id;
+                }
+            }
+            // Every number was checked before the step; the tracks keep no
+            // fleet ids rather than fail a stepped frame.
+            Err(e) => tracing::warn!(session = %session_id, error = %e, "fleet fuser refused a frame"),
+        }
+    }
+
+    /// Takes one frame read off the bus (`cylindtrack fuse`): its answer,
+    /// and what it changed in the fleet (published to this process's
+    /// subscribers already), which the caller puts on the bus.
+    pub fn ingest_frame(
+        &self,
+        tenant: &str,
+        frame: &FleetFrame<'_>,
+    ) -> Result<(crate::fleet::FleetAnswer, Option<FleetUpdateJson>)> {
+        let fleet = self.fleet_of(tenant).ok_or_else(|| not_held(tenant))?;
+        let mut body = None;
+        let answer = self.apply_with(tenant, &fleet, frame, true, &mut body)?;
+        Ok((answer, body))
+    }
+
+    fn apply(
+        &self,
+        tenant: &str,
+        fleet: &TenantFleet,
+        frame: &FleetFrame<'_>,
+        wanted: bool,
+    ) -> Result<crate::fleet::FleetAnswer> {
+        self.apply_with(tenant, fleet, frame, wanted, &mut None)
+    }
+
+    /// The frame through the tenant's fuser; what it changed to the
+    /// tenant's subscribers and the bus, and into `body`, when `wanted`.
+    fn apply_with(
+        &self,
+        tenant: &str,
+        fleet: &TenantFleet,
+        frame: &FleetFrame<'_>,
+        wanted: bool,
+        body: &mut Option<FleetUpdateJson>,
+    ) -> Result<crate::fleet::FleetAnswer> {
+        let time = frame.time;
         let (answer, update) = {
             let mut fuser = fleet.fuser.lock().expect("fleet fuser");
-            let answer = match fuser.ingest(&frame) {
-                Ok(a) => a,
-                Err(e) => {
-                    // Every number was checked before the step; the tracks
-                    // keep no fleet ids rather than fail a stepped frame.
-                    tracing::warn!(session = %session_id, error = %e, "fleet fuser refused a frame");
-                    return;
-                }
-            };
-            let wanted = fleet.updates.receiver_count() > 0 || self.bus.is_some();
+            let answer = fuser.ingest(frame)?;
             let changed = !answer.changed.is_empty() || !answer.removed.is_empty();
             let update = (wanted && changed).then(|| {
                 let views = fuser.views(&answer.changed, time).iter().map(FleetTrackJson::from).collect();
                 FleetUpdateJson { time, kind: "update".into(), tracks: views, removed: answer.removed.clone() }
             });
-            self.count(&fleet, &fuser);
+            self.count(fleet, &fuser);
             (answer, update)
         };
         if let Some(reason) = answer.refused {
@@ -156,13 +241,12 @@ impl FleetHub {
         if answer.gated > 0 {
             self.metrics.fleet_rejected.with_label_values(&[Rejection::Gate.as_str()]).inc_by(answer.gated as u64);
         }
-        for (t, id) in step.tracks.iter_mut().zip(&answer.fleet_ids) {
-            t.fleet_id = *id;
-        }
         fleet.dirty.store(true, Ordering::Release);
-        if let Some(body) = update {
-            self.publish(tenant, &fleet, body);
+        if let Some(update) = update {
+            *body = Some(update.clone());
+            self.publish(tenant, fleet, update);
         }
+        Ok(answer)
     }
 
     fn count(&self, fleet: &TenantFleet, fuser: &FleetFuser) {
@@ -191,8 +275,9 @@ impl FleetHub {
     }
 
     /// A session that closes, is evicted or is taken over stops feeding.
-    pub fn close_session(&self, tenant: &str, session_id: &str) {
-        let Some(fleet) = self.existing(tenant) else { return };
+    /// Answers what that changed in the fleet (published already).
+    pub fn close_session(&self, tenant: &str, session_id: &str) -> Option<FleetUpdateJson> {
+        let fleet = self.existing(tenant)?;
         let changed = {
             let mut fuser = fleet.fuser.lock().expect("fleet fuser");
             let changed = fuser.close_session(session_id);
@@ -206,19 +291,28 @@ impl FleetHub {
             })
         };
         fleet.dirty.store(true, Ordering::Release);
-        if let Some(body) = changed {
-            self.publish(tenant, &fleet, body);
+        if let Some(body) = &changed {
+            self.publish(tenant, &fleet, body.clone());
         }
+        changed
     }
 
     /// Every fleet track of `tenant` now (positions at the newest frame's
     /// time, or now when nothing came yet).
-    pub fn snapshot(&self, tenant: &str) -> FleetUpdateJson {
+    pub fn snapshot(&self, tenant: &str) -> Result<FleetUpdateJson> {
         let Some(fleet) = self.existing(tenant) else {
-            return FleetUpdateJson { time: unix_seconds(), kind: "snapshot".into(), tracks: vec![], removed: vec![] };
+            if self.held_only {
+                return Err(not_held(tenant));
+            }
+            return Ok(FleetUpdateJson {
+                time: unix_seconds(),
+                kind: "snapshot".into(),
+                tracks: vec![],
+                removed: vec![],
+            });
         };
         let fuser = fleet.fuser.lock().expect("fleet fuser");
-        Self::snapshot_of(&fuser)
+        Ok(Self::snapshot_of(&fuser))
     }
 
     fn snapshot_of(fuser: &FleetFuser) -> FleetUpdateJson {
@@ -229,11 +323,11 @@ impl FleetHub {
 
     /// The snapshot and a receiver of every later update, taken together so
     /// that nothing falls between them.
-    pub fn subscribe(&self, tenant: &str) -> (FleetUpdateJson, broadcast::Receiver<Arc<FleetUpdate>>) {
-        let fleet = self.tenant(tenant);
+    pub fn subscribe(&self, tenant: &str) -> Result<(FleetUpdateJson, broadcast::Receiver<Arc<FleetUpdate>>)> {
+        let fleet = self.fleet_of(tenant).ok_or_else(|| not_held(tenant))?;
         let fuser = fleet.fuser.lock().expect("fleet fuser");
         let rx = fleet.updates.subscribe();
-        (Self::snapshot_of(&fuser), rx)
+        Ok((Self::snapshot_of(&fuser), rx))
     }
 
     /// A session's refusals by reason (all four reasons, zero or not).

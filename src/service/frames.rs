@@ -8,6 +8,7 @@ use super::auth::Caller;
 use super::decode_budget::{decode_bytes, default_max_image_pixels};
 use super::sessions::{Session, SessionManager, SessionState, last_answer};
 use super::wire::frame::{DetectorTiming, FrameInput, FramePayload, FrameResult};
+use super::published::FleetInputJson;
 use crate::detector::ImageInput;
 use crate::map::CameraInMap;
 use crate::session::InputKind;
@@ -156,10 +157,18 @@ impl SessionManager {
         if let Some(camera) = &camera {
             camera.place_all(&mut step, fps);
         }
+        let arrival = super::fleet::unix_seconds();
+        let fleet_time = frame.timestamp.unwrap_or(arrival);
+        // Read off the tracker now, while it is locked: the event is built
+        // after the answer, and a fuser on the bus needs the looks.
+        let fleet_input = self.events.bus.as_ref().filter(|b| b.wants_frames()).map(|_| {
+            let camera = camera.map(|c| (c.x, c.y));
+            Arc::new(FleetInputJson::of(&step, &state.tracker, fleet_time, arrival, camera))
+        });
         if let Some(fleet) = &self.fleet {
             let key = session.key();
             let camera = camera.map(|c| (c.x, c.y));
-            fleet.ingest(&key.tenant, &key.id, frame.timestamp, camera, &state.tracker, &mut step);
+            fleet.ingest(&key.tenant, &key.id, (fleet_time, arrival), camera, &state.tracker, &mut step);
         }
         state.camera = camera;
         if detector_state.is_some() {
@@ -182,6 +191,7 @@ impl SessionManager {
             detector: None,
             detections: detections.len(),
             pose: frame.pose,
+            fleet_input,
         })
     }
 
@@ -273,7 +283,11 @@ impl SessionManager {
         if !(watched || tenant || bus.is_some()) {
             return;
         }
-        let event = Arc::new(session.frame_event(r.step.clone(), r.timings(), r.pose, r.detector.is_some()));
+        let event = Arc::new(
+            session
+                .frame_event(r.step.clone(), r.timings(), r.pose, r.detector.is_some())
+                .with_fleet_input(r.fleet_input.clone()),
+        );
         if watched {
             session.events().send(super::events::SessionEvent::Frame(event.clone()));
         }
@@ -338,6 +352,7 @@ fn replay_or_reject(session: &Session, state: &SessionState, frame_index: u64) -
             detector: None,
             detections: state.last_detections,
             pose: state.camera.map(|c| c.pose),
+            fleet_input: None,
         }));
     }
     if frame_index < last {

@@ -100,7 +100,7 @@ impl TrackingService for GrpcService {
         let fleet = self.manager.fleet_or_refuse()?.clone();
         let place = self.manager.events().subscribe_fleet(&caller)?;
         let tenant = caller.tenant.to_string();
-        let (snapshot, mut rx) = fleet.subscribe(&tenant);
+        let (snapshot, mut rx) = fleet.subscribe(&tenant)?;
         let (tx, out) = mpsc::channel(16);
         let events = self.manager.events().clone();
         let drain_expired = self.drain_expired.clone();
@@ -122,7 +122,7 @@ impl TrackingService for GrpcService {
                         Ok(u) => Ok(fleet_to_proto(&u.body, 0)),
                         Err(RecvError::Lagged(n)) => {
                             events.skipped(n);
-                            Ok(fleet_to_proto(&fleet.snapshot(&tenant), n))
+                            fleet.snapshot(&tenant).map(|s| fleet_to_proto(&s, n)).map_err(Status::from)
                         }
                         Err(RecvError::Closed) => return,
                     },

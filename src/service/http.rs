@@ -555,7 +555,7 @@ async fn fleet_tracks(
     Extension(caller): Extension<Caller>,
 ) -> Result<Json<FleetUpdateJson>, ApiError> {
     let fleet = state.manager.fleet_or_refuse()?;
-    Ok(Json(fleet.snapshot(&caller.tenant)))
+    Ok(Json(fleet.snapshot(&caller.tenant)?))
 }
 
 /// The caller's tenant's fleet as server-sent events: `snapshot` (every
@@ -572,7 +572,7 @@ async fn fleet_events(
 ) -> Result<Response, ApiError> {
     let fleet = state.manager.fleet_or_refuse()?.clone();
     let place = state.manager.events().subscribe_fleet(&caller)?;
-    let (snapshot, rx) = fleet.subscribe(&caller.tenant);
+    let (snapshot, rx) = fleet.subscribe(&caller.tenant)?;
     let tenant = caller.tenant.to_string();
     Ok(sse_response(super::events::sse::fleet_stream(place, fleet, tenant, snapshot, rx)))
 }

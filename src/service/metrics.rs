@@ -68,6 +68,17 @@ pub struct Metrics {
     pub fleet_rejected: IntCounterVec,
     /// Fleet tracks held, all tenants together.
     pub fleet_tracks: IntGauge,
+    /// `cylindtrack fuse`: how far behind the bus its slowest tenant is.
+    pub fleet_lag_seconds: prometheus::Gauge,
+    /// `cylindtrack fuse`: shards and tenants this process fuses now.
+    pub fuse_shards: IntGauge,
+    pub fuse_tenants: IntGauge,
+    /// `cylindtrack fuse`: frames read off the bus, by outcome.
+    pub fuse_frames: IntCounterVec,
+    /// `cylindtrack fuse`: fleet updates acknowledged by JetStream, and
+    /// checkpoints written.
+    pub fuse_published: IntCounter,
+    pub fuse_checkpoints: IntCounter,
     /// Bytes of decoded images and their preprocessing held now, under
     /// `limits.decode_memory_bytes`.
     pub decode_memory_bytes: IntGauge,
@@ -160,6 +171,27 @@ impl Metrics {
             fleet_rejected.with_label_values(&[reason.as_str()]);
         }
         registry.register(Box::new(fleet_rejected.clone())).expect("unique metric");
+        let fuse_frames = IntCounterVec::new(
+            Opts::new(
+                "cylindtrack_fuse_frames_total",
+                "Frames a fleet fuser process read off the bus, by outcome: applied, duplicate (a frame index it \
+                 had, sent again by a replica that took the session over), unreadable, without_input (published \
+                 by a service that does not carry fleet_input)",
+            ),
+            &["outcome"],
+        )
+        .expect("valid metric");
+        for outcome in ["applied", "duplicate", "unreadable", "without_input"] {
+            fuse_frames.with_label_values(&[outcome]);
+        }
+        registry.register(Box::new(fuse_frames.clone())).expect("unique metric");
+        let fleet_lag_seconds = prometheus::Gauge::new(
+            "cylindtrack_fleet_lag_seconds",
+            "Fleet fuser: seconds since the bus took the oldest frame not yet fused, its slowest tenant's (0 when \
+             caught up)",
+        )
+        .expect("valid metric");
+        registry.register(Box::new(fleet_lag_seconds.clone())).expect("unique metric");
         let request_seconds = HistogramVec::new(
             HistogramOpts::new(
                 "cylindtrack_request_seconds",
@@ -226,6 +258,15 @@ impl Metrics {
             quota_refusals,
             fleet_rejected,
             fleet_tracks: gauge("cylindtrack_fleet_tracks", "Fleet tracks held, all tenants together"),
+            fleet_lag_seconds,
+            fuse_shards: gauge("cylindtrack_fuse_shards", "Fleet fuser: shards this process holds the lease of"),
+            fuse_tenants: gauge("cylindtrack_fuse_tenants", "Fleet fuser: tenants this process fuses now"),
+            fuse_frames,
+            fuse_published: counter(
+                "cylindtrack_fuse_published_total",
+                "Fleet fuser: fleet updates acknowledged by JetStream",
+            ),
+            fuse_checkpoints: counter("cylindtrack_fuse_checkpoints_total", "Fleet fuser: checkpoints written"),
             decode_memory_bytes: gauge(
                 "cylindtrack_decode_memory_bytes",
                 "Bytes of decoded images and their preprocessing held now (limits.decode_memory_bytes)",

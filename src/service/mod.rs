@@ -9,6 +9,7 @@ pub mod doors;
 pub mod events;
 pub mod fleet;
 pub mod frames;
+pub mod fuse;
 pub mod grpc;
 pub mod http;
 pub mod layers;
@@ -84,6 +85,20 @@ async fn start_fleet(
 
 /// Binds both listeners and starts serving.
 pub async fn start(config: ServiceConfig) -> Result<Server> {
+    start_as(config, false).await
+}
+
+/// The doors of a fuser process (`cylindtrack fuse`): the fleet routes,
+/// `WatchFleet`, metrics and health over a fleet hub that holds only the
+/// tenants of the shards it leases; no store, no publisher of its own, and
+/// no sessions.
+pub async fn start_fuser(mut config: ServiceConfig) -> Result<Server> {
+    config.fleet.enabled = true;
+    config.store.url = "none".into();
+    start_as(config, true).await
+}
+
+async fn start_as(config: ServiceConfig, fuser: bool) -> Result<Server> {
     config.validate()?;
     let auth = Arc::new(auth::Authenticator::new(&config.auth, &config.sessions.default_tenant)?);
     config.check_exposure(auth.required())?;
@@ -98,14 +113,17 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
     let store = crate::store::Store::open(&config.store, metrics.store()).await?;
     let mut store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
     let mut hub = events::EventHub::new(config.events.clone(), metrics.clone());
-    if config.nats.enabled() {
+    if config.nats.enabled() && !fuser {
         let (bus, task) = nats::NatsPublisher::start(&config.nats, metrics.clone())?;
         hub.bus = Some(bus);
         store_tasks.push(task);
     }
-    let fleet = match config.fleet.enabled {
-        true => Some(Arc::new(start_fleet(&config, &metrics, &hub, store.as_ref()).await?)),
-        false => None,
+    let fleet = match (config.fleet.enabled, fuser) {
+        (true, false) => Some(Arc::new(start_fleet(&config, &metrics, &hub, store.as_ref()).await?)),
+        (true, true) => {
+            Some(Arc::new(fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer).held_only()))
+        }
+        (false, _) => None,
     };
     if let (Some(fleet), Some(store)) = (&fleet, &store) {
         store_tasks.push(tokio::spawn(fleet::persist_loop(fleet.clone(), store.clone())));
@@ -115,7 +133,8 @@ pub async fn start(config: ServiceConfig) -> Result<Server> {
         SessionManager::with_store(config.clone(), metrics.clone(), store)
             .with_detector(detector)
             .with_events(hub.clone())
-            .with_fleet(fleet),
+            .with_fleet(fleet)
+            .tracking_sessions(!fuser),
     );
     let drain_expired = CancellationToken::new();
     let stop_listeners = CancellationToken::new();
@@ -315,7 +334,7 @@ pub async fn run(config: ServiceConfig) -> Result<()> {
     server.shutdown().await
 }
 
-async fn wait_for_signal() {
+pub(crate) async fn wait_for_signal() {
     #[cfg(unix)]
     {
         let mut term =

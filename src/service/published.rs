@@ -8,6 +8,7 @@ use crate::service::wire::frame::Timings;
 use crate::service::wire::json::{FrameEventJson, TrackJson};
 use crate::tracker::StepOutput;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 use utoipa::ToSchema;
 
@@ -24,8 +25,48 @@ pub struct FrameEvent {
     pub has_image: bool,
     pub width: u32,
     pub height: u32,
+    /// What a fleet fuser elsewhere (`cylindtrack fuse`) needs beyond the
+    /// tracks: present on stepped frames when the bus publishes frames.
+    pub fleet_input: Option<Arc<FleetInputJson>>,
     json: OnceLock<String>,
     sse: OnceLock<bytes::Bytes>,
+}
+
+/// The fleet fuser's view of a frame beyond its tracks, on the bus: with the
+/// tracks' `id`, `state`, `hits` and `map`, exactly what the service's own
+/// fuser takes (docs/method.md §13), so that a fuser reading the bus gives
+/// the same answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetInputJson {
+    /// Seconds: the frame's `timestamp`, or its arrival when it has none.
+    pub time: f64,
+    /// Seconds (Unix time, the service's clock) the frame arrived.
+    pub arrival: f64,
+    /// The camera's map position `[x, y]`, metres (`null` without a pose:
+    /// the frame still says which tracks the session has now).
+    pub camera: Option<[f64; 2]>,
+    /// The look (running-mean embedding) of each tracked track whose
+    /// detections carry embeddings, by track id.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub looks: BTreeMap<u64, Vec<f32>>,
+}
+
+impl FleetInputJson {
+    /// The fleet input of `step`, with the looks `tracker` (which made it)
+    /// keeps for its tracked tracks.
+    pub fn of(
+        step: &StepOutput,
+        tracker: &crate::tracker::Tracker,
+        time: f64,
+        arrival: f64,
+        camera: Option<(f64, f64)>,
+    ) -> Self {
+        let looks = crate::fleet::FleetInput::all_of(step, tracker)
+            .into_iter()
+            .filter_map(|input| Some((input.track, input.appearance?.to_vec())))
+            .collect();
+        Self { time, arrival, camera: camera.map(|(x, y)| [x, y]), looks }
+    }
 }
 
 impl FrameEvent {
@@ -50,9 +91,15 @@ impl FrameEvent {
             has_image,
             width,
             height,
+            fleet_input: None,
             json: OnceLock::new(),
             sse: OnceLock::new(),
         }
+    }
+
+    /// The same event carrying what a fleet fuser on the bus needs.
+    pub fn with_fleet_input(self, fleet_input: Option<Arc<FleetInputJson>>) -> Self {
+        Self { fleet_input, ..self }
     }
 
     /// The JSON of the event (the HTTP frame answer's fields, with the
@@ -76,6 +123,7 @@ impl FrameEvent {
             has_image: self.has_image,
             width: self.width,
             height: self.height,
+            fleet_input: self.fleet_input.as_deref(),
         };
         serde_json::to_string(&body).expect("a frame event serializes")
     }

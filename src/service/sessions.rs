@@ -375,6 +375,8 @@ pub struct SessionManager {
     pub(super) events: Arc<EventHub>,
     /// Each tenant's fleet fuser (`[fleet] enabled`).
     pub(super) fleet: Option<Arc<super::fleet::FleetHub>>,
+    /// False in a fuser process, which opens no session.
+    tracks_sessions: bool,
 }
 
 /// The detector as the sessions see it.
@@ -400,6 +402,7 @@ impl SessionManager {
             fleet: config.fleet.enabled.then(|| {
                 Arc::new(super::fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer))
             }),
+            tracks_sessions: true,
             config,
             metrics,
         }
@@ -412,6 +415,12 @@ impl SessionManager {
 
     pub fn events(&self) -> &Arc<EventHub> {
         &self.events
+    }
+
+    /// The same manager, refusing every session when `tracks` is false (a
+    /// fuser process's doors).
+    pub fn tracking_sessions(self, tracks: bool) -> Self {
+        Self { tracks_sessions: tracks, ..self }
     }
 
     /// The same manager with its fleet hub (the bus set) replaced.
@@ -664,6 +673,13 @@ impl SessionManager {
         origin: Origin,
     ) -> Result<(Arc<Session>, bool)> {
         let Origin { lease, resumed_from, counters, opened_by, created } = origin;
+        if !self.tracks_sessions {
+            return Err(Error::FailedPrecondition(
+                "this process is a fleet fuser (cylindtrack fuse) and tracks no sessions: send frames to \
+                 cylindtrack serve"
+                    .into(),
+            ));
+        }
         let mut sessions = self.sessions.write().expect("sessions lock");
         if let Some(existing) = sessions.get(&key) {
             return Ok((existing.clone(), true));

@@ -581,7 +581,7 @@ pub async fn service_cost(args: &ServiceCostArgs) -> Result<ServiceCost> {
         };
         rounds.push(ServiceCostRound { fusion_on, fusion_off });
     }
-    let fleet_tracks = on.manager.fleet().map_or(0, |f| f.snapshot("default").tracks.len());
+    let fleet_tracks = on.manager.fleet().map_or(0, |f| f.snapshot("default").map_or(0, |s| s.tracks.len()));
     on.shutdown().await?;
     off.shutdown().await?;
     let median = |f: &dyn Fn(&ServiceCostRound) -> f64| {

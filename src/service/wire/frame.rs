@@ -66,6 +66,9 @@ pub struct FrameResult {
     pub detections: usize,
     /// The frame's pose (a replay: the replayed frame's).
     pub pose: Option<Pose>,
+    /// What a fleet fuser on the bus takes of the frame (stepped frames
+    /// with a pose, when the bus publishes frames).
+    pub fleet_input: Option<Arc<crate::service::published::FleetInputJson>>,
 }
 
 impl FrameResult {
