@@ -218,6 +218,33 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Frames per second `cylindtrack fuse` sustains, with 1, 2, 4 ...
+    /// processes sharing the tenants, on one stream (docs/fleet-scale.md).
+    Fuse {
+        #[arg(long, default_value = "nats://127.0.0.1:4222")]
+        nats: String,
+        /// Tenants, one to a shard.
+        #[arg(long, default_value_t = 4)]
+        tenants: usize,
+        /// Robots of each tenant ...
+        #[arg(long, default_value_t = 20)]
+        robots: usize,
+        /// ... the people each sees ...
+        #[arg(long, default_value_t = 20)]
+        people: usize,
+        /// ... at this many frames per second ...
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// ... for this long.
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        /// The counts of fuser processes to time, in turn.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+        fusers: Vec<usize>,
+        /// Also write the table here (Markdown) and its rows as JSON beside it.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
     /// Fleet identity on multi-robot scenes: the fuser against no fusion
     /// and nearest-neighbour merging, with localiser noise and with one
     /// localiser jump (docs/results/fleet.md).
@@ -677,6 +704,26 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             };
             let rows = map_accuracy::run(&args)?;
             let table = map_accuracy::markdown(&args, &rows);
+            print!("{table}");
+            if let Some(path) = markdown {
+                cylindtrack::io::write_atomically(&path, &table)?;
+                let json = serde_json::to_string_pretty(&rows).expect("rows serialize");
+                cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
+            }
+        }
+        Command::Bench {
+            command: BenchCommand::Fuse { nats, tenants, robots, people, fps, seconds, fusers, markdown },
+        } => {
+            use cylindtrack::commands::bench::fuse;
+            if fusers.is_empty() || fusers.contains(&0) || tenants == 0 || robots == 0 || !(fps > 0.0) {
+                return Err(cylindtrack::Error::invalid(
+                    "--fusers",
+                    "give counts of at least 1, and at least one tenant, robot and frame per second",
+                ));
+            }
+            let args = fuse::FuseBenchArgs { nats, tenants, robots, people, fps, seconds, fusers };
+            let rows = runtime()?.block_on(fuse::run(&args))?;
+            let table = fuse::markdown(&args, &rows);
             print!("{table}");
             if let Some(path) = markdown {
                 cylindtrack::io::write_atomically(&path, &table)?;

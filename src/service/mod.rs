@@ -109,7 +109,10 @@ async fn start_as(config: ServiceConfig, fuser: bool) -> Result<Server> {
     let http_addr = http_listener.local_addr().map_err(|e| Error::Internal(e.to_string()))?;
 
     let metrics = Arc::new(Metrics::new());
-    let detector = start_detector(&config.detector, &metrics).await?;
+    let detector = match fuser {
+        true => DetectorState::Off,
+        false => start_detector(&config.detector, &metrics).await?,
+    };
     let store = crate::store::Store::open(&config.store, metrics.store()).await?;
     let mut store_tasks = store.as_ref().map(|s| s.spawn()).unwrap_or_default();
     let mut hub = events::EventHub::new(config.events.clone(), metrics.clone());

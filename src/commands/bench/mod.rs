@@ -5,6 +5,7 @@
 pub mod echo;
 pub mod events;
 pub mod fleet;
+pub mod fuse;
 
 use crate::Result;
 use crate::client::loadgen::synthetic_detections;
