@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: python-bindings all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: bench-fuse python-bindings all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -101,6 +101,12 @@ fuzz:
 soak: build
 	python3 tools/soak.py --sessions 500 --detections 20 --rate 2 --minutes 30 \
 	  --out docs/results/soak.json --markdown docs/results/soak.md
+
+# cylindtrack fuse: frames fused per second by 1, 2 and 4 fuser processes
+# on one stream (NATS on 127.0.0.1:4222; docs/fleet-scale.md).
+bench-fuse: build
+	./target/release/cylindtrack bench fuse --tenants 4 --robots 20 --people 20 --fps 10 --seconds 60 \
+	  --fusers 1,2,4 --markdown docs/results/fuse.md
 
 # Three replicas on PostgreSQL: kill -9, PostgreSQL restarts, a partition
 # from the database, clock skew (docs/reliability.md).

@@ -1,5 +1,9 @@
 # Two replicas sharing one PostgreSQL, behind Envoy, which routes every
 # request of a session to the same replica (ring hash on the session header).
+# Every answered frame goes to NATS JetStream; two fuser processes
+# (`cylindtrack fuse`, docs/fleet-scale.md) share the tenants out and fuse
+# each tenant's robots into fleet tracks, published to
+# cylindtrack.<tenant>.fleet (their fleet routes on ports 8081 and 8082).
 # Clients send the session id as gRPC metadata / HTTP header `x-session-id`.
 # The replicas require API keys: make the compose secret first, e.g.
 #   cargo run --release -- keygen --name fleet --tenant fleet --role writer >> docker/keys.toml
@@ -18,6 +22,8 @@ x-replica: &replica
   depends_on:
     postgres:
       condition: service_healthy
+    nats:
+      condition: service_started
   restart: unless-stopped
   secrets: [keys]
   environment: &replica-env
@@ -26,6 +32,7 @@ x-replica: &replica
     CYLINDTRACK__STORE__URL: postgres://postgres@postgres:5432/cylindtrack
     CYLINDTRACK__STORE__LEASE_SECS: "10"
     CYLINDTRACK__STORE__HISTORY: all
+    CYLINDTRACK__NATS__URL: nats://nats:4222
   # The binary probes /readyz itself: the image has no curl, and its /bin/sh
   # is dash, which has no /dev/tcp (tools/check_deploy.py runs it to show).
   # Its own 2 s timeout ends before Docker's, so the reason reaches the log.
@@ -36,7 +43,32 @@ x-replica: &replica
     retries: 5
   stop_grace_period: 30s
 
+x-fuser: &fuser
+  <<: *replica
+  # The same image; `fuse` instead of `serve`. It needs no database: its
+  # leases and checkpoints are in JetStream's key-value buckets.
+  entrypoint: ["cylindtrack", "fuse", "--grpc-addr", "0.0.0.0:50053", "--http-addr", "0.0.0.0:8081"]
+  depends_on:
+    nats:
+      condition: service_started
+  environment:
+    CYLINDTRACK__AUTH__KEYS_FILE: /run/secrets/keys
+    CYLINDTRACK__NATS__URL: nats://nats:4222
+  healthcheck:
+    test: ["CMD", "/usr/local/bin/cylindtrack", "health", "--url", "http://127.0.0.1:8081/readyz", "--timeout", "2"]
+    interval: 5s
+    timeout: 3s
+    retries: 5
+  # Long enough for each tenant's last checkpoint and the leases' release.
+  stop_grace_period: 15s
+
 services:
+  nats:
+    image: nats:2.10-alpine
+    command: ["-js", "-sd", "/data"]
+    volumes:
+      - natsdata:/data
+
   postgres:
     image: postgres:16-bookworm
     environment:
@@ -62,6 +94,16 @@ services:
       <<: *replica-env
       CYLINDTRACK__STORE__REPLICA_ID: replica-b
 
+  fuser-a:
+    <<: *fuser
+    ports:
+      - "8081:8081"
+
+  fuser-b:
+    <<: *fuser
+    ports:
+      - "8082:8081"
+
   envoy:
     image: envoyproxy/envoy:v1.31-latest
     command: ["envoy", "-c", "/etc/envoy/envoy.yaml"]
@@ -76,3 +118,4 @@ services:
 
 volumes:
   pgdata: {}
+  natsdata: {}

@@ -715,7 +715,12 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             command: BenchCommand::Fuse { nats, tenants, robots, people, fps, seconds, fusers, markdown },
         } => {
             use cylindtrack::commands::bench::fuse;
-            if fusers.is_empty() || fusers.contains(&0) || tenants == 0 || robots == 0 || !(fps > 0.0) {
+            if fusers.is_empty()
+                || fusers.contains(&0)
+                || tenants == 0
+                || robots == 0
+                || !(fps.is_finite() && fps > 0.0)
+            {
                 return Err(cylindtrack::Error::invalid(
                     "--fusers",
                     "give counts of at least 1, and at least one tenant, robot and frame per second",

@@ -311,7 +311,11 @@ fn interleaved(inputs: &[Message], from: &str, to: &str, tenant: &str, seed: u64
         });
         let rest = m.subject.strip_prefix(from).unwrap().splitn(3, '.').nth(2).unwrap();
         let subject = format!("{to}.{tenant}.{rest}");
-        keyed.push((time + delay, i, Message { subject, id: format!("{tenant}-{}", m.id), payload: m.payload.clone() }));
+        keyed.push((
+            time + delay,
+            i,
+            Message { subject, id: format!("{tenant}-{}", m.id), payload: m.payload.clone() },
+        ));
     }
     keyed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     keyed.into_iter().map(|(_, _, m)| m).collect()
@@ -357,7 +361,11 @@ fn assert_same_updates(got: &[Message], reference: &[serde_json::Value], what: &
         assert!(got == want, "{what}: update {} differs:\n got  {}\n want {}", i + 1, brief(got), brief(want));
     }
     let tail: Vec<String> = reference.iter().skip(numbered.len()).take(4).map(brief).collect();
-    assert_eq!(numbered.len(), reference.len(), "{what}: as many updates as the service's fuser made; missing {tail:#?}");
+    assert_eq!(
+        numbered.len(),
+        reference.len(),
+        "{what}: as many updates as the service's fuser made; missing {tail:#?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -369,6 +369,11 @@ def check_k8s_routing(k8s, routers):
         images = [c.get("image", "") for c in w["spec"]["template"]["spec"]["containers"]]
         if replicas <= 1 or not any(i.startswith("cylindtrack") for i in images):
             continue
+        commands = [c.get("command") or [] for c in w["spec"]["template"]["spec"]["containers"]]
+        if all(cmd[:2] == ["cylindtrack", "fuse"] for cmd in commands):
+            # Fuser processes open no session: they share tenants by leases.
+            record(f"k8s: {w['kind']} {w['metadata']['name']} runs `cylindtrack fuse` (no sessions to route)", True)
+            continue
         name = f"k8s: the {replicas} replicas of {w['kind']} {w['metadata']['name']} are routed by session"
         problems = []
         if w["kind"] != "StatefulSet":

@@ -34,5 +34,15 @@ data:
     cert = "/etc/cylindtrack/tls/tls.crt"
     key = "/etc/cylindtrack/tls/tls.key"
 
+    # Every answered frame to JetStream, for the fuser processes
+    # (fuser.yaml). NATS with JetStream is not part of these files: any
+    # server 2.9 or later reachable as nats:4222 (e.g. the NATS Helm chart).
+    [nats]
+    url = "nats://nats:4222"
+
+    [fuse]
+    # Every fuser process of the fleet uses the same number.
+    shards = 16
+
     [log]
     json = true

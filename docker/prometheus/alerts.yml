@@ -97,3 +97,17 @@ groups:
           severity: info
         annotations:
           summary: "{{ $value }} sessions taken over from a replica whose lease expired (a replica died or was cut off)"
+      - alert: CylindtrackFleetFuserBehind
+        expr: max by (instance) (cylindtrack_fleet_lag_seconds) > 5
+        for: 2m
+        labels:
+          severity: warning
+        annotations:
+          summary: "The fleet fuser on {{ $labels.instance }} is {{ $value }} s behind the robots' frames: add fuser processes or shards (docs/fleet-scale.md)"
+      - alert: CylindtrackFleetUnfused
+        expr: sum(cylindtrack_fuse_shards) < 16
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "Only {{ $value }} of the 16 fuse shards are held: some tenants have no fleet fuser (fuse.shards is 16 in the ConfigMap)"

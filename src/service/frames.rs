@@ -6,9 +6,9 @@
 
 use super::auth::Caller;
 use super::decode_budget::{decode_bytes, default_max_image_pixels};
+use super::published::FleetInputJson;
 use super::sessions::{Session, SessionManager, SessionState, last_answer};
 use super::wire::frame::{DetectorTiming, FrameInput, FramePayload, FrameResult};
-use super::published::FleetInputJson;
 use crate::detector::ImageInput;
 use crate::map::CameraInMap;
 use crate::session::InputKind;

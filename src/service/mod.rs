@@ -123,9 +123,9 @@ async fn start_as(config: ServiceConfig, fuser: bool) -> Result<Server> {
     }
     let fleet = match (config.fleet.enabled, fuser) {
         (true, false) => Some(Arc::new(start_fleet(&config, &metrics, &hub, store.as_ref()).await?)),
-        (true, true) => {
-            Some(Arc::new(fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer).held_only()))
-        }
+        (true, true) => Some(Arc::new(
+            fleet::FleetHub::new(config.fleet.clone(), metrics.clone(), config.events.buffer).held_only(),
+        )),
         (false, _) => None,
     };
     if let (Some(fleet), Some(store)) = (&fleet, &store) {

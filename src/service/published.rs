@@ -4,11 +4,11 @@
 
 use crate::fleet::FleetView;
 use crate::map::Pose;
+pub use crate::service::wire::frame::FleetInputJson;
 use crate::service::wire::frame::Timings;
 use crate::service::wire::json::{FrameEventJson, TrackJson};
 use crate::tracker::StepOutput;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 use utoipa::ToSchema;
 
@@ -30,43 +30,6 @@ pub struct FrameEvent {
     pub fleet_input: Option<Arc<FleetInputJson>>,
     json: OnceLock<String>,
     sse: OnceLock<bytes::Bytes>,
-}
-
-/// The fleet fuser's view of a frame beyond its tracks, on the bus: with the
-/// tracks' `id`, `state`, `hits` and `map`, exactly what the service's own
-/// fuser takes (docs/method.md §13), so that a fuser reading the bus gives
-/// the same answers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct FleetInputJson {
-    /// Seconds: the frame's `timestamp`, or its arrival when it has none.
-    pub time: f64,
-    /// Seconds (Unix time, the service's clock) the frame arrived.
-    pub arrival: f64,
-    /// The camera's map position `[x, y]`, metres (`null` without a pose:
-    /// the frame still says which tracks the session has now).
-    pub camera: Option<[f64; 2]>,
-    /// The look (running-mean embedding) of each tracked track whose
-    /// detections carry embeddings, by track id.
-    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
-    pub looks: BTreeMap<u64, Vec<f32>>,
-}
-
-impl FleetInputJson {
-    /// The fleet input of `step`, with the looks `tracker` (which made it)
-    /// keeps for its tracked tracks.
-    pub fn of(
-        step: &StepOutput,
-        tracker: &crate::tracker::Tracker,
-        time: f64,
-        arrival: f64,
-        camera: Option<(f64, f64)>,
-    ) -> Self {
-        let looks = crate::fleet::FleetInput::all_of(step, tracker)
-            .into_iter()
-            .filter_map(|input| Some((input.track, input.appearance?.to_vec())))
-            .collect();
-        Self { time, arrival, camera: camera.map(|(x, y)| [x, y]), looks }
-    }
 }
 
 impl FrameEvent {

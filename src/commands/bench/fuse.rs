@@ -139,7 +139,9 @@ fn start_fuser(config: &std::path::Path) -> Result<Fuser> {
         .spawn()
         .map_err(|e| Error::Internal(format!("cylindtrack fuse does not start: {e}")))?;
     let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).map_err(|e| Error::Internal(e.to_string()))?;
+    BufReader::new(child.stdout.take().expect("piped"))
+        .read_line(&mut line)
+        .map_err(|e| Error::Internal(e.to_string()))?;
     let http = line
         .split_whitespace()
         .find_map(|w| w.strip_prefix("http="))

@@ -75,7 +75,8 @@ pub async fn load(kv: &kv::Store, tenant: &str) -> Result<Option<(Vec<u8>, Posit
     if bytes.len() != head.bytes {
         return Err(bus(&format!("{} bytes read, the head says {}", bytes.len(), head.bytes)));
     }
-    let at = Position { revision: entry.revision, generation: head.generation, writer: head.writer, chunks: head.chunks };
+    let at =
+        Position { revision: entry.revision, generation: head.generation, writer: head.writer, chunks: head.chunks };
     Ok(Some((bytes, at)))
 }
 

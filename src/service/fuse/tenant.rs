@@ -64,7 +64,10 @@ pub enum Pending {
         tracks: Vec<PendingTrack>,
     },
     /// The session closed or was evicted: it stops feeding.
-    Close { session: String, time: f64 },
+    Close {
+        session: String,
+        time: f64,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -5,7 +5,10 @@
 use crate::detector::ImageInput;
 use crate::map::Pose;
 use crate::tracker::{Detection, StepOutput};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::sync::Arc;
+use utoipa::ToSchema;
 
 /// A frame as both front doors hand it over.
 #[derive(Debug, Clone)]
@@ -68,7 +71,7 @@ pub struct FrameResult {
     pub pose: Option<Pose>,
     /// What a fleet fuser on the bus takes of the frame (stepped frames
     /// with a pose, when the bus publishes frames).
-    pub fleet_input: Option<Arc<crate::service::published::FleetInputJson>>,
+    pub fleet_input: Option<Arc<FleetInputJson>>,
 }
 
 impl FrameResult {
@@ -83,5 +86,42 @@ impl FrameResult {
             detector_batch: d.map_or(0, |d| d.batch_size as u32),
             detections: u32::try_from(self.detections).unwrap_or(u32::MAX),
         }
+    }
+}
+
+/// The fleet fuser's view of a frame beyond its tracks, on the bus: with the
+/// tracks' `id`, `state`, `hits` and `map`, exactly what the service's own
+/// fuser takes (docs/method.md §13), so that a fuser reading the bus gives
+/// the same answers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FleetInputJson {
+    /// Seconds: the frame's `timestamp`, or its arrival when it has none.
+    pub time: f64,
+    /// Seconds (Unix time, the service's clock) the frame arrived.
+    pub arrival: f64,
+    /// The camera's map position `[x, y]`, metres (`null` without a pose:
+    /// the frame still says which tracks the session has now).
+    pub camera: Option<[f64; 2]>,
+    /// The look (running-mean embedding) of each tracked track whose
+    /// detections carry embeddings, by track id.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub looks: BTreeMap<u64, Vec<f32>>,
+}
+
+impl FleetInputJson {
+    /// The fleet input of `step`, with the looks `tracker` (which made it)
+    /// keeps for its tracked tracks.
+    pub fn of(
+        step: &StepOutput,
+        tracker: &crate::tracker::Tracker,
+        time: f64,
+        arrival: f64,
+        camera: Option<(f64, f64)>,
+    ) -> Self {
+        let looks = crate::fleet::FleetInput::all_of(step, tracker)
+            .into_iter()
+            .filter_map(|input| Some((input.track, input.appearance?.to_vec())))
+            .collect();
+        Self { time, arrival, camera: camera.map(|(x, y)| [x, y]), looks }
     }
 }

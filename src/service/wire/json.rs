@@ -86,7 +86,7 @@ pub struct FrameEventJson<'a> {
     /// When the service publishes frames to NATS: what a fleet fuser
     /// reading the bus takes beyond the tracks (docs/events.md).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub fleet_input: Option<&'a crate::service::published::FleetInputJson>,
+    pub fleet_input: Option<&'a super::frame::FleetInputJson>,
 }
 
 pub fn response_from_result(session_id: String, r: &FrameResult, resumed_from_frame: Option<u64>) -> TrackResponseJson {
