@@ -1,7 +1,7 @@
 # The project's entry points. `make test` is what CI runs.
 CARGO ?= cargo
 
-.PHONY: bench-fuse python-bindings all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
+.PHONY: bench-fuse chaos-fleet python-bindings all build serve-binary bench-fairness bench-profile test doctor deploy-check browser-env ui-screenshots bench-events bench-sstc fmt-check clippy unit fuzz-smoke fuzz soak chaos python-env ort-runtime bench bench-python bench-service bench-store bench-sqlite-load bench-accuracy bench-eval bench-offline k6 serve
 
 all: build
 
@@ -107,6 +107,14 @@ soak: build
 bench-fuse: build
 	./target/release/cylindtrack bench fuse --tenants 4 --robots 20 --people 20 --fps 10 --seconds 60 \
 	  --fusers 1,2,4 --markdown docs/results/fuse.md
+
+# The fleet under SIGKILL: 3 replicas on PostgreSQL, 2 fusers, NATS, 20
+# simulated robots in real time, with the default window and a 6 s one.
+chaos-fleet: build
+	./target/release/cylindtrack bench fuse --chaos --robots 20 --chaos-people 40 --seconds 60 --kills 6 \
+	  --seed 1 --markdown docs/results/fuse_chaos.md
+	./target/release/cylindtrack bench fuse --chaos --robots 20 --chaos-people 40 --seconds 60 --kills 6 \
+	  --seed 1 --reorder-secs 6 --clock-skew 10 --markdown docs/results/fuse_chaos_reorder.md
 
 # Three replicas on PostgreSQL: kill -9, PostgreSQL restarts, a partition
 # from the database, clock skew (docs/reliability.md).

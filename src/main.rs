@@ -241,6 +241,29 @@ enum BenchCommand {
         /// The counts of fuser processes to time, in turn.
         #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
         fusers: Vec<usize>,
+        /// Instead: 3 replicas on PostgreSQL and 2 fusers, a simulated fleet
+        /// of --robots streaming in real time for --seconds, once without
+        /// faults and once with --kills SIGKILLs of replicas and fusers.
+        #[arg(long)]
+        chaos: bool,
+        /// With --chaos: the people in the hall ...
+        #[arg(long, default_value_t = 40)]
+        chaos_people: usize,
+        /// ... the SIGKILLs ...
+        #[arg(long, default_value_t = 6)]
+        kills: usize,
+        /// ... the scene's and the kills' seed ...
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// ... the PostgreSQL server (a database is made for each run) ...
+        #[arg(long, default_value = "postgres://postgres@127.0.0.1:5432/postgres")]
+        postgres: String,
+        /// ... fuse.reorder_secs ...
+        #[arg(long, default_value_t = 0.2)]
+        reorder_secs: f64,
+        /// ... and fleet.fuser.max_clock_skew.
+        #[arg(long, default_value_t = 2.0)]
+        clock_skew: f64,
         /// Also write the table here (Markdown) and its rows as JSON beside it.
         #[arg(long)]
         markdown: Option<PathBuf>,
@@ -712,9 +735,54 @@ fn run(cli: Cli) -> cylindtrack::Result<()> {
             }
         }
         Command::Bench {
-            command: BenchCommand::Fuse { nats, tenants, robots, people, fps, seconds, fusers, markdown },
+            command:
+                BenchCommand::Fuse {
+                    nats,
+                    tenants,
+                    robots,
+                    people,
+                    fps,
+                    seconds,
+                    fusers,
+                    markdown,
+                    chaos,
+                    chaos_people,
+                    kills,
+                    seed,
+                    postgres,
+                    reorder_secs,
+                    clock_skew,
+                },
         } => {
             use cylindtrack::commands::bench::fuse;
+            if chaos {
+                use cylindtrack::commands::bench::fuse_chaos;
+                let args = fuse_chaos::ChaosArgs {
+                    nats,
+                    postgres,
+                    robots,
+                    people: chaos_people,
+                    seconds,
+                    kills,
+                    seed,
+                    reorder_secs,
+                    max_clock_skew: clock_skew,
+                };
+                let run = std::sync::Arc::new(fuse_chaos::scene(&args)?);
+                let runs = runtime()?.block_on(async {
+                    let clean = fuse_chaos::run_once(&args, run.clone(), false).await?;
+                    let faulty = fuse_chaos::run_once(&args, run.clone(), true).await?;
+                    Ok::<_, cylindtrack::Error>(vec![clean, faulty])
+                })?;
+                let table = fuse_chaos::markdown(&args, &runs);
+                print!("{table}");
+                if let Some(path) = markdown {
+                    cylindtrack::io::write_atomically(&path, &table)?;
+                    let json = serde_json::to_string_pretty(&runs).expect("rows serialize");
+                    cylindtrack::io::write_atomically(&path.with_extension("json"), &json)?;
+                }
+                return Ok(());
+            }
             if fusers.is_empty()
                 || fusers.contains(&0)
                 || tenants == 0

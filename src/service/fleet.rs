@@ -130,6 +130,11 @@ impl FleetHub {
         }
     }
 
+    /// The fuser's constants in force.
+    pub fn fuser_config(&self) -> &crate::fleet::FleetConfig {
+        &self.settings.fuser
+    }
+
     /// A copy of the tenant's fuser, for a checkpoint.
     pub fn copy_of(&self, tenant: &str) -> Option<FleetFuser> {
         Some(self.existing(tenant)?.fuser.lock().expect("fleet fuser").clone())

@@ -6,6 +6,7 @@ pub mod echo;
 pub mod events;
 pub mod fleet;
 pub mod fuse;
+pub mod fuse_chaos;
 
 use crate::Result;
 use crate::client::loadgen::synthetic_detections;

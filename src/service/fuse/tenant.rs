@@ -433,7 +433,15 @@ impl Tenant {
 
     fn push(&mut self, item: Pending) {
         let time = item.time();
-        self.state.watermark = Some(self.state.watermark.map_or(time, |w| w.max(time)));
+        // A robot clock the fuser will refuse (`clock`) must not move the
+        // window for every other robot.
+        let believable = match &item {
+            Pending::Frame { arrival, .. } => (time - arrival).abs() <= self.ctx.hub.fuser_config().max_clock_skew,
+            Pending::Close { .. } => true,
+        };
+        if believable {
+            self.state.watermark = Some(self.state.watermark.map_or(time, |w| w.max(time)));
+        }
         self.pending.insert(item.key(), item);
     }
 
@@ -471,11 +479,16 @@ impl Tenant {
                     tracks: &inputs,
                 };
                 self.state.frames_applied += 1;
-                self.ctx.metrics.fuse_frames.with_label_values(&["applied"]).inc();
                 match self.ctx.hub.ingest_frame(&self.tenant, &frame) {
-                    Ok((_, update)) => update,
+                    Ok((_, update)) => {
+                        self.ctx.metrics.fuse_frames.with_label_values(&["applied"]).inc();
+                        update
+                    }
+                    // Numbers the fuser refuses (the service checked them
+                    // before publishing; someone else's message may not be).
                     Err(e) => {
-                        tracing::warn!(tenant = %self.tenant, session = %session, error = %e, "frame not fused");
+                        self.ctx.metrics.fuse_frames.with_label_values(&["unreadable"]).inc();
+                        tracing::debug!(tenant = %self.tenant, session = %session, error = %e, "frame not fused");
                         None
                     }
                 }
