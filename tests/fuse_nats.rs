@@ -453,6 +453,84 @@ async fn the_fuser_on_the_bus_gives_the_services_fleet_ids_exactly_once_through_
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A TCP relay to NATS that can be cut (every connection closed, new ones
+/// refused) and restored: an outage of the bus for one process.
+struct Relay {
+    port: u16,
+    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    cut: tokio::sync::watch::Sender<u64>,
+}
+
+impl Relay {
+    async fn start() -> Relay {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let (cut, watch) = tokio::sync::watch::channel(0u64);
+        let alive = up.clone();
+        tokio::spawn(async move {
+            while let Ok((mut client, _)) = listener.accept().await {
+                if !alive.load(std::sync::atomic::Ordering::SeqCst) {
+                    continue;
+                }
+                let mut watch = watch.clone();
+                // Only a cut after this connection opened ends it.
+                watch.borrow_and_update();
+                tokio::spawn(async move {
+                    let Ok(mut server) = tokio::net::TcpStream::connect("127.0.0.1:4222").await else { return };
+                    tokio::select! {
+                        _ = tokio::io::copy_bidirectional(&mut client, &mut server) => {}
+                        _ = watch.changed() => {}
+                    }
+                });
+            }
+        });
+        Relay { port, up, cut }
+    }
+
+    fn set(&self, up: bool) {
+        self.up.store(up, std::sync::atomic::Ordering::SeqCst);
+        if !up {
+            self.cut.send_modify(|n| *n += 1);
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fuser_cut_off_from_the_bus_waits_and_catches_up_with_the_same_updates() {
+    needs!("fuse_nats", Nats);
+    let (prefix, stream, bucket) = (unique("ctfout"), unique("CTFOUT"), unique("ctfout"));
+    let dir = std::env::temp_dir().join(unique("ct-fuse-outage"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let js = jetstream::new(async_nats::connect(NATS).await.unwrap());
+    let recorded = record(&js, &prefix, &stream, &config_text(&prefix, &stream, &bucket, 4)).await;
+
+    let relay = Relay::start().await;
+    let (prefix2, stream2) = (format!("{prefix}b"), format!("{stream}B"));
+    create_stream(&js, &stream2, &prefix2).await;
+    let text = config_text(&prefix2, &stream2, &format!("{bucket}b"), 4)
+        .replace(NATS, &format!("nats://127.0.0.1:{}", relay.port));
+    let config = write_config(&dir, &text);
+    let fuser = Fuser::start(&config, &dir.join("fuse.log"));
+    let messages = interleaved(&recorded.inputs, &prefix, &prefix2, "default", 5);
+    let half = messages.len() / 2;
+    publish(&js, &messages[..half], 2000.0).await;
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    // The bus goes away for the fuser while the robots' frames go on.
+    relay.set(false);
+    publish(&js, &messages[half..], 2000.0).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let during = read_all(&js, &stream2, &format!("{prefix2}.default.fleet")).await.len();
+    relay.set(true);
+    let got = fused(&js, &stream2, &prefix2, "default", recorded.reference.len()).await;
+    assert!(during < recorded.reference.len(), "the outage held the fuser back ({during} updates during it)");
+    assert_same_updates(&got, &recorded.reference, "after an outage of the bus");
+    let log = std::fs::read_to_string(dir.join("fuse.log")).unwrap();
+    assert_eq!(log.matches("fuser started").count(), 1, "the same process caught up:\n{log}");
+    fuser.terminate();
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 async fn reqwest_get(addr: &str, path: &str) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
