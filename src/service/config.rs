@@ -275,7 +275,7 @@ impl ServiceConfig {
         self.events.validate()?;
         self.nats.validate()?;
         self.fleet.validate()?;
-        self.fuse.validate(&self.nats)?;
+        self.fuse.validate()?;
         Ok(self.detector.validate()?)
     }
 

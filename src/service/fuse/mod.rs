@@ -337,7 +337,7 @@ pub async fn run(config: ServiceConfig) -> Result<()> {
     if !config.nats.enabled() {
         return Err(Error::Config("cylindtrack fuse reads the frames from NATS: set --nats or nats.url".into()));
     }
-    config.fuse.validate(&config.nats)?;
+    config.fuse.check_against(&config.nats)?;
     let server = super::start_fuser(config.clone()).await?;
     println!("cylindtrack fusing grpc={} http={}", server.grpc_addr, server.http_addr);
     let hub = server.manager.fleet().cloned().expect("a fuser's doors have a fleet hub");
@@ -390,12 +390,11 @@ mod tests {
     fn a_checkpoint_interval_beyond_the_duplicate_window_is_refused() {
         let nats = NatsSettings { duplicate_window_secs: 2.0, ..Default::default() };
         let s = FuseSettings { checkpoint_interval_secs: 1.0, ..Default::default() };
-        let e = s.validate(&nats).unwrap_err().to_string();
+        let e = s.check_against(&nats).unwrap_err().to_string();
         assert!(e.contains("fuse.checkpoint_interval_secs") && e.contains("duplicate_window"), "{e}");
-        assert!(FuseSettings::default().validate(&NatsSettings::default()).is_ok());
-        let e = FuseSettings { start: "first".into(), ..Default::default() }
-            .validate(&NatsSettings::default())
-            .unwrap_err();
+        assert!(s.validate().is_ok(), "serve, which runs no fuser, is not held to the window");
+        assert!(FuseSettings::default().check_against(&NatsSettings::default()).is_ok());
+        let e = FuseSettings { start: "first".into(), ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("fuse.start"));
     }
 }

@@ -55,7 +55,9 @@ impl Default for FuseSettings {
 }
 
 impl FuseSettings {
-    pub fn validate(&self, nats: &NatsSettings) -> Result<()> {
+    /// The section's own bounds (checked by `serve` too, which reads the
+    /// same file).
+    pub fn validate(&self) -> Result<()> {
         if !(1..=4096).contains(&self.shards) {
             return Err(Error::Config(format!("fuse.shards must be in [1, 4096], got {}", self.shards)));
         }
@@ -79,15 +81,6 @@ impl FuseSettings {
                 return Err(Error::Config(format!("{name} must be in [{low}, {high}], got {v}")));
             }
         }
-        // A successor publishes again what followed the last checkpoint;
-        // JetStream drops the copies only within its window.
-        if self.checkpoint_interval_secs * 4.0 > nats.duplicate_window_secs {
-            return Err(Error::Config(format!(
-                "fuse.checkpoint_interval_secs ({}) must be at most a quarter of nats.duplicate_window_secs ({}): \
-                 updates sent again after a takeover are only de-duplicated within that window",
-                self.checkpoint_interval_secs, nats.duplicate_window_secs
-            )));
-        }
         if !(1..=100_000).contains(&self.batch) {
             return Err(Error::Config(format!("fuse.batch must be in [1, 100000], got {}", self.batch)));
         }
@@ -96,6 +89,22 @@ impl FuseSettings {
         }
         if let Some(t) = self.tenants.iter().find(|t| t.is_empty() || t.len() > 128) {
             return Err(Error::Config(format!("fuse.tenants: {t:?} is not a tenant id (1 to 128 bytes)")));
+        }
+        Ok(())
+    }
+
+    /// What only a fuser needs of the bus's settings: `serve` with a short
+    /// duplicate window and no fuser stays valid.
+    pub fn check_against(&self, nats: &NatsSettings) -> Result<()> {
+        self.validate()?;
+        // A successor publishes again what followed the last checkpoint;
+        // JetStream drops the copies only within its window.
+        if self.checkpoint_interval_secs * 4.0 > nats.duplicate_window_secs {
+            return Err(Error::Config(format!(
+                "fuse.checkpoint_interval_secs ({}) must be at most a quarter of nats.duplicate_window_secs ({}): \
+                 updates sent again after a takeover are only de-duplicated within that window",
+                self.checkpoint_interval_secs, nats.duplicate_window_secs
+            )));
         }
         Ok(())
     }
