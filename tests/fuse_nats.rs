@@ -10,6 +10,7 @@
 mod tiers;
 
 use async_nats::jetstream::{self, consumer};
+use cylindtrack::commands::bench::fuse_chaos::{frame_request, session_open};
 use cylindtrack::service::proto::tracking_service_client::TrackingServiceClient;
 use cylindtrack::service::proto::{self as pb, track_request};
 use cylindtrack::service::{self, config::ServiceConfig};
@@ -177,13 +178,7 @@ async fn stream_warehouse(server: &service::Server, seconds: f64) -> (usize, Vec
     let mut streams = Vec::new();
     for robot in &run.robots {
         let (tx, rx) = mpsc::channel(4);
-        let open = pb::SessionOpen {
-            session_id: robot.name.clone(),
-            width: robot.sequence.frame.width as u32,
-            height: robot.sequence.frame.height as u32,
-            fps: robot.sequence.fps,
-            ..Default::default()
-        };
+        let open = session_open(robot);
         tx.send(pb::TrackRequest { kind: Some(track_request::Kind::Open(open)) }).await.unwrap();
         let answers = client.track(ReceiverStream::new(rx)).await.unwrap().into_inner();
         streams.push((tx, answers));
@@ -195,33 +190,8 @@ async fn stream_warehouse(server: &service::Server, seconds: f64) -> (usize, Vec
         }
     }
     order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    for (time, _, k, j) in &order {
-        let robot = &run.robots[*k];
-        let frame = &robot.sequence.frames[*j];
-        let items = frame
-            .detections
-            .iter()
-            .map(|d| {
-                let d = &d.detection;
-                pb::Detection {
-                    r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
-                    score: d.score,
-                    depth: d.depth,
-                    class_id: d.class,
-                    embedding: d.embedding.as_deref().map(<[f32]>::to_vec).unwrap_or_default(),
-                }
-            })
-            .collect();
-        let pose = robot.reported[*j];
-        let request = pb::TrackRequest {
-            kind: Some(track_request::Kind::Frame(pb::Frame {
-                frame_index: frame.index + 1,
-                timestamp: Some(base + time),
-                ego_yaw: Some(frame.ego_yaw),
-                pose: Some(pb::Pose { x: pose.x, y: pose.y, yaw: pose.yaw }),
-                input: Some(pb::frame::Input::Detections(pb::Detections { items })),
-            })),
-        };
+    for (_, _, k, j) in &order {
+        let request = frame_request(&run.robots[*k], *j, base);
         let (tx, answers) = &mut streams[*k];
         tx.send(request).await.unwrap();
         let answer = answers.message().await.unwrap().unwrap();
@@ -388,7 +358,12 @@ async fn the_fuser_on_the_bus_gives_the_services_fleet_ids_exactly_once_through_
     };
     assert_same_updates(&own, &recorded.reference, "fuser beside the service");
     let metrics = reqwest_get(&fuser.http_addr, "/metrics").await;
-    assert!(metrics.contains("cylindtrack_fuse_frames_total{outcome=\"applied\"}"), "{metrics}");
+    // Every frame message carried its fleet input and none came twice.
+    let applied = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("cylindtrack_fuse_frames_total{outcome=\"applied\"} "))
+        .and_then(|v| v.parse::<f64>().ok());
+    assert_eq!(applied, Some(recorded.frames as f64), "{metrics}");
     let snapshot: serde_json::Value = serde_json::from_str(&reqwest_get(&fuser.http_addr, "/v1/fleet/tracks").await)
         .expect("the fuser serves the fleet routes");
     assert_eq!(snapshot["kind"], "snapshot");

@@ -166,24 +166,23 @@ impl FleetHub {
         self.tenants.lock().expect("fleet tenants").get(tenant).cloned()
     }
 
-    /// Takes one session's step (and the looks of the tracker that made
-    /// it) at its fleet time (the frame's timestamp or its arrival) and
-    /// arrival, and sets each track's `fleet_id`.
+    /// Takes one session's step as the fuser's `inputs` (with the looks of
+    /// the tracker that made it) at its fleet time (the frame's timestamp
+    /// or its arrival) and arrival, and sets each track's `fleet_id`.
     pub fn ingest(
         &self,
         tenant: &str,
         session_id: &str,
         (time, arrival): (f64, f64),
         camera: Option<(f64, f64)>,
-        tracker: &crate::tracker::Tracker,
+        inputs: &[FleetInput],
         step: &mut StepOutput,
     ) {
         let Some(fleet) = self.fleet_of(tenant) else { return };
-        let inputs = FleetInput::all_of(step, tracker);
-        let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: &inputs };
+        let frame = FleetFrame { session: session_id, time, arrival, camera, tracks: inputs };
         let wanted = fleet.updates.receiver_count() > 0 || self.bus.is_some();
         match self.apply(tenant, &fleet, &frame, wanted) {
-            Ok(answer) => {
+            Ok((answer, _)) => {
                 for (t, id) in step.tracks.iter_mut().zip(&answer.fleet_ids) {
                     t.fleet_id = *id;
                 }
@@ -203,31 +202,18 @@ impl FleetHub {
         frame: &FleetFrame<'_>,
     ) -> Result<(crate::fleet::FleetAnswer, Option<FleetUpdateJson>)> {
         let fleet = self.fleet_of(tenant).ok_or_else(|| not_held(tenant))?;
-        let mut body = None;
-        let answer = self.apply_with(tenant, &fleet, frame, true, &mut body)?;
-        Ok((answer, body))
+        self.apply(tenant, &fleet, frame, true)
     }
 
+    /// The frame through the tenant's fuser; what it changed, when
+    /// `wanted`, to the tenant's subscribers and the bus, and answered.
     fn apply(
         &self,
         tenant: &str,
         fleet: &TenantFleet,
         frame: &FleetFrame<'_>,
         wanted: bool,
-    ) -> Result<crate::fleet::FleetAnswer> {
-        self.apply_with(tenant, fleet, frame, wanted, &mut None)
-    }
-
-    /// The frame through the tenant's fuser; what it changed to the
-    /// tenant's subscribers and the bus, and into `body`, when `wanted`.
-    fn apply_with(
-        &self,
-        tenant: &str,
-        fleet: &TenantFleet,
-        frame: &FleetFrame<'_>,
-        wanted: bool,
-        body: &mut Option<FleetUpdateJson>,
-    ) -> Result<crate::fleet::FleetAnswer> {
+    ) -> Result<(crate::fleet::FleetAnswer, Option<FleetUpdateJson>)> {
         let time = frame.time;
         let (answer, update) = {
             let mut fuser = fleet.fuser.lock().expect("fleet fuser");
@@ -247,11 +233,10 @@ impl FleetHub {
             self.metrics.fleet_rejected.with_label_values(&[Rejection::Gate.as_str()]).inc_by(answer.gated as u64);
         }
         fleet.dirty.store(true, Ordering::Release);
-        if let Some(update) = update {
-            *body = Some(update.clone());
-            self.publish(tenant, fleet, update);
+        if let Some(update) = &update {
+            self.publish(tenant, fleet, update.clone());
         }
-        Ok(answer)
+        Ok((answer, update))
     }
 
     fn count(&self, fleet: &TenantFleet, fuser: &FleetFuser) {

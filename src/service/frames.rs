@@ -159,16 +159,19 @@ impl SessionManager {
         }
         let arrival = super::fleet::unix_seconds();
         let fleet_time = frame.timestamp.unwrap_or(arrival);
-        // Read off the tracker now, while it is locked: the event is built
-        // after the answer, and a fuser on the bus needs the looks.
-        let fleet_input = self.events.bus.as_ref().filter(|b| b.wants_frames()).map(|_| {
-            let camera = camera.map(|c| (c.x, c.y));
-            Arc::new(FleetInputJson::of(&step, &state.tracker, fleet_time, arrival, camera))
-        });
-        if let Some(fleet) = &self.fleet {
+        let camera_xy = camera.map(|c| (c.x, c.y));
+        let bus_fuses = self.events.bus.as_ref().is_some_and(|b| b.wants_frames());
+        // Read off the tracker now, while it is locked, once for the fuser
+        // here and the one on the bus: the event is built after the answer.
+        let inputs =
+            (bus_fuses || self.fleet.is_some()).then(|| crate::fleet::FleetInput::all_of(&step, &state.tracker));
+        let fleet_input = inputs
+            .as_deref()
+            .filter(|_| bus_fuses)
+            .map(|inputs| Arc::new(FleetInputJson::of(inputs, fleet_time, arrival, camera_xy)));
+        if let (Some(fleet), Some(inputs)) = (&self.fleet, &inputs) {
             let key = session.key();
-            let camera = camera.map(|c| (c.x, c.y));
-            fleet.ingest(&key.tenant, &key.id, (fleet_time, arrival), camera, &state.tracker, &mut step);
+            fleet.ingest(&key.tenant, &key.id, (fleet_time, arrival), camera_xy, inputs, &mut step);
         }
         state.camera = camera;
         if detector_state.is_some() {

@@ -110,7 +110,8 @@ fn tenants_one_per_shard(n: usize) -> Vec<String> {
     out
 }
 
-fn unique(prefix: &str) -> String {
+/// A name no earlier run used (streams, buckets, databases, folders).
+pub(crate) fn unique(prefix: &str) -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
     format!("{prefix}{}", nanos % 1_000_000_000_000)
 }
@@ -222,19 +223,13 @@ pub async fn run(args: &FuseBenchArgs) -> Result<Vec<FuseBenchRow>> {
         let deadline = Instant::now() + Duration::from_secs(600);
         let (mut t0, mut applied0) = (None, 0.0);
         let (seconds, applied) = loop {
-            let mut applied = 0.0;
-            let mut settled = true;
+            let (mut applied, mut held, mut settled) = (0.0, 0.0, true);
             for f in &fusers {
                 applied += metric(&f.http, "cylindtrack_fuse_frames_total{outcome=\"applied\"}").await;
-                settled &= metric(&f.http, "cylindtrack_fuse_shards").await <= share;
+                let shards = metric(&f.http, "cylindtrack_fuse_shards").await;
+                settled &= shards <= share;
+                held += shards;
             }
-            let held: f64 = {
-                let mut sum = 0.0;
-                for f in &fusers {
-                    sum += metric(&f.http, "cylindtrack_fuse_shards").await;
-                }
-                sum
-            };
             if t0.is_none() && settled && held as usize == shards {
                 t0 = Some(Instant::now());
                 applied0 = applied;

@@ -10,11 +10,12 @@
 //! to its session (resumed from the store once the dead replica's lease
 //! runs out) and sends again from the frame after the last stored one.
 
+use super::fuse::unique;
 use crate::eval::fleet::{evaluate_fleet, steps_from};
 use crate::service::fleet::FleetUpdateJson;
 use crate::service::proto::tracking_service_client::TrackingServiceClient;
 use crate::service::proto::{self as pb, track_request};
-use crate::sim::fleet::{FleetRun, FleetScenario, simulate_fleet};
+use crate::sim::fleet::{FleetRun, FleetScenario, RobotRun, simulate_fleet};
 use crate::{Error, Result};
 use futures_util::StreamExt;
 use serde::Serialize;
@@ -77,11 +78,6 @@ impl SplitMix {
         z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
         ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
     }
-}
-
-fn unique(prefix: &str) -> String {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-    format!("{prefix}{}", nanos % 1_000_000_000_000)
 }
 
 fn internal(e: impl std::fmt::Display) -> Error {
@@ -172,6 +168,48 @@ fn psql(postgres: &str, sql: &str) -> Result<()> {
     Ok(())
 }
 
+/// The session of a simulated robot, as its client opens it.
+pub fn session_open(robot: &RobotRun) -> pb::SessionOpen {
+    pb::SessionOpen {
+        session_id: robot.name.clone(),
+        width: robot.sequence.frame.width as u32,
+        height: robot.sequence.frame.height as u32,
+        fps: robot.sequence.fps,
+        ..Default::default()
+    }
+}
+
+/// Frame `j` of a simulated robot as its client sends it: the detections
+/// (with their embeddings), the reported pose, the odometry's ego yaw and
+/// the robot's time after `base` (Unix seconds). Frame indices start at 1.
+pub fn frame_request(robot: &RobotRun, j: usize, base: f64) -> pb::TrackRequest {
+    let frame = &robot.sequence.frames[j];
+    let items = frame
+        .detections
+        .iter()
+        .map(|d| {
+            let d = &d.detection;
+            pb::Detection {
+                r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
+                score: d.score,
+                depth: d.depth,
+                class_id: d.class,
+                embedding: d.embedding.as_deref().map(<[f32]>::to_vec).unwrap_or_default(),
+            }
+        })
+        .collect();
+    let pose = robot.reported[j];
+    pb::TrackRequest {
+        kind: Some(track_request::Kind::Frame(pb::Frame {
+            frame_index: j as u64 + 1,
+            timestamp: Some(base + robot.times[j]),
+            ego_yaw: Some(frame.ego_yaw),
+            pose: Some(pb::Pose { x: pose.x, y: pose.y, yaw: pose.yaw }),
+            input: Some(pb::frame::Input::Detections(pb::Detections { items })),
+        })),
+    }
+}
+
 /// What the robots' clients saw.
 #[derive(Default)]
 struct ClientLog {
@@ -208,13 +246,7 @@ async fn robot(
             tokio::time::sleep(Duration::from_millis(100)).await;
             continue;
         };
-        let open = pb::SessionOpen {
-            session_id: robot.name.clone(),
-            width: robot.sequence.frame.width as u32,
-            height: robot.sequence.frame.height as u32,
-            fps: robot.sequence.fps,
-            ..Default::default()
-        };
+        let open = session_open(robot);
         let created = client.create_session(pb::CreateSessionRequest { open: Some(open.clone()) }).await;
         let Ok(created) = created else {
             // The dead replica's lease has not run out yet.
@@ -237,31 +269,7 @@ async fn robot(
             let j = answered;
             let due = start + Duration::from_secs_f64(robot.times[j].max(0.0));
             tokio::time::sleep_until(due.into()).await;
-            let frame = &robot.sequence.frames[j];
-            let items = frame
-                .detections
-                .iter()
-                .map(|d| {
-                    let d = &d.detection;
-                    pb::Detection {
-                        r#box: Some(pb::Box { x: d.bbox.x, y: d.bbox.y, w: d.bbox.w, h: d.bbox.h }),
-                        score: d.score,
-                        depth: d.depth,
-                        class_id: d.class,
-                        embedding: d.embedding.as_deref().map(<[f32]>::to_vec).unwrap_or_default(),
-                    }
-                })
-                .collect();
-            let pose = robot.reported[j];
-            let request = pb::TrackRequest {
-                kind: Some(track_request::Kind::Frame(pb::Frame {
-                    frame_index: j as u64 + 1,
-                    timestamp: Some(base + robot.times[j]),
-                    ego_yaw: Some(frame.ego_yaw),
-                    pose: Some(pb::Pose { x: pose.x, y: pose.y, yaw: pose.yaw }),
-                    input: Some(pb::frame::Input::Detections(pb::Detections { items })),
-                })),
-            };
+            let request = frame_request(robot, j, base);
             if tx.send(request).await.is_err() {
                 continue 'connect;
             }

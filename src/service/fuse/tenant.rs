@@ -124,7 +124,6 @@ pub struct TenantState {
     pub last_frames: BTreeMap<String, u64>,
     /// Read and not yet released, in release order.
     pub pending: Vec<Pending>,
-    pub frames_applied: u64,
     pub fuser: Option<FleetFuser>,
 }
 
@@ -221,7 +220,6 @@ impl Tenant {
                     watermark: None,
                     last_frames: BTreeMap::new(),
                     pending: Vec::new(),
-                    frames_applied: 0,
                     fuser: None,
                 };
                 (state, Position::default(), true)
@@ -478,7 +476,6 @@ impl Tenant {
                     camera: camera.map(|c| (c[0], c[1])),
                     tracks: &inputs,
                 };
-                self.state.frames_applied += 1;
                 match self.ctx.hub.ingest_frame(&self.tenant, &frame) {
                     Ok((_, update)) => {
                         self.ctx.metrics.fuse_frames.with_label_values(&["applied"]).inc();

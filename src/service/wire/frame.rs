@@ -109,19 +109,11 @@ pub struct FleetInputJson {
 }
 
 impl FleetInputJson {
-    /// The fleet input of `step`, with the looks `tracker` (which made it)
-    /// keeps for its tracked tracks.
-    pub fn of(
-        step: &StepOutput,
-        tracker: &crate::tracker::Tracker,
-        time: f64,
-        arrival: f64,
-        camera: Option<(f64, f64)>,
-    ) -> Self {
-        let looks = crate::fleet::FleetInput::all_of(step, tracker)
-            .into_iter()
-            .filter_map(|input| Some((input.track, input.appearance?.to_vec())))
-            .collect();
+    /// The fleet input of a step whose tracks the fuser takes as `inputs`
+    /// (their looks included).
+    pub fn of(inputs: &[crate::fleet::FleetInput], time: f64, arrival: f64, camera: Option<(f64, f64)>) -> Self {
+        let looks =
+            inputs.iter().filter_map(|input| Some((input.track, input.appearance.as_deref()?.to_vec()))).collect();
         Self { time, arrival, camera: camera.map(|(x, y)| [x, y]), looks }
     }
 }
