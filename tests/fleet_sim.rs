@@ -39,6 +39,29 @@ fn fusion_beats_both_baselines_on_the_same_frames() {
     }
 }
 
+/// The ideal references read the simulator's truth: labelling every
+/// observation with its person scores near the top, linking session tracks
+/// perfectly (their switches kept) above the fuser and below that, and a
+/// track that covers nobody never takes a person's id.
+#[test]
+fn the_ideal_references_bound_the_fuser_from_above() {
+    let run = scene("corridor", 8);
+    let frames = tracked_frames(&run, "gated").unwrap();
+    let live = FleetConfig::default().feed_live_seconds;
+    let score = |m: &mut dyn cylindtrack::commands::bench::fleet::FleetMethod| {
+        evaluate_fleet(&run_method(&run, &frames, m).unwrap(), 1.0).unwrap()
+    };
+    let fused = score(&mut Fusion(FleetFuser::new(FleetConfig::default()).unwrap()));
+    let linking = score(&mut Baseline::ideal_linking(live));
+    let identity = score(&mut Baseline::ideal_identity(live));
+    assert!(identity.idf1 > 85.0 && identity.idf1 > linking.idf1, "{identity:?} {linking:?}");
+    assert!(linking.idf1 > fused.idf1, "{linking:?} {fused:?}");
+    let people: std::collections::BTreeSet<u64> = run.truth.iter().flat_map(|(_, p)| p.iter().map(|p| p.id)).collect();
+    let labelled = frames.iter().flat_map(|f| f.truth.iter().flatten()).collect::<std::collections::BTreeSet<_>>();
+    assert!(labelled.iter().all(|id| people.contains(id)), "{labelled:?} {people:?}");
+    assert!(labelled.len() * 10 >= people.len() * 9, "most people's tracks are labelled: {labelled:?}");
+}
+
 /// The search's cheap first test (`FleetTrack::may_reach`) only skips work:
 /// on a crowded hall (fifty robots, a thousand people), with and without
 /// the detector's looks, every frame's answer is the one a search of every

@@ -10,6 +10,7 @@
 
 use crate::eval::fleet::{FleetMetrics, FleetStep, GroundPoint, evaluate_fleet};
 use crate::fleet::{FleetConfig, FleetFrame, FleetFuser, FleetInput};
+use crate::geometry::{Overlap, OverlapMeasure};
 use crate::map::{CameraInMap, Mounting};
 use crate::sim::fleet::{FleetRun, FleetScenario, PoseJump, simulate_fleet};
 use crate::tracker::{Tracker, TrackerConfig};
@@ -26,6 +27,10 @@ pub struct TrackedFrame {
     pub arrival: f64,
     pub camera: (f64, f64),
     pub tracks: Vec<FleetInput>,
+    /// For each track, the person whose true box it overlaps most (IoU of
+    /// 0.3 at least), from the simulator's ground truth: only the ideal
+    /// references read it.
+    pub truth: Vec<Option<u64>>,
 }
 
 impl TrackedFrame {
@@ -48,12 +53,26 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
         let seq = &robot.sequence;
         let mut tracker = Tracker::new(TrackerConfig::named(preset)?, seq.frame, seq.fps)?;
         let mut previous: Option<CameraInMap> = None;
+        let overlap = OverlapMeasure::new(Overlap::Hpv, false, seq.frame);
         for (j, frame) in seq.frames.iter().enumerate() {
             let camera =
                 CameraInMap::new(frame.index, robot.reported[j], &Mounting::default(), previous.as_ref(), seq.fps);
             let detections: Vec<_> = frame.detections.iter().map(|d| d.detection.clone()).collect();
             let mut step = tracker.step(frame.index, &detections, Some(frame.ego_yaw))?;
             camera.place_all(&mut step, seq.fps);
+            let truth = step
+                .tracks
+                .iter()
+                .map(|t| {
+                    frame
+                        .gt
+                        .iter()
+                        .map(|g| (overlap.iou(&t.bbox, &g.bbox), g.id))
+                        .filter(|(iou, _)| *iou >= TRUTH_IOU)
+                        .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
+                        .map(|(_, person)| person)
+                })
+                .collect();
             frames.push(TrackedFrame {
                 robot: k,
                 session: robot.name.clone(),
@@ -61,6 +80,7 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
                 arrival: robot.arrivals[j],
                 camera: (camera.x, camera.y),
                 tracks: FleetInput::all_of(&step, &tracker),
+                truth,
             });
             previous = Some(camera);
         }
@@ -68,6 +88,11 @@ pub fn tracked_frames(run: &FleetRun, preset: &str) -> Result<Vec<TrackedFrame>>
     frames.sort_by(|a, b| a.arrival.total_cmp(&b.arrival).then(a.robot.cmp(&b.robot)));
     Ok(frames)
 }
+
+/// How much a track's box must overlap a person's true box to be taken
+/// for them by the ideal references (the usual MOT matching threshold is
+/// 0.5; boxes of far people are a few pixels, so it is looser).
+const TRUTH_IOU: f64 = 0.3;
 
 /// A way of giving fleet ids.
 pub trait FleetMethod {
@@ -113,11 +138,31 @@ impl Sighting {
     }
 }
 
-/// The baselines: every session track its own fleet id (`merge_radius`
-/// `None`), or a new session track taking the fleet id of the nearest other
-/// robot's live track within `merge_radius` metres, bound for good.
+/// How a baseline gives a session track its fleet id.
+#[derive(Debug, Clone, Copy)]
+enum Rule {
+    /// Every session track its own.
+    Own,
+    /// A new session track takes the id of the nearest other robot's live
+    /// track within this many metres, for good.
+    Nearest(f64),
+    /// Ideal linking: a session track takes, for good, the id of the person
+    /// it covers in its first frame, so every hand-over, merge and return is
+    /// right but the session trackers' own switches stay.
+    TruthAtStart,
+    /// Ideal identity: every observation is the person it covers now.
+    TruthEveryFrame,
+}
+
+/// Ids of the ideal references' tracks that cover nobody start here, clear
+/// of the people's.
+const UNLABELLED_IDS: u64 = 1 << 32;
+
+/// The baselines (no fusion, nearest-neighbour merging) and the ideal
+/// references, which read the simulator's ground truth and show what
+/// perfect linking of these session tracks would score.
 pub struct Baseline {
-    merge_radius: Option<f64>,
+    rule: Rule,
     live_seconds: f64,
     sightings: BTreeMap<(String, u64), Sighting>,
     next_id: u64,
@@ -125,38 +170,54 @@ pub struct Baseline {
 
 impl Baseline {
     pub fn no_fusion(live_seconds: f64) -> Self {
-        Baseline { merge_radius: None, live_seconds, sightings: BTreeMap::new(), next_id: 1 }
+        Baseline { rule: Rule::Own, live_seconds, sightings: BTreeMap::new(), next_id: 1 }
     }
 
     pub fn nearest(radius: f64, live_seconds: f64) -> Self {
-        Baseline { merge_radius: Some(radius), ..Self::no_fusion(live_seconds) }
+        Baseline { rule: Rule::Nearest(radius), ..Self::no_fusion(live_seconds) }
+    }
+
+    pub fn ideal_linking(live_seconds: f64) -> Self {
+        Baseline { rule: Rule::TruthAtStart, next_id: UNLABELLED_IDS, ..Self::no_fusion(live_seconds) }
+    }
+
+    pub fn ideal_identity(live_seconds: f64) -> Self {
+        Baseline { rule: Rule::TruthEveryFrame, next_id: UNLABELLED_IDS, ..Self::no_fusion(live_seconds) }
+    }
+
+    fn fresh_id(&mut self) -> u64 {
+        self.next_id += 1;
+        self.next_id - 1
     }
 }
 
 impl FleetMethod for Baseline {
     fn ingest(&mut self, f: &TrackedFrame) -> Result<()> {
-        for t in f.tracks.iter().filter(|t| t.observed) {
+        for (t, truth) in f.tracks.iter().zip(&f.truth).filter(|(t, _)| t.observed) {
             let Some(m) = t.map else { continue };
             let key = (f.session.clone(), t.track);
-            let fleet_id = match self.sightings.get(&key) {
-                Some(s) => s.fleet_id,
-                None => {
-                    let nearest = self.merge_radius.and_then(|radius| {
-                        self.sightings
-                            .iter()
-                            .filter(|((session, _), s)| *session != f.session && f.time - s.time <= self.live_seconds)
-                            .map(|(_, s)| {
-                                let (x, y) = s.at(f.time);
-                                ((x - m.x).hypot(y - m.y), s.fleet_id)
-                            })
-                            .filter(|(d, _)| *d <= radius)
-                            .min_by(|a, b| a.0.total_cmp(&b.0))
-                            .map(|(_, id)| id)
-                    });
-                    nearest.unwrap_or_else(|| {
-                        self.next_id += 1;
-                        self.next_id - 1
-                    })
+            let known = self.sightings.get(&key).map(|s| s.fleet_id);
+            let fleet_id = match (self.rule, known) {
+                (Rule::TruthEveryFrame, _) if truth.is_some() => truth.expect("matched"),
+                (_, Some(id)) => id,
+                (Rule::TruthAtStart | Rule::TruthEveryFrame, None) => match truth {
+                    Some(person) => *person,
+                    None => self.fresh_id(),
+                },
+                (Rule::Own, None) => self.fresh_id(),
+                (Rule::Nearest(radius), None) => {
+                    let nearest = self
+                        .sightings
+                        .iter()
+                        .filter(|((session, _), s)| *session != f.session && f.time - s.time <= self.live_seconds)
+                        .map(|(_, s)| {
+                            let (x, y) = s.at(f.time);
+                            ((x - m.x).hypot(y - m.y), s.fleet_id)
+                        })
+                        .filter(|(d, _)| *d <= radius)
+                        .min_by(|a, b| a.0.total_cmp(&b.0))
+                        .map(|(_, id)| id);
+                    nearest.unwrap_or_else(|| self.fresh_id())
                 }
             };
             let s = Sighting { fleet_id, time: f.time, x: m.x, y: m.y, vx: m.vx, vy: m.vy };
@@ -248,7 +309,8 @@ pub fn tracks_text(steps: &[FleetStep]) -> String {
     out
 }
 
-pub const METHODS: [&str; 3] = ["fusion", "no fusion", "nearest 1.0 m"];
+/// The methods compared, then the two ideal references (ground truth).
+pub const METHODS: [&str; 5] = ["fusion", "no fusion", "nearest 1.0 m", "ideal linking", "ideal identity"];
 
 /// The scenes' conditions: localiser noise, one localiser jump, and each
 /// with the detector's appearance embeddings.
@@ -325,6 +387,8 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
                     (METHODS[0], Box::new(Fusion(FleetFuser::new(config.clone())?))),
                     (METHODS[1], Box::new(Baseline::no_fusion(config.feed_live_seconds))),
                     (METHODS[2], Box::new(Baseline::nearest(1.0, config.feed_live_seconds))),
+                    (METHODS[3], Box::new(Baseline::ideal_linking(config.feed_live_seconds))),
+                    (METHODS[4], Box::new(Baseline::ideal_identity(config.feed_live_seconds))),
                 ];
                 let mut drawn = Vec::new();
                 for (method, m) in &mut methods {
@@ -332,7 +396,7 @@ pub fn run(args: &FleetBenchArgs) -> Result<Vec<FleetBenchRow>> {
                     if let Some(scene) = &written {
                         crate::io::write_atomically(&scene.join(method_file(method)), tracks_text(&steps))?;
                     }
-                    if rows.len() < METHODS.len() && *method != METHODS[2] {
+                    if rows.len() < METHODS.len() && METHODS[..2].contains(method) {
                         drawn.push((*method, steps.clone()));
                     }
                     let at1 = evaluate_fleet(&steps, 1.0)?;
@@ -358,7 +422,10 @@ pub fn markdown(args: &FleetBenchArgs, rows: &[FleetBenchRow]) -> String {
     let mut out = format!(
         "# Fleet identity on multi-robot scenes\n\n`cylindtrack bench fleet --scenarios {} --seeds {} --preset {}{}`\n\n\
          Means over the seeds. IDF1 and MOTA on the ground plane at 1.0 m (IDF1 also at 0.5 m), HOTA over \
-         distances up to 2 m, hand-offs kept and duplicates (docs/method.md §13).\n\n\
+         distances up to 2 m, hand-offs kept and duplicates (docs/method.md §13). The two ideal references \
+         read the simulator's truth: `ideal linking` gives each session track, for good, the person it covers \
+         in its first frame (every hand-over and return right, the session trackers' own switches kept); \
+         `ideal identity` labels every observation with the person it covers.\n\n\
          | scenario | condition | method | IDF1 1.0 m | IDF1 0.5 m | MOTA 1.0 m | HOTA | ID switches | hand-offs | kept % | duplicates % |\n\
          |---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         args.scenarios.join(","),
