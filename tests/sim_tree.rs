@@ -165,3 +165,90 @@ fn directory_mode_answers_the_same_on_any_number_of_cores() {
     assert_eq!(written[0].0.len(), 3, "one file per sequence");
     assert_eq!(written[0], written[1]);
 }
+
+/// The degraded-sensor suite as a user asks for it: `simulate --render
+/// --degrade` writes the faulty camera's frames (a dropped one has no file)
+/// and what was done to each, the same for the same seed; `--degrade` is
+/// refused without `--render`, for a fleet scene and with a wrong name;
+/// `render --degradations` draws a frame of each condition.
+#[test]
+fn simulate_writes_degraded_frames_and_render_shows_each_condition() {
+    let dir = tempfile::tempdir().unwrap();
+    // A quarter-size frame keeps the debug build's renders quick.
+    let small = ["--frames", "20", "--width", "512", "--height", "120", "--render"];
+    let args = [&small[..], &["--degrade", "all", "--degrade-seed", "3"]].concat();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    simulate(&a, "turning", 2, &args);
+    simulate(&b, "turning", 2, &args);
+    assert_eq!(files(&a), files(&b), "same seeds, same bytes");
+    let listed = std::fs::read_to_string(a.join("turning-2/degradations.txt")).unwrap();
+    assert_eq!(listed.lines().count(), 21, "a header and one line a frame");
+    for line in listed.lines().skip(1) {
+        let cells: Vec<&str> = line.split(',').collect();
+        let image = a.join(format!("turning-2/img1/{:06}.jpg", cells[0].parse::<u64>().unwrap()));
+        assert_eq!(image.exists(), cells[1] == "0", "{line}");
+        let quality: u8 = cells[5].parse().unwrap();
+        assert!((30..=60).contains(&quality), "{line}");
+    }
+    let clean = dir.path().join("clean");
+    simulate(&clean, "turning", 2, &small);
+    let first = |root: &Path| std::fs::read(root.join("turning-2/img1/000001.jpg")).unwrap();
+    assert_ne!(first(&a), first(&clean), "the faults changed the frames");
+    assert!(!clean.join("turning-2/degradations.txt").exists());
+
+    for (extra, named) in [(&["--degrade", "blur"][..], "--render"), (&["--render", "--degrade", "fog"][..], "\"fog\"")]
+    {
+        let out = cylindtrack()
+            .args([
+                "simulate",
+                "--scenario",
+                "turning",
+                "--frames",
+                "5",
+                "--out",
+                dir.path().join("x").to_str().unwrap(),
+            ])
+            .args(extra)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("--degrade") && err.contains(named), "{err}");
+    }
+    let out = cylindtrack()
+        .args([
+            "simulate",
+            "--scenario",
+            "corridor",
+            "--degrade",
+            "blur",
+            "--out",
+            dir.path().join("y").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--degrade") && err.contains("corridor"), "{err}");
+
+    let pictures = dir.path().join("pictures");
+    let status = cylindtrack()
+        .args(["render", "--scenario", "turning", "--seed", "2", "--presets", "gated", "--degradations"])
+        .args(["--frame", "40", "--out", pictures.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let clean_frame = image::open(pictures.join("frame-40.png")).unwrap();
+    for name in ["blur", "noise", "flicker", "jpeg", "occlusion", "drop", "all"] {
+        let img = image::open(pictures.join(format!("degraded-{name}.png"))).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (2048, 480), "{name}");
+        if name == "drop" {
+            assert!(img.pixels().all(|p| p.0 == [0, 0, 0]), "a dropped frame is drawn black");
+        }
+    }
+    assert!(clean_frame.width() == 2048);
+    let err = cylindtrack()
+        .args(["render", "--sequence", a.join("turning-2").to_str().unwrap(), "--degradations"])
+        .args(["--out", pictures.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!err.status.success() && String::from_utf8_lossy(&err.stderr).contains("--scenario"));
+}

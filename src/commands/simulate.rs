@@ -33,6 +33,14 @@ pub struct SimulateArgs {
     /// Also write the frames as JPEG under <seq>/img1/.
     #[arg(long)]
     pub render: bool,
+    /// With --render: the camera's faults from the degraded-sensor suite,
+    /// comma-separated (blur, noise, flicker, jpeg, occlusion, drop), `all`
+    /// or `clean`; what was done to each frame goes to <seq>/degradations.txt.
+    #[arg(long, default_value = "clean")]
+    pub degrade: String,
+    /// The seed the faults draw from (default: --seed).
+    #[arg(long)]
+    pub degrade_seed: Option<u64>,
     /// Length of a multi-robot scene, seconds (default: the scenario's).
     #[arg(long)]
     pub seconds: Option<f64>,
@@ -49,6 +57,8 @@ impl SimulateArgs {
             fps: 30.0,
             seam_padding: None,
             render: false,
+            degrade: "clean".into(),
+            degrade_seed: None,
             seconds: None,
         }
     }
@@ -80,11 +90,19 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
     if args.seconds.is_some() {
         return Err(crate::Error::invalid("--seconds", "is the length of a multi-robot scene; use --frames"));
     }
+    let faults = sim::degrade::Degradations::parse("--degrade", &args.degrade, args.degrade_seed.unwrap_or(args.seed))?;
+    if !faults.is_clean() && !args.render {
+        return Err(crate::Error::invalid("--degrade", "acts on rendered frames; add --render"));
+    }
     let sequence = args.sequence()?;
     let dir = sequence.write_tree(out)?;
     if args.render {
         let bar = crate::progress::bar("rendering", sequence.frames.len() as u64);
-        sim::raster::write_frames_with_progress(&sequence, &dir, |_| bar.inc(1))?;
+        if faults.is_clean() {
+            sim::raster::write_frames_with_progress(&sequence, &dir, |_| bar.inc(1))?;
+        } else {
+            sim::degrade::write_frames(&sequence, &dir, &faults, |_| bar.inc(1))?;
+        }
         bar.finish_and_clear();
     }
     Ok(dir)
@@ -92,7 +110,8 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
 
 fn fleet(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
     // The robots' cameras, rates and detector are the scene's own.
-    for (flag, given) in [("--frames", args.frames.is_some()), ("--render", args.render)] {
+    let degraded = args.degrade != "clean" || args.degrade_seed.is_some();
+    for (flag, given) in [("--frames", args.frames.is_some()), ("--render", args.render), ("--degrade", degraded)] {
         if given {
             return Err(crate::Error::invalid(
                 flag,

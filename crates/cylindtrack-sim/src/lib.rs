@@ -14,6 +14,7 @@
 
 mod bench_scene;
 pub mod camera;
+pub mod degrade;
 pub mod detector;
 pub mod fleet;
 pub mod raster;

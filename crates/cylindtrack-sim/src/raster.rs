@@ -3,14 +3,14 @@
 //! so that boxes can be drawn over something that looks like the scene.
 
 use super::camera::elevation_of_row;
-use super::sequence::{SimFrame, SimSequence};
+use super::sequence::{Figure, SimFrame, SimSequence};
 use cylindtrack_core::geometry::ErpFrame;
 use cylindtrack_eval::{Error, Result};
 use image::{Rgb, RgbImage};
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
 
-fn mix(a: [u8; 3], b: [u8; 3], t: f64) -> [u8; 3] {
+pub(crate) fn mix(a: [u8; 3], b: [u8; 3], t: f64) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     [0, 1, 2].map(|k| (a[k] as f64 * (1.0 - t) + b[k] as f64 * t).round() as u8)
 }
@@ -21,6 +21,20 @@ fn shade(c: [u8; 3], k: f64) -> [u8; 3] {
 
 /// The picture of one frame.
 pub fn render_frame(frame: &ErpFrame, f: &SimFrame) -> RgbImage {
+    let mut img = background(frame, f);
+    for k in far_to_near(f) {
+        let fig = &f.figures[k];
+        let fog = fog_of(fig);
+        figure_pixels(frame, fig, |column, y, lit| {
+            let old = img.get_pixel(column, y).0;
+            img.put_pixel(column, y, Rgb(mix(lit, old, fog)));
+        });
+    }
+    img
+}
+
+/// Sky and ground, with range rings, as the camera's tilt shows them.
+pub(crate) fn background(frame: &ErpFrame, f: &SimFrame) -> RgbImage {
     let (w, h) = (frame.width as u32, frame.height as u32);
     let mut img = RgbImage::new(w, h);
     let ppr = frame.width / TAU;
@@ -41,53 +55,69 @@ pub fn render_frame(frame: &ErpFrame, f: &SimFrame) -> RgbImage {
             img.put_pixel(x, y, Rgb(c));
         }
     }
+    img
+}
+
+/// The figures' indices, farthest first: nearer ones are painted over them.
+pub(crate) fn far_to_near(f: &SimFrame) -> Vec<usize> {
     let mut order: Vec<usize> = (0..f.figures.len()).collect();
     order.sort_by(|&a, &b| f.figures[b].projection.range.total_cmp(&f.figures[a].projection.range));
-    for k in order {
-        let fig = &f.figures[k];
-        let p = &fig.projection;
-        let half = p.half_width * ppr;
-        let x_center = frame.x_of_theta(p.theta);
-        let (top, bottom) = (p.y_top, p.y_bottom);
-        let height = bottom - top;
-        let fog = (p.range / 25.0).min(0.5);
-        let x0 = (x_center - half).floor() as i64;
-        let x1 = (x_center + half).ceil() as i64;
-        for xi in x0..=x1 {
-            let u = (xi as f64 + 0.5 - x_center) / half.max(0.5);
-            if u.abs() > 1.0 {
-                continue;
-            }
-            let column = xi.rem_euclid(w as i64) as u32;
-            let light = 0.55 + 0.45 * (1.0 - u * u).sqrt();
-            let y0 = top.max(0.0).floor() as u32;
-            let y1 = bottom.min(frame.height).ceil().max(0.0) as u32;
-            for y in y0..y1.min(h) {
-                let v = (y as f64 + 0.5 - top) / height;
-                let colour = match fig.look {
-                    None => Some([120, 120, 125]),
-                    Some(look) => {
-                        if v < 0.13 {
-                            ((u.abs() < 0.55) && ((v - 0.065) / 0.065).powi(2) + (u / 0.55).powi(2) <= 1.0)
-                                .then_some(look.skin)
-                        } else if v < 0.52 {
-                            (u.abs() < 0.95).then_some(look.shirt)
-                        } else {
-                            // two legs with a gap between them
-                            (u.abs() < 0.8 && u.abs() > 0.08).then_some(look.trousers)
-                        }
+    order
+}
+
+/// How much of the background shows through a figure at its range (a
+/// little haze with distance).
+pub(crate) fn fog_of(fig: &Figure) -> f64 {
+    (fig.projection.range / 25.0).min(0.5)
+}
+
+/// Calls `put(column, row, colour)` for every pixel `fig` covers, its
+/// column wrapped onto the frame, with the figure's own shading (before
+/// fog).
+pub(crate) fn figure_pixels(frame: &ErpFrame, fig: &Figure, mut put: impl FnMut(u32, u32, [u8; 3])) {
+    let (w, h) = (frame.width as u32, frame.height as u32);
+    let ppr = frame.width / TAU;
+    let p = &fig.projection;
+    let half = p.half_width * ppr;
+    let x_center = frame.x_of_theta(p.theta);
+    let (top, bottom) = (p.y_top, p.y_bottom);
+    let height = bottom - top;
+    let x0 = (x_center - half).floor() as i64;
+    let x1 = (x_center + half).ceil() as i64;
+    for xi in x0..=x1 {
+        let u = (xi as f64 + 0.5 - x_center) / half.max(0.5);
+        if u.abs() > 1.0 {
+            continue;
+        }
+        let column = xi.rem_euclid(w as i64) as u32;
+        let light = 0.55 + 0.45 * (1.0 - u * u).sqrt();
+        let y0 = top.max(0.0).floor() as u32;
+        let y1 = bottom.min(frame.height).ceil().max(0.0) as u32;
+        for y in y0..y1.min(h) {
+            let v = (y as f64 + 0.5 - top) / height;
+            let colour = match fig.look {
+                None => Some([120, 120, 125]),
+                Some(look) => {
+                    if v < 0.13 {
+                        ((u.abs() < 0.55) && ((v - 0.065) / 0.065).powi(2) + (u / 0.55).powi(2) <= 1.0)
+                            .then_some(look.skin)
+                    } else if v < 0.52 {
+                        (u.abs() < 0.95).then_some(look.shirt)
+                    } else {
+                        // two legs with a gap between them
+                        (u.abs() < 0.8 && u.abs() > 0.08).then_some(look.trousers)
                     }
-                };
-                if let Some(c) = colour {
-                    let lit = shade(c, light);
-                    let old = img.get_pixel(column, y).0;
-                    img.put_pixel(column, y, Rgb(mix(lit, old, fog)));
                 }
+            };
+            if let Some(c) = colour {
+                put(column, y, shade(c, light));
             }
         }
     }
-    img
 }
+
+/// The JPEG quality clean frames are written at.
+pub const JPEG_QUALITY: u8 = 88;
 
 /// Writes every frame as `<dir>/img1/000001.jpg`...
 pub fn write_frames(sequence: &SimSequence, dir: &Path) -> Result<Vec<PathBuf>> {
@@ -108,7 +138,7 @@ pub fn write_frames_with_progress(
         let path = img_dir.join(format!("{:06}.jpg", f.index));
         let file = std::fs::File::create(&path).map_err(|e| Error::io(&path, e))?;
         let mut out = std::io::BufWriter::new(file);
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 88)
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
             .encode_image(&img)
             .map_err(|e| Error::Internal(format!("cannot encode {}: {e}", path.display())))?;
         paths.push(path);

@@ -58,6 +58,9 @@ pub struct Figure {
     pub projection: Projection,
     /// `None` for clutter (drawn as a grey post).
     pub look: Option<Look>,
+    /// The person's GT id (`None` for clutter): what follows a figure from
+    /// frame to frame, for its motion blur.
+    pub person: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -191,8 +194,8 @@ pub fn simulate(config: &ScenarioConfig, seed: u64) -> Result<SimSequence> {
             .people
             .iter()
             .enumerate()
-            .map(|(k, p)| Figure { projection: targets[k].projection, look: Some(p.look) })
-            .chain(targets[people..].iter().map(|t| Figure { projection: t.projection, look: None }))
+            .map(|(k, p)| Figure { projection: targets[k].projection, look: Some(p.look), person: Some(p.id) })
+            .chain(targets[people..].iter().map(|t| Figure { projection: t.projection, look: None, person: None }))
             .collect();
         frames.push(SimFrame { index, pose, ego_yaw, gt, detections, figures });
     }

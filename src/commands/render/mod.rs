@@ -182,6 +182,11 @@ pub struct RenderArgs {
     /// Frame for the boxes picture (default: the first with a box on the seam).
     #[arg(long)]
     pub frame: Option<u64>,
+    /// Also draw the boxes frame as each faulty camera of the degraded-sensor
+    /// suite delivers it (`degraded-<condition>.png`, and
+    /// `degraded-all.png` with every condition at once); needs --scenario.
+    #[arg(long)]
+    pub degradations: bool,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -228,6 +233,45 @@ pub fn run(args: &RenderArgs) -> Result<Vec<PathBuf>> {
             plots::frame_with_boxes(&view, &runs[0], index, img, &path)?;
             written.push(path);
         }
+    }
+    if args.degradations {
+        let Images::Simulated(sequence) = &view.images else {
+            return Err(Error::invalid("--degradations", "needs --scenario: the suite renders the scene anew"));
+        };
+        let index = args.frame.unwrap_or(view.length.div_ceil(2));
+        written.extend(degraded_pictures(sequence, index, args.seed, &args.out)?);
+    }
+    Ok(written)
+}
+
+/// One picture per condition of the degraded-sensor suite, and one with all
+/// of them: frame `index`, or the first frame from there on that shows the
+/// condition (someone covered; for `drop`, a frame dropped, drawn black:
+/// nothing arrived).
+fn degraded_pictures(sequence: &SimSequence, index: u64, seed: u64, out: &Path) -> Result<Vec<PathBuf>> {
+    use crate::sim::degrade::{Condition, Degradations, plan, render_degraded};
+    let mut suites: Vec<(String, Degradations)> = Condition::ALL
+        .iter()
+        .map(|c| Ok((c.name().to_string(), Degradations::parse("--degradations", c.name(), seed)?)))
+        .collect::<Result<_>>()?;
+    suites.push(("all".into(), Degradations::parse("--degradations", "all", seed)?));
+    let mut written = Vec::new();
+    for (name, suite) in suites {
+        let effects = plan(sequence, &suite);
+        // `drop` alone shows a dropped frame; every other picture a delivered one.
+        let only_drop = suite.conditions.len() == 1 && suite.has(Condition::Drop);
+        let wanted = |e: &&crate::sim::degrade::FrameEffects| {
+            e.index >= index && (!suite.has(Condition::Occlusion) || !e.occluders.is_empty()) && e.dropped == only_drop
+        };
+        let Some(e) = effects.iter().find(wanted).or_else(|| effects.get(index as usize - 1)) else { continue };
+        let f = &sequence.frames[e.index as usize - 1];
+        let img = match render_degraded(&sequence.frame, f, e, &sequence.name, &suite)? {
+            Some(img) => img,
+            None => image::RgbImage::new(sequence.frame.width as u32, sequence.frame.height as u32),
+        };
+        let path = out.join(format!("degraded-{name}.png"));
+        img.save(&path).map_err(|err| Error::Internal(format!("cannot write {}: {err}", path.display())))?;
+        written.push(path);
     }
     Ok(written)
 }
