@@ -7,8 +7,7 @@
 //!   limit) and read noise, after the camera's gain brings it back up;
 //! - `flicker`: the exposure changing from frame to frame;
 //! - `jpeg`: compression at a quality drawn from 30-60 for every frame;
-//! - `occlusion`: a pillar or a passer-by covering one person for 3-15
-//!   frames;
+//! - `occlusion`: a pillar covering one person for 3-15 frames;
 //! - `drop`: frames the camera never delivers.
 //!
 //! The ground truth stays the scene's: an occluded person is still there,
@@ -90,7 +89,7 @@ pub const OCCLUSION_START: f64 = 0.01;
 pub const OCCLUSION_FRAMES: (u64, u64) = (3, 15);
 /// Chance that the camera drops a frame.
 pub const DROP_PROBABILITY: f64 = 0.05;
-/// The occluder's colour (a concrete pillar, or a passer-by in grey).
+/// The occluder's colour (a concrete pillar).
 const OCCLUDER: [u8; 3] = [88, 84, 80];
 
 /// Which conditions are on, and the seed they draw from.
@@ -226,12 +225,15 @@ pub fn plan(sequence: &SimSequence, d: &Degradations) -> Vec<FrameEffects> {
                 *left -= 1;
                 let Some(fig) = f.figures.iter().find(|fig| fig.person == Some(*person)) else { continue };
                 let p = &fig.projection;
+                // A pillar from above the frame to below the person's feet:
+                // nothing person-shaped, so a detector that finds the person
+                // has not just found the pillar.
                 let margin = 0.15 * (p.y_bottom - p.y_top);
                 e.occluders.push(Occluder {
                     person: *person,
                     theta: p.theta,
                     half_width: p.half_width * 1.4,
-                    y_top: p.y_top - margin,
+                    y_top: 0.0,
                     y_bottom: p.y_bottom + margin,
                     range: (p.range - 0.4).max(0.3),
                 });
