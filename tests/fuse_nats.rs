@@ -491,12 +491,18 @@ async fn a_fuser_cut_off_from_the_bus_waits_and_catches_up_with_the_same_updates
     let half = messages.len() / 2;
     publish(&js, &messages[..half], 2000.0).await;
     tokio::time::sleep(Duration::from_millis(800)).await;
+    let ready = |want: bool| readiness(&fuser.http_addr, want);
+    let before = ready(true).await;
+    assert!(before["components"]["fuse"].as_str().unwrap().starts_with("connected to NATS, holding"), "{before}");
     // The bus goes away for the fuser while the robots' frames go on.
     relay.set(false);
     publish(&js, &messages[half..], 2000.0).await;
+    let cut = ready(false).await;
+    assert!(cut["components"]["fuse"].as_str().unwrap().starts_with("not connected to NATS"), "{cut}");
     tokio::time::sleep(Duration::from_secs(3)).await;
     let during = read_all(&js, &stream2, &format!("{prefix2}.default.fleet")).await.len();
     relay.set(true);
+    ready(true).await;
     let got = fused(&js, &stream2, &prefix2, "default", recorded.reference.len()).await;
     assert!(during < recorded.reference.len(), "the outage held the fuser back ({during} updates during it)");
     assert_same_updates(&got, &recorded.reference, "after an outage of the bus");
@@ -504,6 +510,20 @@ async fn a_fuser_cut_off_from_the_bus_waits_and_catches_up_with_the_same_updates
     assert_eq!(log.matches("fuser started").count(), 1, "the same process caught up:\n{log}");
     fuser.terminate();
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `/readyz` once its `ready` is `want` (within 10 s; the engine looks at
+/// its connection every round).
+async fn readiness(addr: &str, want: bool) -> serde_json::Value {
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let body: serde_json::Value = serde_json::from_str(&reqwest_get(addr, "/readyz").await).unwrap();
+        if body["ready"] == want {
+            return body;
+        }
+        assert!(std::time::Instant::now() < deadline, "/readyz never became ready={want}: {body}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 async fn reqwest_get(addr: &str, path: &str) -> String {

@@ -71,6 +71,53 @@ pub struct FleetHub {
     /// A fuser process's hub (`cylindtrack fuse`): it holds only the
     /// tenants whose shard it leases, and answers for no other.
     held_only: bool,
+    /// A fuser process's link to the bus, for `/readyz`.
+    pub fuse_health: FuseHealth,
+}
+
+/// A fuser process's link to the bus, as its engine last saw it.
+#[derive(Debug, Default)]
+pub struct FuseHealth {
+    /// Connected once at least (the bucket and stream are open).
+    started: AtomicBool,
+    /// The NATS connection is up now.
+    connected: AtomicBool,
+    shards: AtomicU64,
+}
+
+/// What `/readyz` says of a fuser's bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FuseLink {
+    /// Not connected yet since the process started.
+    Waiting,
+    Connected {
+        shards: u64,
+    },
+    /// Connected before, cut off now: its leases run out and other
+    /// fusers take its tenants over.
+    Lost {
+        shards: u64,
+    },
+}
+
+impl FuseHealth {
+    pub fn set_connected(&self, connected: bool) {
+        self.started.store(true, Ordering::SeqCst);
+        self.connected.store(connected, Ordering::SeqCst);
+    }
+
+    pub fn set_shards(&self, shards: usize) {
+        self.shards.store(shards as u64, Ordering::SeqCst);
+    }
+
+    pub fn link(&self) -> FuseLink {
+        let shards = self.shards.load(Ordering::SeqCst);
+        match (self.started.load(Ordering::SeqCst), self.connected.load(Ordering::SeqCst)) {
+            (false, _) => FuseLink::Waiting,
+            (true, true) => FuseLink::Connected { shards },
+            (true, false) => FuseLink::Lost { shards },
+        }
+    }
 }
 
 fn not_held(tenant: &str) -> Error {
@@ -101,7 +148,13 @@ impl FleetHub {
             tenants: Mutex::new(HashMap::new()),
             bus: None,
             held_only: false,
+            fuse_health: FuseHealth::default(),
         }
+    }
+
+    /// Whether this is a fuser process's hub.
+    pub fn is_fuser(&self) -> bool {
+        self.held_only
     }
 
     /// A fuser process's hub: tenants are taken up with [`Self::hold`] and

@@ -5,7 +5,7 @@
 //! included, answers an [`ErrorBody`] through the one error table.
 
 use super::auth::Caller;
-use super::fleet::FleetUpdateJson;
+use super::fleet::{FleetUpdateJson, FuseLink};
 use super::layers::{Door, RequestLayer};
 use super::sessions::{DetectorState, SessionManager};
 use super::wire::errors::{ApiError, ErrorBody};
@@ -210,10 +210,11 @@ async fn healthz() -> &'static str {
 /// How long a dropped bus event keeps `/readyz` degraded.
 const BUS_DROP_WINDOW: std::time::Duration = std::time::Duration::from_secs(60);
 
-/// Readiness with the state of each component; 503 until ready and while draining.
+/// Readiness with the state of each component; 503 until ready, while
+/// draining, and for a fuser process while it is cut off from NATS.
 #[utoipa::path(get, path = "/readyz", responses(
-    (status = 200, description = "ready to take sessions", body = ReadyJson),
-    (status = 503, description = "starting or draining", body = ReadyJson)))]
+    (status = 200, description = "ready to take sessions (a fuser: fusing)", body = ReadyJson),
+    (status = 503, description = "starting, draining, or a fuser without NATS", body = ReadyJson)))]
 async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>) {
     let ready = state.ready.load(Ordering::SeqCst);
     let draining = state.manager.is_draining();
@@ -272,9 +273,23 @@ async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>)
         degraded |= text.starts_with("degraded");
         components.insert("bus".into(), text);
     }
-    // A database or bus outage does not take the replica out of rotation:
+    // A fuser without the bus has nothing to fuse, and its fleet views go
+    // stale: it leaves rotation until the bus is back.
+    let mut fuser_cut_off = false;
+    if let Some(fleet) = state.manager.fleet().filter(|f| f.is_fuser()) {
+        let text = match fleet.fuse_health.link() {
+            FuseLink::Waiting => "waiting for NATS".to_string(),
+            FuseLink::Connected { shards } => format!("connected to NATS, holding {shards} shards"),
+            FuseLink::Lost { shards } => {
+                format!("not connected to NATS; its {shards} shards pass to other fusers when their leases end")
+            }
+        };
+        fuser_cut_off = !text.starts_with("connected");
+        components.insert("fuse".into(), text);
+    }
+    // A database or bus outage does not take a replica out of rotation:
     // tracking goes on without them.
-    let ok = ready && !draining;
+    let ok = ready && !draining && !fuser_cut_off;
     let status = if ok { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, Json(ReadyJson { ready: ok, draining, degraded, components }))
 }

@@ -134,7 +134,7 @@ async fn connect(nats: &NatsSettings, settings: &FuseSettings) -> std::result::R
         .connect(nats.url.as_str())
         .await
         .map_err(|e| format!("cannot connect to NATS at {}: {e}", nats.url))?;
-    let js = jetstream::new(client);
+    let js = jetstream::new(client.clone());
     if nats.create_stream {
         let config = jetstream::stream::Config {
             name: nats.stream.clone(),
@@ -147,7 +147,7 @@ async fn connect(nats: &NatsSettings, settings: &FuseSettings) -> std::result::R
     }
     let leases = open_bucket(&js, &format!("{}_leases", settings.bucket), settings.lease()).await?;
     let checkpoints = open_bucket(&js, &format!("{}_checkpoints", settings.bucket), Duration::ZERO).await?;
-    Ok(Connected { js, leases, checkpoints })
+    Ok(Connected { client, js, leases, checkpoints })
 }
 
 /// A key-value bucket whose keys last `max_age` (zero: for ever), made
@@ -182,6 +182,7 @@ async fn open_bucket(
 }
 
 struct Connected {
+    client: async_nats::Client,
     js: jetstream::Context,
     leases: jetstream::kv::Store,
     checkpoints: jetstream::kv::Store,
@@ -238,6 +239,7 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
         }
     };
     let instance = instance_name();
+    let client = connected.client.clone();
     let ctx = Arc::new(FuseContext {
         settings: settings.clone(),
         nats: config.nats.clone(),
@@ -248,6 +250,20 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
         instance: instance.clone(),
         lag: Mutex::new(HashMap::new()),
     });
+    // Its own task: in an outage the rounds below wait out the bus's
+    // timeouts, and readiness must not wait with them.
+    let link = {
+        let (hub, stop) = (ctx.hub.clone(), stop.clone());
+        tokio::spawn(async move {
+            loop {
+                hub.fuse_health.set_connected(client.connection_state() == async_nats::connection::State::Connected);
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                    _ = stop.cancelled() => break,
+                }
+            }
+        })
+    };
     let mut leases = lease::Leases::new(connected.leases, instance.clone(), settings.shards, settings.lease());
     tracing::info!(instance = %instance, shards = settings.shards, "fuser started");
     let round = (settings.lease() / 4).min(Duration::from_secs(1));
@@ -284,6 +300,7 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
             }
         }
         metrics.fuse_shards.set(leases.held().count() as i64);
+        ctx.hub.fuse_health.set_shards(leases.held().count());
         if discovered_at.is_none_or(|at| at.elapsed().as_secs_f64() >= settings.discover_interval_secs) {
             match discover(&ctx).await {
                 Ok(found) => tenants.extend(found),
@@ -317,6 +334,8 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
     }
     leases.leave().await;
     metrics.fuse_shards.set(0);
+    ctx.hub.fuse_health.set_shards(0);
+    link.abort();
     tracing::info!(instance = %instance, "fuser stopped");
 }
 
