@@ -512,8 +512,8 @@ async fn a_fuser_cut_off_from_the_bus_waits_and_catches_up_with_the_same_updates
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `/readyz` once its `ready` is `want` (within 10 s; the engine looks at
-/// its connection every round).
+/// `/readyz` once its `ready` is `want` (within 10 s; the fuser looks at
+/// its connection every 200 ms).
 async fn readiness(addr: &str, want: bool) -> serde_json::Value {
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     loop {

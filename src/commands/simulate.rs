@@ -84,13 +84,13 @@ impl SimulateArgs {
 /// Simulates and writes the tree under `out`; returns the sequence folder
 /// (a multi-robot scene's folder of robots).
 pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
+    let faults = sim::degrade::Degradations::parse("--degrade", &args.degrade, args.degrade_seed.unwrap_or(args.seed))?;
     if sim::fleet::FLEET_SCENARIOS.contains(&args.scenario.as_str()) {
-        return fleet(args, out);
+        return fleet(args, !faults.is_clean() || args.degrade_seed.is_some(), out);
     }
     if args.seconds.is_some() {
         return Err(crate::Error::invalid("--seconds", "is the length of a multi-robot scene; use --frames"));
     }
-    let faults = sim::degrade::Degradations::parse("--degrade", &args.degrade, args.degrade_seed.unwrap_or(args.seed))?;
     if !faults.is_clean() && !args.render {
         return Err(crate::Error::invalid("--degrade", "acts on rendered frames; add --render"));
     }
@@ -108,9 +108,9 @@ pub fn run(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
     Ok(dir)
 }
 
-fn fleet(args: &SimulateArgs, out: &Path) -> Result<PathBuf> {
+/// `degraded`: faults (or their seed) were asked for.
+fn fleet(args: &SimulateArgs, degraded: bool, out: &Path) -> Result<PathBuf> {
     // The robots' cameras, rates and detector are the scene's own.
-    let degraded = args.degrade != "clean" || args.degrade_seed.is_some();
     for (flag, given) in [("--frames", args.frames.is_some()), ("--render", args.render), ("--degrade", degraded)] {
         if given {
             return Err(crate::Error::invalid(

@@ -82,7 +82,6 @@ pub struct FuseHealth {
     started: AtomicBool,
     /// The NATS connection is up now.
     connected: AtomicBool,
-    shards: AtomicU64,
 }
 
 /// What `/readyz` says of a fuser's bus.
@@ -90,14 +89,10 @@ pub struct FuseHealth {
 pub enum FuseLink {
     /// Not connected yet since the process started.
     Waiting,
-    Connected {
-        shards: u64,
-    },
+    Connected,
     /// Connected before, cut off now: its leases run out and other
     /// fusers take its tenants over.
-    Lost {
-        shards: u64,
-    },
+    Lost,
 }
 
 impl FuseHealth {
@@ -106,16 +101,11 @@ impl FuseHealth {
         self.connected.store(connected, Ordering::SeqCst);
     }
 
-    pub fn set_shards(&self, shards: usize) {
-        self.shards.store(shards as u64, Ordering::SeqCst);
-    }
-
     pub fn link(&self) -> FuseLink {
-        let shards = self.shards.load(Ordering::SeqCst);
         match (self.started.load(Ordering::SeqCst), self.connected.load(Ordering::SeqCst)) {
             (false, _) => FuseLink::Waiting,
-            (true, true) => FuseLink::Connected { shards },
-            (true, false) => FuseLink::Lost { shards },
+            (true, true) => FuseLink::Connected,
+            (true, false) => FuseLink::Lost,
         }
     }
 }

@@ -277,14 +277,16 @@ async fn readyz(State(state): State<HttpState>) -> (StatusCode, Json<ReadyJson>)
     // stale: it leaves rotation until the bus is back.
     let mut fuser_cut_off = false;
     if let Some(fleet) = state.manager.fleet().filter(|f| f.is_fuser()) {
-        let text = match fleet.fuse_health.link() {
+        let link = fleet.fuse_health.link();
+        let shards = state.manager.metrics().fuse_shards.get();
+        let text = match link {
             FuseLink::Waiting => "waiting for NATS".to_string(),
-            FuseLink::Connected { shards } => format!("connected to NATS, holding {shards} shards"),
-            FuseLink::Lost { shards } => {
+            FuseLink::Connected => format!("connected to NATS, holding {shards} shards"),
+            FuseLink::Lost => {
                 format!("not connected to NATS; its {shards} shards pass to other fusers when their leases end")
             }
         };
-        fuser_cut_off = !text.starts_with("connected");
+        fuser_cut_off = link != FuseLink::Connected;
         components.insert("fuse".into(), text);
     }
     // A database or bus outage does not take a replica out of rotation:

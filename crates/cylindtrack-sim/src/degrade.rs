@@ -19,7 +19,7 @@
 //! condition changes nothing the others did, and one frame's effects do not
 //! depend on which frames were rendered before it.
 
-use super::raster::{background, far_to_near, figure_pixels, fog_of, mix};
+use super::raster::{background, far_to_near, figure_pixels, fog_of, paint_blurred};
 use super::sequence::{SimFrame, SimSequence, stream};
 use cylindtrack_core::geometry::{ErpFrame, wrap};
 use cylindtrack_eval::{Error, Result};
@@ -133,15 +133,6 @@ impl Degradations {
         self.conditions.is_empty()
     }
 
-    /// The names of the conditions on, `+`-joined (`clean` for none).
-    pub fn label(&self) -> String {
-        if self.is_clean() {
-            return "clean".into();
-        }
-        let names: Vec<&str> = Condition::ALL.iter().filter(|c| self.has(**c)).map(|c| c.name()).collect();
-        names.join("+")
-    }
-
     fn rng(&self, c: Condition, sequence: &str, frame: u64) -> ChaCha8Rng {
         stream(self.seed ^ frame.wrapping_mul(0x2545_f491_4f6c_dd1d), sequence, c.stream_purpose())
     }
@@ -158,8 +149,6 @@ pub struct Occluder {
     pub half_width: f64,
     pub y_top: f64,
     pub y_bottom: f64,
-    /// Its distance, metres (just in front of the person).
-    pub range: f64,
 }
 
 /// What the suite does to one frame.
@@ -184,7 +173,6 @@ pub struct FrameEffects {
 /// are planned over the whole sequence.
 pub fn plan(sequence: &SimSequence, d: &Degradations) -> Vec<FrameEffects> {
     let ppr = sequence.frame.width / TAU;
-    let shutter = EXPOSURE_FRACTION;
     let mut running: BTreeMap<u64, u64> = BTreeMap::new();
     let mut previous_theta: BTreeMap<u64, f64> = BTreeMap::new();
     let mut out = Vec::with_capacity(sequence.frames.len());
@@ -193,11 +181,11 @@ pub fn plan(sequence: &SimSequence, d: &Degradations) -> Vec<FrameEffects> {
         let thetas: BTreeMap<u64, f64> =
             f.figures.iter().filter_map(|fig| Some((fig.person?, fig.projection.theta))).collect();
         if d.has(Condition::Blur) {
-            e.camera_blur_px = f.ego_yaw.abs() * ppr * shutter;
+            e.camera_blur_px = f.ego_yaw.abs() * ppr * EXPOSURE_FRACTION;
             for (&person, &theta) in &thetas {
                 // The image motion of a person already holds the camera's turn.
                 let moved = previous_theta.get(&person).map_or(f.ego_yaw.abs(), |&before| wrap(theta - before).abs());
-                e.person_blur_px.insert(person, moved * ppr * shutter);
+                e.person_blur_px.insert(person, moved * ppr * EXPOSURE_FRACTION);
             }
         }
         if d.has(Condition::Flicker) {
@@ -235,7 +223,6 @@ pub fn plan(sequence: &SimSequence, d: &Degradations) -> Vec<FrameEffects> {
                     half_width: p.half_width * 1.4,
                     y_top: 0.0,
                     y_bottom: p.y_bottom + margin,
-                    range: (p.range - 0.4).max(0.3),
                 });
             }
         }
@@ -379,50 +366,6 @@ fn blur_rows(img: &mut RgbImage, length: f64) {
     }
 }
 
-/// Paints what `draw` puts, smeared by `length` pixels along the row and
-/// blended over what is there by its coverage (and `fog`); without blur,
-/// exactly as the clean renderer paints.
-fn paint_blurred(
-    img: &mut RgbImage,
-    frame: &ErpFrame,
-    fog: f64,
-    length: f64,
-    draw: impl FnOnce(&mut dyn FnMut(u32, u32, [u8; 3])),
-) {
-    let n = length.round() as i64;
-    if n <= 1 {
-        draw(&mut |column, y, lit| {
-            let old = img.get_pixel(column, y).0;
-            img.put_pixel(column, y, Rgb(mix(lit, old, fog)));
-        });
-        return;
-    }
-    let w = frame.width as i64;
-    let mut layer: BTreeMap<(u32, u32), [u8; 3]> = BTreeMap::new();
-    draw(&mut |column, y, lit| {
-        layer.insert((y, column), lit);
-    });
-    let half = n / 2;
-    let mut smeared: BTreeMap<(u32, u32), ([f64; 3], f64)> = BTreeMap::new();
-    for (&(y, column), lit) in &layer {
-        for k in 0..n {
-            let x = (column as i64 - half + k).rem_euclid(w) as u32;
-            let e = smeared.entry((y, x)).or_insert(([0.0; 3], 0.0));
-            for (sum, v) in e.0.iter_mut().zip(lit) {
-                *sum += *v as f64 / n as f64;
-            }
-            e.1 += 1.0 / n as f64;
-        }
-    }
-    for ((y, column), (sum, coverage)) in smeared {
-        let coverage = coverage.min(1.0);
-        let colour = sum.map(|s| (s / coverage.max(1e-9)).round().clamp(0.0, 255.0) as u8);
-        let old = img.get_pixel(column, y).0;
-        let painted = mix(colour, old, fog);
-        img.put_pixel(column, y, Rgb(mix(old, painted, coverage)));
-    }
-}
-
 /// `degradations.txt`: one line per frame,
 /// `frame,dropped,camera_blur_px,exposure,low_light,jpeg_quality,occluded`
 /// (quality 0 when not compressed; the occluded GT ids `;`-separated).
@@ -484,7 +427,7 @@ mod tests {
     #[test]
     fn names_parse_and_a_wrong_one_is_named_with_its_option() {
         assert_eq!(suite("all", 0).conditions.len(), Condition::ALL.len());
-        assert_eq!(suite("blur, jpeg", 0).label(), "blur+jpeg");
+        assert_eq!(suite("blur, jpeg", 0).conditions, BTreeSet::from([Condition::Blur, Condition::Jpeg]));
         assert!(suite("clean", 0).is_clean());
         let err = Degradations::parse("--degrade", "blur,fog", 0).unwrap_err().to_string();
         assert!(err.contains("--degrade") && err.contains("\"fog\"") && err.contains("occlusion"), "{err}");

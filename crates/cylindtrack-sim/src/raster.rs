@@ -7,10 +7,11 @@ use super::sequence::{Figure, SimFrame, SimSequence};
 use cylindtrack_core::geometry::ErpFrame;
 use cylindtrack_eval::{Error, Result};
 use image::{Rgb, RgbImage};
+use std::collections::BTreeMap;
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
 
-pub(crate) fn mix(a: [u8; 3], b: [u8; 3], t: f64) -> [u8; 3] {
+fn mix(a: [u8; 3], b: [u8; 3], t: f64) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     [0, 1, 2].map(|k| (a[k] as f64 * (1.0 - t) + b[k] as f64 * t).round() as u8)
 }
@@ -24,11 +25,7 @@ pub fn render_frame(frame: &ErpFrame, f: &SimFrame) -> RgbImage {
     let mut img = background(frame, f);
     for k in far_to_near(f) {
         let fig = &f.figures[k];
-        let fog = fog_of(fig);
-        figure_pixels(frame, fig, |column, y, lit| {
-            let old = img.get_pixel(column, y).0;
-            img.put_pixel(column, y, Rgb(mix(lit, old, fog)));
-        });
+        paint_blurred(&mut img, frame, fog_of(fig), 0.0, |put| figure_pixels(frame, fig, put));
     }
     img
 }
@@ -113,6 +110,50 @@ pub(crate) fn figure_pixels(frame: &ErpFrame, fig: &Figure, mut put: impl FnMut(
                 put(column, y, shade(c, light));
             }
         }
+    }
+}
+
+/// Paints what `draw` puts over what is there, through `fog`; smeared by
+/// `length` pixels along the row and blended by its coverage when that is
+/// more than a pixel (the degraded-sensor suite's motion blur).
+pub(crate) fn paint_blurred(
+    img: &mut RgbImage,
+    frame: &ErpFrame,
+    fog: f64,
+    length: f64,
+    draw: impl FnOnce(&mut dyn FnMut(u32, u32, [u8; 3])),
+) {
+    let n = length.round() as i64;
+    if n <= 1 {
+        draw(&mut |column, y, lit| {
+            let old = img.get_pixel(column, y).0;
+            img.put_pixel(column, y, Rgb(mix(lit, old, fog)));
+        });
+        return;
+    }
+    let w = frame.width as i64;
+    let mut layer: BTreeMap<(u32, u32), [u8; 3]> = BTreeMap::new();
+    draw(&mut |column, y, lit| {
+        layer.insert((y, column), lit);
+    });
+    let half = n / 2;
+    let mut smeared: BTreeMap<(u32, u32), ([f64; 3], f64)> = BTreeMap::new();
+    for (&(y, column), lit) in &layer {
+        for k in 0..n {
+            let x = (column as i64 - half + k).rem_euclid(w) as u32;
+            let e = smeared.entry((y, x)).or_insert(([0.0; 3], 0.0));
+            for (sum, v) in e.0.iter_mut().zip(lit) {
+                *sum += *v as f64 / n as f64;
+            }
+            e.1 += 1.0 / n as f64;
+        }
+    }
+    for ((y, column), (sum, coverage)) in smeared {
+        let coverage = coverage.min(1.0);
+        let colour = sum.map(|s| (s / coverage.max(1e-9)).round().clamp(0.0, 255.0) as u8);
+        let old = img.get_pixel(column, y).0;
+        let painted = mix(colour, old, fog);
+        img.put_pixel(column, y, Rgb(mix(old, painted, coverage)));
     }
 }
 

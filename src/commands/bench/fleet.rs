@@ -197,15 +197,11 @@ impl FleetMethod for Baseline {
             let Some(m) = t.map else { continue };
             let key = (f.session.clone(), t.track);
             let known = self.sightings.get(&key).map(|s| s.fleet_id);
-            let fleet_id = match (self.rule, known) {
-                (Rule::TruthEveryFrame, _) if truth.is_some() => truth.expect("matched"),
-                (_, Some(id)) => id,
-                (Rule::TruthAtStart | Rule::TruthEveryFrame, None) => match truth {
-                    Some(person) => *person,
-                    None => self.fresh_id(),
-                },
-                (Rule::Own, None) => self.fresh_id(),
-                (Rule::Nearest(radius), None) => {
+            let fleet_id = match (self.rule, known, *truth) {
+                (Rule::TruthEveryFrame, _, Some(person)) => person,
+                (_, Some(id), _) => id,
+                (Rule::TruthAtStart, None, Some(person)) => person,
+                (Rule::Nearest(radius), None, _) => {
                     let nearest = self
                         .sightings
                         .iter()
@@ -219,6 +215,7 @@ impl FleetMethod for Baseline {
                         .map(|(_, id)| id);
                     nearest.unwrap_or_else(|| self.fresh_id())
                 }
+                (_, None, _) => self.fresh_id(),
             };
             let s = Sighting { fleet_id, time: f.time, x: m.x, y: m.y, vx: m.vx, vy: m.vy };
             self.sightings.insert(key, s);

@@ -250,11 +250,9 @@ pub fn run(args: &RenderArgs) -> Result<Vec<PathBuf>> {
 /// nothing arrived).
 fn degraded_pictures(sequence: &SimSequence, index: u64, seed: u64, out: &Path) -> Result<Vec<PathBuf>> {
     use crate::sim::degrade::{Condition, Degradations, plan, render_degraded};
-    let mut suites: Vec<(String, Degradations)> = Condition::ALL
-        .iter()
-        .map(|c| Ok((c.name().to_string(), Degradations::parse("--degradations", c.name(), seed)?)))
-        .collect::<Result<_>>()?;
-    suites.push(("all".into(), Degradations::parse("--degradations", "all", seed)?));
+    let suite_of = |conditions: &[Condition]| Degradations { conditions: conditions.iter().copied().collect(), seed };
+    let mut suites: Vec<(&str, Degradations)> = Condition::ALL.iter().map(|c| (c.name(), suite_of(&[*c]))).collect();
+    suites.push(("all", suite_of(&Condition::ALL)));
     let mut written = Vec::new();
     for (name, suite) in suites {
         let effects = plan(sequence, &suite);

@@ -239,7 +239,6 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
         }
     };
     let instance = instance_name();
-    let client = connected.client.clone();
     let ctx = Arc::new(FuseContext {
         settings: settings.clone(),
         nats: config.nats.clone(),
@@ -250,20 +249,18 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
         instance: instance.clone(),
         lag: Mutex::new(HashMap::new()),
     });
-    // Its own task: in an outage the rounds below wait out the bus's
-    // timeouts, and readiness must not wait with them.
-    let link = {
-        let (hub, stop) = (ctx.hub.clone(), stop.clone());
-        tokio::spawn(async move {
-            loop {
-                hub.fuse_health.set_connected(client.connection_state() == async_nats::connection::State::Connected);
-                tokio::select! {
-                    _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-                    _ = stop.cancelled() => break,
-                }
+    // Its own task, ending with `stop`: in an outage the rounds below wait
+    // out the bus's timeouts, and readiness must not wait with them.
+    let (hub, link_stop, client) = (ctx.hub.clone(), stop.clone(), connected.client);
+    tokio::spawn(async move {
+        loop {
+            hub.fuse_health.set_connected(client.connection_state() == async_nats::connection::State::Connected);
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                _ = link_stop.cancelled() => break,
             }
-        })
-    };
+        }
+    });
     let mut leases = lease::Leases::new(connected.leases, instance.clone(), settings.shards, settings.lease());
     tracing::info!(instance = %instance, shards = settings.shards, "fuser started");
     let round = (settings.lease() / 4).min(Duration::from_secs(1));
@@ -300,7 +297,6 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
             }
         }
         metrics.fuse_shards.set(leases.held().count() as i64);
-        ctx.hub.fuse_health.set_shards(leases.held().count());
         if discovered_at.is_none_or(|at| at.elapsed().as_secs_f64() >= settings.discover_interval_secs) {
             match discover(&ctx).await {
                 Ok(found) => tenants.extend(found),
@@ -334,8 +330,6 @@ pub async fn run_engine(config: ServiceConfig, hub: Arc<FleetHub>, metrics: Arc<
     }
     leases.leave().await;
     metrics.fuse_shards.set(0);
-    ctx.hub.fuse_health.set_shards(0);
-    link.abort();
     tracing::info!(instance = %instance, "fuser stopped");
 }
 
