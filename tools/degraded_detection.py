@@ -38,11 +38,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_detector as td  # noqa: E402  (the reference recipe's decoding and scoring)
+import train_sstc as ts  # noqa: E402  (matching a frame's detections to GT ids)
 
 PRESETS = ["gated", "cylindtrack"]
 CONDITIONS = ["clean", "blur", "noise", "flicker", "jpeg", "occlusion", "drop", "all"]
-MODELS = {"frame-wise (reference)": "models/reference/detector.onnx", "SSTC (stream)": "models/sstc/detector.onnx"}
-SSTC_STATE = (2, 1600, 16)
+MODELS = ["frame-wise (reference)=models/reference/detector.onnx", "SSTC (stream)=models/sstc/detector.onnx"]
 
 
 def render(sim: Path, data: Path, scenario: str, seed: int, frames: int, condition: str) -> Path:
@@ -93,19 +93,31 @@ def delivered(seq: Path) -> tuple[list[int], dict[int, set[int]]]:
     return frames, occluded
 
 
-def run_model(sess, seq: Path, frames: list[int], stateful: bool) -> list[np.ndarray]:
+def run_model(sess, seq: Path, frames: list[int]) -> list[np.ndarray]:
+    """Every delivered frame in order; a stateful model (one whose inputs
+    besides `images` are its state, docs/detector.md) starts from zeros and
+    is fed its own state output, carried across a dropped frame."""
     names = [o.name for o in sess.get_outputs()]
-    state = np.zeros((1, *SSTC_STATE), np.float32) if stateful else None
+    states = {i.name: np.zeros((1, *i.shape[1:]), np.float32) for i in sess.get_inputs() if i.name != "images"}
     dets = []
     for f in frames:
-        feeds = {"images": preprocess(td.load_frame(seq, f), 0)[None]}
-        if state is not None:
-            feeds["mixer_state"] = state
+        feeds = {"images": preprocess(td.load_frame(seq, f), 0)[None], **states}
         r = dict(zip(names, sess.run(None, feeds)))
-        if state is not None:
-            state = r["mixer_state_out"]
+        states = {name: r[f"{name}_out"] for name in states}
         dets.append(td.detect((r["boxes"], r["logits"], r["depth"]), 0)[0])
     return dets
+
+
+def depth_jitter(dets: list[np.ndarray], gts: list[np.ndarray]) -> list[float]:
+    """Along each GT person, the change of the depth error between two
+    consecutive delivered frames in which a detection matched them."""
+    prev: dict[int, float] = {}
+    out = []
+    for d, g in zip(dets, gts):
+        errs = ts.match_frame(d, g)
+        out += [abs(e - prev[i]) for i, e in errs.items() if i in prev]
+        prev = errs
+    return out
 
 
 def occluded_recall(dets, gts, frames, occluded) -> tuple[int, int]:
@@ -165,27 +177,32 @@ def main() -> int:
     ap.add_argument("--seeds", default="920,921", help="held-out seeds (the SSTC recipe's eval seeds)")
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--model", action="append", metavar="NAME=PATH",
+                    help="a detector to score (repeat; default: the shipped reference and SSTC)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--title", default="The shipped detectors under the degraded-sensor suite")
     args = ap.parse_args()
 
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 2
-    sessions = {name: ort.InferenceSession(path, so, providers=["CPUExecutionProvider"]) for name, path in MODELS.items()}
+    models = dict(m.split("=", 1) for m in (args.model or MODELS))
+    sessions = {name: ort.InferenceSession(path, so, providers=["CPUExecutionProvider"]) for name, path in models.items()}
     seeds = td.seed_list(args.seeds)
     rows = []
     started = time.time()
     for condition in args.conditions.split(","):
         scenes = [render(args.sim, args.data, s, seed, args.frames, condition) for s in td.SCENARIOS for seed in seeds]
         for name, sess in sessions.items():
-            dets_all, gts_all, found, total, frames_scored, det_files = [], [], 0, 0, 0, {}
+            dets_all, gts_all, found, total, frames_scored, det_files, jitter = [], [], 0, 0, 0, {}, []
             for seq in scenes:
                 frames, occluded = delivered(seq)
                 gt = td.read_gt(seq, with_ids=True)
                 gts = [gt.get(f, np.zeros((0, 7))) for f in frames]
-                dets = run_model(sess, seq, frames, stateful="SSTC" in name)
+                dets = run_model(sess, seq, frames)
+                jitter += depth_jitter(dets, gts)
                 dets_all += dets
                 gts_all += [g[:, :6] if len(g) else np.zeros((0, 6)) for g in gts]
                 det_files[seq.name] = det_rows(dets, frames)
@@ -193,7 +210,7 @@ def main() -> int:
                 found, total = found + a, total + b
                 frames_scored += len(frames)
             res = td.score_detections(dets_all, gts_all)
-            work = args.data / "tracking" / condition / ("sstc" if "SSTC" in name else "reference")
+            work = args.data / "tracking" / condition / "".join(ch if ch.isalnum() else "-" for ch in name)
             tracked = tracking(args.sim, work, scenes, det_files)
             row = {
                 "condition": condition,
@@ -202,6 +219,7 @@ def main() -> int:
                 "ap50": res["ap50"],
                 "recall_at_0.5": res["recall_at_0.5"],
                 "depth_mae_m": res["depth_mae_m"],
+                "depth_jitter_m": round(float(np.mean(jitter)), 4) if jitter else None,
                 "occluded_recall": round(found / total, 4) if total else None,
                 "occluded_boxes": total,
                 "tracking": tracked,
@@ -219,21 +237,22 @@ def main() -> int:
     args.out.write_text(json.dumps(summary, indent=2) + "\n")
     if args.markdown:
         lines = [
-            "# The shipped detectors under the degraded-sensor suite",
+            f"# {args.title}",
             "",
             f"`python3 tools/degraded_detection.py --seeds {args.seeds} --frames {args.frames}` "
             f"({len(td.SCENARIOS)} scenarios x {len(seeds)} held-out seeds, every delivered frame; docs/sstc.md).",
             "",
-            "| condition | detector | frames | AP50 | recall at 0.5 | depth MAE m | occluded people found | "
-            "gated IDF1 / HOTA | cylindtrack IDF1 / HOTA |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+            "| condition | detector | frames | AP50 | recall at 0.5 | depth MAE m | depth jitter m | "
+            "occluded people found | gated IDF1 / HOTA / BCIC | cylindtrack IDF1 / HOTA / BCIC |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in rows:
             occ = "" if r["occluded_recall"] is None else f"{100 * r['occluded_recall']:.1f} % of {r['occluded_boxes']}"
             lines.append(
                 f"| {r['condition']} | {r['model']} | {r['frames']} | {100 * r['ap50']:.1f} | "
-                f"{100 * r['recall_at_0.5']:.1f} | {r['depth_mae_m']:.3f} | {occ} | "
-                + " | ".join(f"{r['tracking'][p]['IDF1']:.2f} / {r['tracking'][p]['HOTA']:.2f}" for p in PRESETS)
+                f"{100 * r['recall_at_0.5']:.1f} | {r['depth_mae_m']:.3f} | {r['depth_jitter_m']:.3f} | {occ} | "
+                + " | ".join(f"{t['IDF1']:.2f} / {t['HOTA']:.2f} / {t['BCIC']:.1f}"
+                             for t in (r["tracking"][p] for p in PRESETS))
                 + " |"
             )
         args.markdown.write_text("\n".join(lines) + "\n")

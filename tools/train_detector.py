@@ -350,6 +350,30 @@ def export_wrapper(net, peak_filter: bool):
 # training
 
 
+def detection_loss(raw, heat, pos, ign, reg, regw, box_weight: float, depth_weight: float):
+    """The recipe's loss for raw head outputs [B, 6, GH, GW] against
+    `build_targets` stacked over the batch: penalty-reduced focal loss on the
+    objectness, L1 on centre offset, log size and log depth at the
+    regression cells. -> (total, objectness, box, depth)."""
+    import torch
+
+    logit, off, lwh, ld, _ = decode_raw(raw)
+    # penalty-reduced focal loss (CenterNet)
+    p = torch.sigmoid(logit).clamp(1e-6, 1 - 1e-6)
+    lp = torch.nn.functional.logsigmoid(logit)
+    ln = torch.nn.functional.logsigmoid(-logit)
+    npos = pos.sum().clamp(min=1.0)
+    pos_loss = -(pos * (1 - p) ** 2 * lp).sum()
+    neg_loss = -((1 - pos) * (1 - ign) * (1 - heat) ** 4 * p ** 2 * ln).sum()
+    l_obj = (pos_loss + neg_loss) / npos
+    wsum = regw.sum().clamp(min=1.0)
+    l_box = ((off - reg[..., 0:2]).abs().sum(-1) * regw).sum() / wsum \
+        + ((lwh - reg[..., 2:4]).abs().sum(-1) * regw).sum() / wsum
+    l_dep = ((ld - reg[..., 4]).abs() * regw).sum() / wsum
+    loss = l_obj + box_weight * l_box + depth_weight * l_dep
+    return loss, l_obj, l_box, l_dep
+
+
 def train(args, train_set):
     import torch
 
@@ -421,20 +445,8 @@ def train(args, train_set):
             reg = torch.from_numpy(np.stack(regs)).float()
             regw = torch.from_numpy(np.stack(regws)).float()
             raw = net(x)
-            logit, off, lwh, ld, _ = decode_raw(raw)
-            # penalty-reduced focal loss (CenterNet)
-            p = torch.sigmoid(logit).clamp(1e-6, 1 - 1e-6)
-            lp = torch.nn.functional.logsigmoid(logit)
-            ln = torch.nn.functional.logsigmoid(-logit)
-            npos = pos.sum().clamp(min=1.0)
-            pos_loss = -(pos * (1 - p) ** 2 * lp).sum()
-            neg_loss = -((1 - pos) * (1 - ign) * (1 - heat) ** 4 * p ** 2 * ln).sum()
-            l_obj = (pos_loss + neg_loss) / npos
-            wsum = regw.sum().clamp(min=1.0)
-            l_box = ((off - reg[..., 0:2]).abs().sum(-1) * regw).sum() / wsum \
-                + ((lwh - reg[..., 2:4]).abs().sum(-1) * regw).sum() / wsum
-            l_dep = ((ld - reg[..., 4]).abs() * regw).sum() / wsum
-            loss = l_obj + args.box_weight * l_box + args.depth_weight * l_dep
+            loss, l_obj, l_box, l_dep = detection_loss(raw, heat, pos, ign, reg, regw, args.box_weight,
+                                                       args.depth_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
