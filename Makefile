@@ -65,7 +65,7 @@ bench-events: build
 # 10 000 idle sessions' memory (docs/sstc.md#serving-it).
 bench-sstc: build ort-runtime
 	./target/release/cylindtrack bench detector --model models/sstc/detector.onnx \
-	  --baseline-model models/reference/detector.onnx --threads 1 --batches 1,2,4,8 \
+	  --baseline-model models/sstc-framewise/detector.onnx --threads 1 --batches 1,2,4,8 \
 	  --repeats 3 --stream-frames 300 --idle-sessions 10000 | tee docs/results/sstc_serving.txt
 
 # Every crate's tests (the root's default members are the whole workspace),

@@ -3,9 +3,11 @@
 
 For every held-out scene and every condition (clean, each fault alone, all
 of them), renders the scene through the faulty camera (`cylindtrack
-simulate --render --degrade C`), runs the frame-wise reference detector
-(models/reference) and the streaming SSTC detector (models/sstc, its state
-carried from delivered frame to delivered frame) with onnxruntime on CPU,
+simulate --render --degrade C`), runs each detector (by default the
+frame-wise reference, models/reference; the frame-wise twin of the SSTC
+detector, models/sstc-framewise; and the streaming SSTC detector,
+models/sstc, its state carried from delivered frame to delivered frame;
+`--model NAME=PATH` for others) with onnxruntime on CPU,
 and scores every delivered frame against the scene's ground truth: AP50 at
 periodic IoU 0.5, recall at score 0.5, depth MAE, and, for the frames
 where someone is covered, the recall of the occluded people alone; then
@@ -20,8 +22,8 @@ to 640x160, scale 1/255), done here in numpy so that the script needs only
 numpy, pillow and onnxruntime (tools/requirements-train.txt pins them).
 
     python3 tools/degraded_detection.py --sim target/release/cylindtrack --data /tmp/degraded \\
-        --seeds 920,921 --frames 60 --out docs/results/degraded_detection.json \\
-        --markdown docs/results/degraded_detection.md
+        --seeds 920,921 --frames 60 --out docs/results/sstc_whole.json \\
+        --markdown docs/results/sstc_whole.md
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ import train_sstc as ts  # noqa: E402  (matching a frame's detections to GT ids)
 
 PRESETS = ["gated", "cylindtrack"]
 CONDITIONS = ["clean", "blur", "noise", "flicker", "jpeg", "occlusion", "drop", "all"]
-MODELS = ["frame-wise (reference)=models/reference/detector.onnx", "SSTC (stream)=models/sstc/detector.onnx"]
+MODELS = ["reference=models/reference/detector.onnx", "frame-wise twin=models/sstc-framewise/detector.onnx",
+          "SSTC=models/sstc/detector.onnx"]
 
 
 def render(sim: Path, data: Path, scenario: str, seed: int, frames: int, condition: str) -> Path:
@@ -178,16 +181,17 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
     ap.add_argument("--model", action="append", metavar="NAME=PATH",
-                    help="a detector to score (repeat; default: the shipped reference and SSTC)")
+                    help="a detector to score (repeat; default: the shipped reference, SSTC twin and SSTC)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     ap.add_argument("--title", default="The shipped detectors under the degraded-sensor suite")
     args = ap.parse_args()
 
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.intra_op_num_threads = 2
+    so.intra_op_num_threads = args.threads
     models = dict(m.split("=", 1) for m in (args.model or MODELS))
     sessions = {name: ort.InferenceSession(path, so, providers=["CPUExecutionProvider"]) for name, path in models.items()}
     seeds = td.seed_list(args.seeds)

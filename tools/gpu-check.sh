@@ -16,7 +16,8 @@
 # The 480x2048 stream figure (decode, detect, track through gRPC, one
 # session) is the one to hold against the paper's 28.56 FPS end to end on an
 # RTX 3090. The SSTC run streams models/sstc (state fed back frame by
-# frame) beside the stateless reference, in alternating runs.
+# frame) beside its stateless twin (models/sstc-framewise), in alternating
+# runs.
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -45,10 +46,10 @@ threads="$(nproc)"
 echo "== CUDA provider"
 "$bin" bench detector --provider cuda --threads "$threads" --batches 1,2,4,8,16,32 \
     --frames 256 --stream-frames 600 --json > "$out/cuda.json"
-echo "== SSTC (stateful) on CUDA, beside the stateless reference"
+echo "== SSTC (stateful) on CUDA, beside its stateless twin"
 "$bin" bench detector --provider cuda --threads "$threads" --batches 1,2,4,8,16 \
     --frames 256 --stream-frames 600 --model models/sstc/detector.onnx \
-    --baseline-model models/reference/detector.onnx --json > "$out/cuda_sstc.json"
+    --baseline-model models/sstc-framewise/detector.onnx --json > "$out/cuda_sstc.json"
 echo "== CPU provider, same machine"
 "$bin" bench detector --provider cpu --threads "$threads" --batches 1,4,16 \
     --frames 128 --stream-frames 200 --json > "$out/cpu.json"

@@ -26,8 +26,9 @@ queries. The recipe, end to end and reproducible (fixed seeds):
 6. write `sstc` to OUT (detector.onnx + detector.toml) and a JSON summary.
 
 Only needed to retrain the model; tests do not run it. Pins:
-tools/requirements-train.txt. The command the shipped model came from is in
-models/sstc/README.md.
+tools/requirements-train.txt. The command its figures came from is in
+docs/sstc.md (the first build); models/sstc/ is now the detector trained
+whole (tools/train_sstc_whole.py).
 """
 
 from __future__ import annotations
@@ -501,7 +502,7 @@ def main() -> int:
     ap.add_argument("--sim", type=Path, required=True, help="cylindtrack binary (simulate --render)")
     ap.add_argument("--data", type=Path, required=True, help="folder for renders, features and results")
     ap.add_argument("--reference", type=Path, default=Path("models/reference/detector.onnx"))
-    ap.add_argument("--out", type=Path, default=Path("models/sstc"))
+    ap.add_argument("--out", type=Path, required=True, help="where the exported depth-branch model goes")
     ap.add_argument("--train-seeds", default="100:106")
     ap.add_argument("--eval-seeds", default="920:924")
     ap.add_argument("--frames", type=int, default=120)
