@@ -57,7 +57,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -67,6 +66,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_detector as td  # noqa: E402  (targets, loss, decoding)
+import degraded_detection as dd  # noqa: E402  (rendering a scene through the suite)
 import train_sstc as ts  # noqa: E402  (the geometry prior)
 
 GRID_H, GRID_W = td.GRID_H, td.GRID_W
@@ -84,19 +84,6 @@ ALIGN_OFFSETS = [(0, dx) for dx in (-2, -1, 0, 1, 2)]
 
 # --------------------------------------------------------------------------
 # data
-
-
-def render(sim: Path, data: Path, scenario: str, seed: int, frames: int, condition: str) -> Path:
-    root = data / condition
-    seq = root / f"{scenario}-{seed}"
-    done = seq / ".complete"
-    if done.exists():
-        return seq
-    cmd = [str(sim), "simulate", "--scenario", scenario, "--seed", str(seed), "--frames", str(frames),
-           "--render", "--degrade", condition, "--degrade-seed", str(seed), "--out", str(root)]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    done.write_text(" ".join(cmd) + "\n")
-    return seq
 
 
 def delivered_frames(seq: Path) -> list[int]:
@@ -343,29 +330,6 @@ def export(net, path: Path, opset: int) -> None:
     onnx.save(m, str(path))
 
 
-TOML = """input = "images"
-layout = "nchw"
-width = 640
-height = 160
-colour = "rgb"
-scale = 0.00392156862745098
-mean = [0.0, 0.0, 0.0]
-std = [1.0, 1.0, 1.0]
-resize = "stretch"
-classes = [0]
-[decoder]
-kind = "detr"
-boxes = "boxes"
-logits = "logits"
-depth = "depth"
-activation = "sigmoid"
-score_threshold = 0.1
-nms_iou = 0.5
-max_detections = 300
-[seam]
-pad = 0.0
-"""
-
 STREAM_TOML = """[stream]
 reset_gap = 3
 [[stream.state]]
@@ -498,7 +462,7 @@ def main() -> int:
     jobs = [(s, seed, c) for c in args.conditions.split(",") for seed in td.seed_list(args.train_seeds)
             for s in td.SCENARIOS]
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        seqs = list(pool.map(lambda j: render(args.sim, args.data, j[0], j[1], args.frames, j[2]), jobs))
+        seqs = list(pool.map(lambda j: dd.render(args.sim, args.data, j[0], j[1], args.frames, j[2]), jobs))
     scenes = [load_scene(s) for s in seqs]
     print(f"{len(scenes)} scenes, {sum(len(s['frames']) for s in scenes)} frames in {time.time() - started:.0f}s",
           flush=True)
@@ -509,7 +473,7 @@ def main() -> int:
         out.mkdir(parents=True, exist_ok=True)
         path = out / "detector.onnx"
         export(net, path, args.opset)
-        toml = TOML
+        toml = td.TOML.format(pad="0.0")  # the network pads circularly itself
         if net.use_tm:
             toml += STREAM_TOML.format(channels=net.state_channels, h=GRID_H, w=GRID_W)
         (out / "detector.toml").write_text(toml)
