@@ -108,6 +108,12 @@ pub struct StateTensor {
 /// a bound on what a session's memory and checkpoint can grow to.
 pub const MAX_STATE_VALUES: usize = 16 << 20;
 
+/// The widest and tallest model input served. An 8K equirectangular frame
+/// is 7680 wide, so no real detector is near it; the bound keeps one
+/// image's input tensor (3 x width x height f32, about 3 GiB at the bound)
+/// countable in `usize` and its sides in the `u32` the image decoder takes.
+pub const MAX_INPUT_SIDE: usize = 16_384;
+
 impl StateTensor {
     /// Values per session.
     pub fn values(&self) -> usize {
@@ -260,6 +266,12 @@ impl ModelSpec {
         if self.width == 0 || self.height == 0 {
             return bad(format!("width and height must be at least 1, got {}x{}", self.width, self.height));
         }
+        if self.width > MAX_INPUT_SIDE || self.height > MAX_INPUT_SIDE {
+            return bad(format!(
+                "width and height must be at most {MAX_INPUT_SIDE}, got {}x{}",
+                self.width, self.height
+            ));
+        }
         if !(self.scale.is_finite() && self.scale > 0.0) {
             return bad(format!("scale must be a positive number, got {}", self.scale));
         }
@@ -377,6 +389,16 @@ mod tests {
         );
         let e = ModelSpec::load(&model, None).unwrap_err().to_string();
         assert!(e.contains("seam.pad"), "{e}");
+        // Sides whose product overflows were once accepted and panicked
+        // when the input was sized.
+        let model =
+            write(dir.path(), "input = \"x\"\nwidth = 4294967296\nheight = 4294967296\n[decoder]\nkind = \"detr\"\n");
+        let e = ModelSpec::load(&model, None).unwrap_err().to_string();
+        assert!(e.contains("width and height must be at most 16384"), "{e}");
+        let model = write(dir.path(), "input = \"x\"\nwidth = 16384\nheight = 16385\n[decoder]\nkind = \"detr\"\n");
+        assert!(ModelSpec::load(&model, None).is_err());
+        let model = write(dir.path(), "input = \"x\"\nwidth = 16384\nheight = 16384\n[decoder]\nkind = \"detr\"\n");
+        assert_eq!(ModelSpec::load(&model, None).unwrap().input_len(), 3 * 16384 * 16384);
         let e = ModelSpec::load(&dir.path().join("absent.onnx"), None).unwrap_err().to_string();
         assert!(e.contains("absent.toml") && e.contains("does not exist"), "{e}");
     }
